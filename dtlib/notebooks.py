@@ -1,0 +1,118 @@
+"""The numbered notebooks: jupytext pairing and papermill execution.
+
+Each `notebooks/NN_name.py` (jupytext `py:percent`) is the source; `NN_name.ipynb` is generated
+from it without outputs. The first code cell is tagged `parameters` and holds `PRESET = "cpu"`
+(papermill's convention); `run_notebook(..., preset="smoke")` injects the smoke preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+from dtlib.paths import BUILD, NOTEBOOKS, ROOT
+
+
+def list_notebooks(folder: Path = NOTEBOOKS) -> list[Path]:
+    """The numbered py:percent sources in execution order."""
+    return sorted(folder.glob("[0-9][0-9]_*.py"))
+
+
+def _read_py(py_path: Path):
+    import jupytext
+
+    nb = jupytext.read(py_path, fmt="py:percent")
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nb.metadata["jupytext"] = {"formats": "ipynb,py:percent"}
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            cell.outputs = []
+            cell.execution_count = None
+    return nb
+
+
+def sync_notebook(py_path: Path) -> Path:
+    """Write the `.ipynb` twin of `py_path` (no outputs) and return its path."""
+    import nbformat
+
+    py_path = Path(py_path)
+    if py_path.suffix != ".py" or not py_path.is_file():
+        raise ValueError(f"py_path must be an existing jupytext .py file, got {py_path}")
+    out = py_path.with_suffix(".ipynb")
+    nbformat.write(_read_py(py_path), out)
+    return out
+
+
+def pair_problems(py_path: Path) -> list[str]:
+    """Reasons the pair `py_path` / `.ipynb` is out of sync or not committable (empty if fine)."""
+    import nbformat
+
+    py_path = Path(py_path)
+    ipynb = py_path.with_suffix(".ipynb")
+    if not ipynb.is_file():
+        return [f"{ipynb.name} is missing (run `make sync`)"]
+    problems = []
+    want = _read_py(py_path)
+    have = nbformat.read(ipynb, as_version=4)
+    if [(c.cell_type, c.source) for c in want.cells] != [(c.cell_type, c.source) for c in have.cells]:
+        problems.append(f"{ipynb.name} differs from {py_path.name} (run `make sync`)")
+    for cell in have.cells:
+        if cell.cell_type == "code" and (cell.get("outputs") or cell.get("execution_count")):
+            problems.append(f"{ipynb.name} is committed with outputs")
+            break
+    code = [c for c in have.cells if c.cell_type == "code"]
+    if not code or "parameters" not in code[0].metadata.get("tags", []):
+        problems.append(f"{ipynb.name}: the first code cell must be tagged 'parameters'")
+    elif 'PRESET = "cpu"' not in code[0].source:
+        problems.append(f'{ipynb.name}: the parameters cell must hold PRESET = "cpu"')
+    return problems
+
+
+def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None) -> Path:
+    """Execute one notebook top to bottom with papermill on `preset`; return the executed copy."""
+    import papermill
+
+    py_path = Path(py_path)
+    ipynb = py_path.with_suffix(".ipynb")
+    if not ipynb.is_file():
+        raise ValueError(f"notebook {ipynb} does not exist (run `make sync`)")
+    out_dir = Path(out_dir or BUILD / f"executed-{preset}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / ipynb.name
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p
+    )
+    papermill.execute_notebook(
+        str(ipynb), str(out), parameters={"PRESET": preset}, kernel_name="python3",
+        cwd=str(py_path.parent), progress_bar=False,
+    )
+    return out
+
+
+def _cmd_sync(args: argparse.Namespace) -> int:
+    for py in list_notebooks():
+        print("synced", sync_notebook(py).relative_to(ROOT))
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    notebooks = [p for p in list_notebooks() if not args.only or p.name[:2] in args.only]
+    if not notebooks:
+        raise SystemExit(f"--only {args.only} matches no notebook in {NOTEBOOKS}")
+    for py in notebooks:
+        t0 = time.time()
+        print(f"running {py.name} on preset {args.preset} ...", flush=True)
+        run_notebook(py, args.preset)
+        print(f"  done in {time.time() - t0:.1f} s", flush=True)
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sync-notebooks", help="regenerate notebooks/*.ipynb from their .py pairs")
+    p.set_defaults(func=_cmd_sync)
+    p = sub.add_parser("reproduce", help="run every notebook top to bottom on a preset")
+    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--only", nargs="*", default=[], help="notebook numbers, e.g. 01 02")
+    p.set_defaults(func=_cmd_reproduce)
