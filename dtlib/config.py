@@ -98,6 +98,24 @@ class WorldModelConfig:
     lr: float = 3e-4  # AdamW learning rate
     batch_size: int = 16  # clips per step
     steps: int = 1500  # pretraining steps per modality
+    predictor_heads: int = 4  # attention heads of the predictor
+    encoder_scope: str = "frame"  # "frame": encoder attends within a frame (W_φ(I_τ), Eq. latent_encoder); "clip": across the clip
+    spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style
+    spatial_mask_scale: float = 0.25  # fraction of the patch grid covered by that block
+    loss: str = "l2"  # "l2" (App. D.2) or "l1" (V-JEPA)
+    norm_targets: bool = False  # layer-norm the teacher's targets (V-JEPA option)
+    weight_decay: float = 0.05  # AdamW weight decay of student + predictor
+    warmup_steps: int = 50  # linear learning-rate warm-up, then cosine decay to 10 %
+    grad_clip: float = 1.0  # gradient-norm clip
+    rgb_image_hw: tuple[int, int] = (64, 112)  # (H, W) the RGB world model resizes wrist / TPV frames to
+    train_episodes: int = 64  # episodes read for pretraining and probes (evenly over tasks); 0 = all
+    holdout_fraction: float = 0.25  # fraction of those episodes held out for probes and forecasting
+    log_every: int = 10  # steps between logged losses / collapse-watch statistics
+    snapshots: int = 4  # checkpoints kept across training for the embedding heatmaps
+    collapse_std: float = 1e-3  # stop when the teacher's mean per-dimension std falls below this
+    collapse_rank: float = 1.5  # ... or its effective rank (Roy & Vetterli) falls below this
+    collapse_after: int = 50  # first step at which the collapse watch may stop the run
+    seed: int = 0  # seed of sampling, masking and initialisation
 
 
 @dataclass(frozen=True)
@@ -131,7 +149,9 @@ def _smoke() -> Preset:
         ),
         train=TrainConfig(batch_size=4, stage1_steps=3, stage2_steps=3),
         world_model=WorldModelConfig(clip_len=4, horizon_max=2, predictor_dim=16, predictor_depth=1,
-                                     batch_size=4, steps=3),
+                                     predictor_heads=2, batch_size=4, steps=3, rgb_image_hw=(32, 48),
+                                     train_episodes=0, warmup_steps=1, log_every=1, snapshots=2,
+                                     collapse_after=1000),
         eval=EvalConfig(trials=2, runs=1),
     )
 
@@ -154,7 +174,10 @@ def _paper() -> Preset:
         train=TrainConfig(lr=1e-5, lr_encoder=1e-5, weight_decay=1e-4, batch_size=16,
                           stage1_steps=100_000, stage2_steps=50_000, lambda_hsa=1.0),
         world_model=WorldModelConfig(clip_len=16, clip_stride=2, horizon_max=8, predictor_dim=384,
-                                     predictor_depth=12, batch_size=32, steps=100_000),
+                                     predictor_depth=12, predictor_heads=12, batch_size=32,
+                                     steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
+                                     warmup_steps=2000, log_every=100, snapshots=8,
+                                     collapse_after=2000),
         eval=EvalConfig(trials=100, runs=3),
     )
 
