@@ -44,8 +44,8 @@ NOVA2_DH = np.array(
     ]
 )
 NOVA2_JOINT_LIMITS = np.array([[-2 * math.pi, 2 * math.pi]] * 6)  # rad; Nova 2 joints turn ±360°
-# rad: flange at (0.42, -0.30, 0.30) m, tool pointing down, flange x along base x
-NOVA2_HOME = np.array([-0.3906, -1.6945, 1.2103, -1.0867, 1.5708, -1.9614])
+# rad, elbow up: flange at (0.42, -0.30, 0.30) m, tool pointing down, flange x along base x
+NOVA2_HOME = np.array([-0.3906, -0.6345, -1.2103, 0.2741, 1.5708, -1.9614])
 
 # Gripper geometry (ours), metres, in the flange frame.
 GRIPPER_PALM_LENGTH = 0.060  # flange to finger base along the flange z
