@@ -1,0 +1,300 @@
+"""Episode files (dtlib.episode): schema validation, atomic writes, validated reads, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dtlib import episode as E
+from dtlib.paths import ROOT
+
+
+def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6, w: int = 8, K: int = 2,
+                 task: str = "peg_in_hole", engine: str = "mujoco", preset: str = "smoke"):
+    """A schema-valid episode of random values (a pure function of its arguments)."""
+    rng = np.random.default_rng(seed)
+
+    def f(*shape):
+        return rng.normal(size=shape).astype(np.float32)
+
+    box = np.abs(f(T, 2, 5))
+    box[..., -1] = rng.uniform(0, 1, (T, 2)).astype(np.float32)
+    arrays = {
+        "obs/tpv_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
+        "obs/wrist_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
+        "obs/tactile_rgb": rng.integers(0, 256, (T, 2, h, w, 3), dtype=np.uint8),
+        "obs/tactile_depth": np.abs(f(T, 2, h, w)),
+        "obs/tactile_shear": f(T, 2, h, w, 2),
+        "obs/joint_pos": f(T, 6),
+        "obs/ee_pose": f(T, 7),
+        "obs/gripper": np.abs(f(T)),
+        "obs/sensor_pose": f(T, 2, 4, 4),
+        "obs/box_wrist": box,
+        "obs/box_tpv": box.copy(),
+        "action": f(T, 7),
+        "privileged/object_pose": f(T, K, 7),
+        "privileged/in_hand_offset": f(T, 3),
+        "privileged/contact_force": np.abs(f(T, 2)),
+    }
+    attrs = dict(task=task, engine=engine, seed=seed, success=True, instruction="insert the peg",
+                 preset=preset, variant="square", control_hz=30.0, physics_dt=1 / 60)
+    return arrays, attrs
+
+
+def _md5(path: Path) -> str:
+    return hashlib.md5(path.read_bytes()).hexdigest()
+
+
+def test_round_trip_against_h5py(tmp_path):
+    arrays, attrs = fake_episode(T=7)
+    path = E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+    with h5py.File(path, "r") as f:  # independent reader
+        for key, value in arrays.items():
+            assert f[key].dtype == value.dtype and f[key].shape == value.shape
+            np.testing.assert_array_equal(f[key][()], value)
+        for name, value in attrs.items():
+            assert f.attrs[name] == value
+        assert f.attrs["schema_version"] == E.SCHEMA_VERSION
+    ep = E.read_episode(path)
+    assert ep.steps == 7 and ep.dims == {"T": 7, "H": 9, "W": 16, "h": 6, "w": 8, "K": 2}
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(ep[key], value)
+    assert ep.attrs == {**attrs, "schema_version": 1}
+    assert isinstance(ep.attrs["success"], bool) and isinstance(ep.attrs["seed"], int)
+    sub = E.read_episode(path, keys=["action"])
+    assert list(sub.arrays) == ["action"]
+
+
+def test_same_arrays_give_identical_files(tmp_path):
+    arrays, attrs = fake_episode(seed=3)
+    a = E.write_episode(tmp_path / "a.h5", arrays, attrs)
+    b = E.write_episode(tmp_path / "b.h5", {k: v.copy() for k, v in arrays.items()}, dict(attrs))
+    assert _md5(a) == _md5(b)
+    other = E.write_episode(tmp_path / "c.h5", *fake_episode(seed=4))
+    assert _md5(other) != _md5(a)
+
+
+def test_images_are_chunked_per_frame_and_compressed(tmp_path):
+    path = E.write_episode(tmp_path / "ep.h5", *fake_episode(T=5))
+    with h5py.File(path, "r") as f:
+        for key, spec in E.SCHEMA.items():
+            assert f[key].fletcher32
+            if spec.image:
+                assert f[key].chunks == (1, *f[key].shape[1:])
+                assert f[key].compression == E.COMPRESSION
+
+
+@pytest.mark.parametrize("key", list(E.SCHEMA))
+def test_missing_key_is_named_and_nothing_written(tmp_path, key):
+    arrays, attrs = fake_episode()
+    del arrays[key]
+    with pytest.raises(ValueError, match=key):
+        E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unknown_key_wrong_dtype_wrong_shape(tmp_path):
+    arrays, attrs = fake_episode()
+    with pytest.raises(ValueError, match="obs/extra"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "obs/extra": np.zeros(3)}, attrs)
+    with pytest.raises(ValueError, match="action must have dtype float32"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "action": arrays["action"].astype(np.float64)}, attrs)
+    with pytest.raises(ValueError, match=r"obs/joint_pos must have shape \(T, 6\)"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "obs/joint_pos": np.zeros((12, 5), np.float32)}, attrs)
+    with pytest.raises(ValueError, match="obs/tpv_rgb must be a numpy array"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "obs/tpv_rgb": arrays["obs/tpv_rgb"].tolist()}, attrs)
+    with pytest.raises(ValueError, match="path must name"):
+        E.write_episode(tmp_path / "ep.hdf", arrays, attrs)
+    assert list(tmp_path.iterdir()) == []
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(list(E.SCHEMA)), delta=st.integers(1, 3))
+def test_inconsistent_steps_name_the_key(tmp_path, key, delta):
+    arrays, attrs = fake_episode(T=6)
+    arrays[key] = np.concatenate([arrays[key]] + [arrays[key][:1]] * delta)  # T + delta steps
+    first = next(iter(E.SCHEMA))  # binds T; the first field that disagrees is named
+    expected = key if key != first else list(E.SCHEMA)[1]
+    with pytest.raises(ValueError, match=rf"{expected} has steps T"):
+        E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+
+
+FLOAT_KEYS = [k for k, s in E.SCHEMA.items() if s.dtype == "float32"]
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(FLOAT_KEYS), bad=st.sampled_from([np.nan, np.inf, -np.inf]),
+       frac=st.floats(0, 1, exclude_max=True))
+def test_non_finite_rejected_naming_key(tmp_path, key, bad, frac):
+    arrays, attrs = fake_episode(T=4)
+    flat = arrays[key].reshape(-1)
+    flat[int(frac * flat.size)] = bad
+    with pytest.raises(ValueError, match=rf"{key} holds 1 non-finite"):
+        E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+    assert not (tmp_path / "ep.h5").exists()
+
+
+def test_value_ranges(tmp_path):
+    arrays, attrs = fake_episode()
+    depth = arrays["obs/tactile_depth"].copy()
+    depth[0, 0, 0, 0] = -0.1
+    with pytest.raises(ValueError, match="obs/tactile_depth must be ≥ 0"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "obs/tactile_depth": depth}, attrs)
+    box = arrays["obs/box_tpv"].copy()
+    box[2, 1, 4] = 1.5
+    with pytest.raises(ValueError, match="obs/box_tpv: last entry"):
+        E.write_episode(tmp_path / "ep.h5", {**arrays, "obs/box_tpv": box}, attrs)
+
+
+@pytest.mark.parametrize(("name", "value", "match"), [
+    ("task", "juggling", "must be one of"),
+    ("engine", "isaac", "must be one of"),
+    ("seed", 1.5, "must be int"),
+    ("seed", True, "must be int"),
+    ("success", 1, "must be bool"),
+    ("physics_dt", float("nan"), "must be finite"),
+    ("schema_version", 2, "must be one of"),
+    ("extra", [1, 2], "extra attribute 'extra'"),
+])
+def test_bad_attributes(tmp_path, name, value, match):
+    arrays, attrs = fake_episode()
+    with pytest.raises(ValueError, match=match):
+        E.write_episode(tmp_path / "ep.h5", arrays, {**attrs, name: value})
+
+
+def test_missing_attribute(tmp_path):
+    arrays, attrs = fake_episode()
+    del attrs["instruction"]
+    with pytest.raises(ValueError, match="instruction"):
+        E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+
+
+def test_extra_scalar_attributes_round_trip(tmp_path):
+    arrays, attrs = fake_episode()
+    path = E.write_episode(tmp_path / "ep.h5", arrays, {**attrs, "substeps": np.int64(2)})
+    assert E.read_episode(path).attrs["substeps"] == 2
+
+
+def test_crash_mid_write_leaves_nothing_a_loader_accepts(tmp_path, monkeypatch):
+    arrays, attrs = fake_episode()
+    calls = {"n": 0}
+    original = h5py.Group.create_dataset
+
+    def failing(self, name, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt  # e.g. Ctrl-C in the middle of the file
+        return original(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", failing)
+    with pytest.raises(KeyboardInterrupt):
+        E.write_episode(tmp_path / "ep.h5", arrays, attrs)
+    assert list(tmp_path.iterdir()) == []  # the temporary file was removed too
+
+
+def test_hard_kill_mid_write_leaves_only_a_hidden_tmp(tmp_path):
+    script = f"""
+import os, sys, h5py
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_episode import fake_episode
+from dtlib.episode import write_episode
+orig = h5py.Group.create_dataset
+n = [0]
+def dying(self, *a, **k):
+    n[0] += 1
+    if n[0] == 6:
+        os._exit(9)  # no cleanup at all, like SIGKILL
+    return orig(self, *a, **k)
+h5py.Group.create_dataset = dying
+write_episode({str(tmp_path / "ep.h5")!r}, *fake_episode())
+"""
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 9, proc.stderr.decode()
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [".ep.h5.tmp"]
+    assert E.list_episodes(tmp_path) == []
+    with pytest.raises(ValueError, match="ep.h5 does not exist"):
+        E.read_episode(tmp_path / "ep.h5")
+
+
+def test_truncated_file_reported_by_name(tmp_path):
+    path = E.write_episode(tmp_path / "trunc.h5", *fake_episode(T=20))
+    data = path.read_bytes()
+    for cut in (len(data) // 2, len(data) - 100, 200):
+        path.write_bytes(data[:cut])
+        with pytest.raises(ValueError, match="trunc.h5"):
+            E.read_episode(path)
+
+
+def test_corrupted_chunk_reported_by_file_and_field(tmp_path):
+    arrays, attrs = fake_episode(T=20)
+    path = E.write_episode(tmp_path / "bad.h5", arrays, attrs)
+    with h5py.File(path, "r") as f:
+        offset = f["action"].id.get_chunk_info(0).byte_offset  # chunked: one chunk
+    data = bytearray(path.read_bytes())
+    data[offset + 10] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"bad.h5: field action cannot be read"):
+        E.read_episode(path)
+    E.read_episode(path, keys=["obs/joint_pos"])  # the other fields are intact
+
+
+def test_missing_field_and_other_schema_version_reported(tmp_path):
+    path = E.write_episode(tmp_path / "ep.h5", *fake_episode())
+    with h5py.File(path, "a") as f:
+        del f["obs/wrist_rgb"]
+    with pytest.raises(ValueError, match=r"ep.h5 is missing field 'obs/wrist_rgb'"):
+        E.read_episode(path)
+    path = E.write_episode(tmp_path / "v.h5", *fake_episode())
+    with h5py.File(path, "a") as f:
+        f.attrs["schema_version"] = 0
+    with pytest.raises(ValueError, match=r"v.h5 has schema_version 0"):
+        E.open_episode(path)
+    with pytest.raises(ValueError, match="not_there.h5 does not exist"):
+        E.read_episode(tmp_path / "not_there.h5")
+
+
+def test_non_finite_in_file_reported(tmp_path):
+    path = E.write_episode(tmp_path / "nan.h5", *fake_episode())
+    with h5py.File(path, "a") as f:  # a file written by someone else's writer
+        f["obs/ee_pose"][3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"nan.h5: obs/ee_pose holds 1 non-finite"):
+        E.read_episode(path)
+    with E.open_episode(path) as ep:  # lazy open checks layout only; reading the field checks values
+        ep.read("action")
+        with pytest.raises(ValueError, match="obs/ee_pose"):
+            ep.read("obs/ee_pose", 3)
+
+
+def test_wrong_dtype_in_file_reported(tmp_path):
+    path = E.write_episode(tmp_path / "dt.h5", *fake_episode())
+    with h5py.File(path, "a") as f:
+        del f["obs/gripper"]
+        f["obs/gripper"] = np.zeros(12, np.float64)
+    with pytest.raises(ValueError, match="dt.h5: obs/gripper must have dtype float32"):
+        E.read_episode(path)
+
+
+def test_list_episodes_skips_temporary_and_hidden(tmp_path):
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    arrays, attrs = fake_episode()
+    keep = [E.write_episode(tmp_path / "a" / "x.h5", arrays, attrs),
+            E.write_episode(tmp_path / "a" / "b" / "y.h5", arrays, attrs)]
+    (tmp_path / "a" / ".x.h5.tmp").write_bytes(b"partial")
+    (tmp_path / "a" / ".hidden.h5").write_bytes(b"partial")
+    assert E.list_episodes(tmp_path) == sorted(keep)
+    with pytest.raises(ValueError, match="does not exist"):
+        E.list_episodes(tmp_path / "nope")
+
+
+def test_data_readme_documents_the_schema():
+    readme = (ROOT / "data" / "README.md").read_text()
+    assert E.schema_markdown() in readme, "data/README.md is out of date: paste dtlib.episode.schema_markdown()"
