@@ -258,7 +258,6 @@ def write_episode(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], att
     Nothing is written when validation fails. The file appears under its final name only when
     complete (temporary ``.<name>.tmp`` + `os.replace`); an existing file is replaced.
     """
-    import h5py
 
     path = Path(path)
     if path.suffix != ".h5" or path.name.startswith("."):
@@ -266,6 +265,13 @@ def write_episode(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], att
     if not path.parent.is_dir():
         raise ValueError(f"path's folder {path.parent} does not exist")
     data, clean_attrs, _ = validate_episode(arrays, attrs)
+    return write_validated(path, data, clean_attrs)
+
+
+def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[str, Any]) -> Path:
+    """Atomically write what `validate_episode` returned (no second validation pass)."""
+    import h5py
+
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with h5py.File(tmp, "w", libver="earliest", track_order=False) as f:
