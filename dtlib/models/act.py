@@ -1,0 +1,209 @@
+"""The policy π_θ: Action Chunking with Transformers (ACT) with a CVAE (§3, App. B; Zhao et al. 2023).
+
+```
+ training only                      every control step                        per pass (×1 or ×2)
+ ┌──────────────────────┐  z   ┌──────────────────────────────────────┐  H_align  ┌────────────────────┐
+ │ CVAE encoder          │────►│ transformer encoder over              │──────────►│ action expert:      │
+ │ [CLS, proprio, a_t:H] │ μ,σ │ [z, proprio, language, RGB tokens     │   + ONE   │ decoder, learned    │─► â (H×7)
+ └──────────────────────┘     │  (TPV, wrist), tactile tokens (L, R)] │  dream    │ queries, LAST layer │
+                               └──────────────┬───────────────────────┘  token    └────────────────────┘
+                                              └─ tap: layer `hsa_layer` tokens → L_HSA   (H_null / H_dream)
+```
+
+The latent z is sampled from N(μ, σ²) while training and set to 0 at inference (the prior mean).
+RGB tokens carry fixed 2-D sin-cos positions of ACT's width-wise concatenation of the two cameras;
+latent, proprio, language and tactile tokens carry learned positions (App. B). The action expert is
+a real `dec_layers`-deep decoder whose LAST layer feeds the action head — the original ACT returned
+the first layer's output (tonyzhaozh/act#25, DESIGN §4). Its cross-attention memory is the encoder
+output plus one dream token, so Think–Dream–Act re-runs only this decoder (`dtlib.models.tda`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dtlib.models import batch as B_
+from dtlib.models.encoders import (
+    LanguageEncoder,
+    ProprioEncoder,
+    RGBEncoder,
+    TactileEncoder,
+    lang_dim,
+)
+from dtlib.vit import ViT, sincos_1d, sincos_2d
+
+SENSORS = 2  # ("left", "right"), dtlib.kinematics.SENSOR_SIDES
+
+
+@dataclass
+class Encoded:
+    """What one control step's encoder pass produces (reused by both decoder passes)."""
+
+    memory: torch.Tensor  # (B, L, d) encoder output H_align
+    tap_tpv: torch.Tensor  # (B, G, d) TPV tokens at layer hsa_layer
+    tap_wrist: torch.Tensor  # (B, G, d) wrist tokens at layer hsa_layer
+    tap_tactile: torch.Tensor  # (B, S, d) tactile tokens at layer hsa_layer
+    z_tau: torch.Tensor  # (B, S·D) frozen world-model latent z_τ(t): mean patch token per sensor
+    mu: torch.Tensor | None  # (B, latent) CVAE mean (None at inference)
+    logvar: torch.Tensor | None  # (B, latent) CVAE log-variance
+
+
+def _encoder_layer(cfg) -> nn.TransformerEncoderLayer:
+    return nn.TransformerEncoderLayer(cfg.hidden_dim, cfg.heads, cfg.ff_dim, cfg.dropout, activation="gelu",
+                                      batch_first=True, norm_first=True)
+
+
+class ACTPolicy(nn.Module):
+    """ACT over cached or raw observations; see the module docstring for the token layout."""
+
+    def __init__(self, cfg, vit: ViT | None = None):
+        super().__init__()
+        if not 1 <= cfg.hsa_layer <= cfg.enc_layers:
+            raise ValueError(f"hsa_layer must be in 1..enc_layers={cfg.enc_layers}, got {cfg.hsa_layer}")
+        if cfg.hidden_dim % 4:
+            raise ValueError(f"hidden_dim must be a multiple of 4 (2-D sin-cos positions), got {cfg.hidden_dim}")
+        self.cfg = cfg
+        d = cfg.hidden_dim
+        self.rgb = nn.ModuleDict({cam: RGBEncoder(d, cfg.rgb_image_hw, cfg.rgb_layers, cfg.rgb_frozen,
+                                                  cfg.rgb_weights) for cam in B_.CAMERAS})
+        self.tactile = TactileEncoder(cfg, SENSORS, vit)
+        self.lang_dim = lang_dim(cfg)
+        self.grid_hw = self.rgb["tpv_rgb"].grid_hw
+        gh, gw = self.grid_hw
+        self.tactile_proj = nn.Linear(cfg.tactile_dim, d)
+        self.lang_proj = nn.Linear(self.lang_dim, d)
+        self.proprio = ProprioEncoder(cfg.proprio_dim, d)
+        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        self.z_dim = SENSORS * cfg.tactile_dim
+        self.dream_proj = nn.Linear(self.z_dim, d)
+        self.null_dream = nn.Parameter(torch.zeros(self.z_dim), requires_grad=bool(cfg.learned_null))
+        # learned positions: latent, proprio, language, tactile L, tactile R; then the dream token
+        self.extra_pos = nn.Parameter(torch.randn(3 + SENSORS, d) * 0.02)
+        self.dream_pos = nn.Parameter(torch.randn(1, d) * 0.02)
+        rgb_pos = sincos_2d(d, (gh, 2 * gw)).reshape(gh, 2 * gw, d)  # cameras side by side (ACT)
+        self.register_buffer("rgb_pos", torch.cat([rgb_pos[:, :gw].reshape(-1, d), rgb_pos[:, gw:].reshape(-1, d)]),
+                             persistent=False)
+        # CVAE encoder over [CLS, proprio, action chunk]
+        self.cvae_cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.cvae_action = nn.Linear(cfg.action_dim, d)
+        self.cvae_proprio = nn.Linear(cfg.proprio_dim, d)
+        self.register_buffer("cvae_pos", sincos_1d(d, torch.arange(cfg.chunk + 2)), persistent=False)
+        self.cvae = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.cvae_layers))
+        self.cvae_head = nn.Linear(d, 2 * cfg.latent_dim)
+        # transformer encoder and action expert
+        self.encoder = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.enc_layers))
+        self.encoder_norm = nn.LayerNorm(d)
+        self.queries = nn.Parameter(torch.randn(cfg.chunk, d) * 0.02)
+        self.decoder = nn.ModuleList(
+            nn.TransformerDecoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, activation="gelu",
+                                       batch_first=True, norm_first=True) for _ in range(cfg.dec_layers))
+        self.decoder_norm = nn.LayerNorm(d)
+        self.action_head = nn.Linear(d, cfg.action_dim)
+        self._language: LanguageEncoder | None = None
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def rgb_channels(self) -> int:
+        return self.rgb["tpv_rgb"].channels
+
+    @property
+    def num_rgb_tokens(self) -> int:
+        return self.grid_hw[0] * self.grid_hw[1]
+
+    def language(self) -> LanguageEncoder:
+        """The frozen instruction encoder of this config (loaded on first use)."""
+        if self._language is None:
+            from dtlib.paths import data_root
+
+            self._language = LanguageEncoder(self.cfg.lang_encoder, self.cfg.clip_text_path,
+                                             data_root() / "cache" / "lang")
+        return self._language
+
+    def check(self, batch: Mapping, *, actions: bool = False, boxes: bool = False, future: bool = False) -> int:
+        return B_.check_batch(batch, self.cfg, rgb_channels=self.rgb_channels, rgb_tokens=self.num_rgb_tokens,
+                              tactile_tokens=self.tactile.vit.num_patches, sensors=SENSORS,
+                              lang_dim=self.lang_dim, actions=actions, boxes=boxes, future=future)
+
+    def frozen_features(self, batch: Mapping) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """RGB trunk features [(B, G, C)] × 2 and tactile patch tokens (B, S, N, D), cached or computed."""
+        if B_.uses_cache(batch):
+            rgb = [torch.as_tensor(batch[f"tokens/{cam}"]).float() for cam in B_.CAMERAS]
+            tac = torch.as_tensor(batch["tokens/tactile_rgb"]).float()
+        else:
+            rgb = [self.rgb[cam].features(batch[f"obs/{cam}"], f"obs/{cam}") for cam in B_.CAMERAS]
+            tac = self.tactile.patch_tokens(batch["obs/tactile_rgb"])
+        return rgb, tac
+
+    def future_latent(self, batch: Mapping) -> torch.Tensor:
+        """Stop-gradient target z_τ(t+N) = mean-pooled frozen W_φ tokens of frame t+N: (B, S·D)."""
+        with torch.no_grad():
+            if B_.uses_cache(batch):
+                tok = torch.as_tensor(batch["tokens/future_tactile_rgb"]).float()
+            else:
+                tok = self.tactile.patch_tokens(batch["future/tactile_rgb"], "future/tactile_rgb")
+            return tok.mean(2).flatten(1)
+
+    # ------------------------------------------------------------------ passes
+    def cvae_encode(self, proprio: torch.Tensor, actions: torch.Tensor, is_pad: torch.Tensor):
+        """(μ, log σ²) of the CVAE posterior over the latent, from [CLS, proprio, action chunk]."""
+        b = actions.shape[0]
+        x = torch.cat([self.cvae_cls.expand(b, -1, -1), self.cvae_proprio(proprio)[:, None],
+                       self.cvae_action(actions)], dim=1) + self.cvae_pos
+        pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=x.device), is_pad.bool()], dim=1)
+        for layer in self.cvae:
+            x = layer(x, src_key_padding_mask=pad)
+        mu, logvar = self.cvae_head(x[:, 0]).chunk(2, dim=-1)
+        return mu, logvar
+
+    def encode(self, batch: Mapping, *, with_actions: bool | None = None) -> Encoded:
+        """One encoder pass. With actions (training) the latent comes from the CVAE, else it is 0."""
+        if with_actions is None:
+            with_actions = "action" in batch
+        b = self.check(batch, actions=with_actions)
+        cfg = self.cfg
+        rgb_feat, tac_tokens = self.frozen_features(batch)
+        prop = B_.proprio(batch)
+        mu = logvar = None
+        if with_actions:
+            mu, logvar = self.cvae_encode(prop, torch.as_tensor(batch["action"]).float(),
+                                          torch.as_tensor(batch["action_is_pad"]))
+            latent = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
+        else:
+            latent = torch.zeros(b, cfg.latent_dim)
+        rgb = torch.cat([self.rgb[cam].tokens(f) for cam, f in zip(B_.CAMERAS, rgb_feat, strict=True)], 1)
+        tac = self.tactile_proj(self.tactile.pooled(tac_tokens))
+        head = torch.stack([self.latent_proj(latent), self.proprio(prop),
+                            self.lang_proj(torch.as_tensor(batch["lang_emb"]).float())], dim=1)
+        x = torch.cat([head + self.extra_pos[:3], rgb + self.rgb_pos, tac + self.extra_pos[3:]], dim=1)
+        g = self.num_rgb_tokens
+        tap = None
+        for i, layer in enumerate(self.encoder, start=1):
+            x = layer(x)
+            if i == cfg.hsa_layer:
+                tap = x
+        memory = self.encoder_norm(x)
+        return Encoded(memory=memory, tap_tpv=tap[:, 3:3 + g], tap_wrist=tap[:, 3 + g:3 + 2 * g],
+                       tap_tactile=tap[:, 3 + 2 * g:], z_tau=tac_tokens.mean(2).flatten(1), mu=mu, logvar=logvar)
+
+    def decode(self, memory: torch.Tensor, dream: torch.Tensor) -> torch.Tensor:
+        """Action expert: learned queries attend to [memory, dream token] → actions (B, chunk, 7)."""
+        b = memory.shape[0]
+        token = (self.dream_proj(dream) + self.dream_pos)[:, None]
+        mem = torch.cat([memory, token], dim=1)
+        x = self.queries.expand(b, -1, -1)
+        for layer in self.decoder:
+            x = layer(x, mem)
+        return self.action_head(self.decoder_norm(x))  # the LAST layer's output (not act#25's first)
+
+    def null(self, b: int) -> torch.Tensor:
+        """H_null for a batch: zeros, or the learned token when `learned_null`."""
+        return self.null_dream.expand(b, -1)
+
+    def forward(self, batch: Mapping) -> tuple[torch.Tensor, Encoded]:
+        """Single-pass ACT (Stage 1): actions decoded with the null dream."""
+        enc = self.encode(batch)
+        return self.decode(enc.memory, self.null(enc.memory.shape[0])), enc

@@ -1,0 +1,98 @@
+"""Batch dictionaries the models read, keyed like the episode files (docs/CONTRACTS.md, DESIGN §5).
+
+A sample is one control step t of an episode. Observation keys keep the HDF5 paths; the policy
+sees either raw images or the frozen encoders' cached tokens (`dtlib.models.token_cache`):
+
+| key | shape | meaning |
+|---|---|---|
+| `obs/tpv_rgb`, `obs/wrist_rgb` | (B, H, W, 3) uint8 | camera images at t (image path) |
+| `obs/tactile_rgb` | (B, S, h, w, 3) uint8 | tactile images at t (image path) |
+| `tokens/tpv_rgb`, `tokens/wrist_rgb` | (B, G, C) | frozen ResNet features (cached path) |
+| `tokens/tactile_rgb` | (B, S, N, D) | frozen ViT patch tokens (cached path) |
+| `obs/joint_pos` | (B, 6) | joint angles, rad (normalised by the data pipeline) |
+| `obs/gripper` | (B,) | gripper opening |
+| `lang_emb` | (B, L) | frozen instruction embedding (`LanguageEncoder.embed`) |
+| `obs/box_wrist`, `obs/box_tpv` | (B, S, 5) | sensor boxes ``u0 v0 u1 v1 visibility`` (HSA) |
+| `action` | (B, chunk, 7) | expert action chunk a_t … a_{t+H−1} (training) |
+| `action_is_pad` | (B, chunk) bool | True where the chunk ran past the episode end |
+| `future/tactile_rgb` / `tokens/future_tactile_rgb` | like the t versions | frame t+N for L_W (Stage 2) |
+
+`check_batch` raises a ValueError naming the first missing, mis-shaped or non-finite key.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+
+CAMERAS = ("tpv_rgb", "wrist_rgb")
+
+
+def _check(batch: Mapping, key: str, shape: tuple, batch_size: int | None) -> torch.Tensor:
+    if key not in batch:
+        raise ValueError(f"batch is missing key {key!r} (expected shape {shape})")
+    x = batch[key]
+    if not isinstance(x, torch.Tensor):
+        try:
+            x = torch.as_tensor(x)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"batch[{key!r}] must be an array of shape {shape}, got {type(x).__name__}") from err
+    want = tuple(batch_size if s == "B" else s for s in shape)
+    ok = x.ndim == len(want) and all(w is None or w == "B" or g == w for g, w in zip(x.shape, want, strict=False))
+    if not ok:
+        raise ValueError(f"batch[{key!r}] must have shape {shape}, got {tuple(x.shape)}")
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"batch[{key!r}] holds non-finite values")
+    return x
+
+
+def batch_size_of(batch: Mapping) -> int:
+    for key in ("obs/joint_pos", "lang_emb"):
+        if key in batch:
+            return int(torch.as_tensor(batch[key]).shape[0])
+    raise ValueError("batch is missing key 'obs/joint_pos' (expected shape (B, 6))")
+
+
+def uses_cache(batch: Mapping) -> bool:
+    """True when the batch carries cached encoder tokens instead of images."""
+    return "tokens/tpv_rgb" in batch
+
+
+def check_batch(batch: Mapping, cfg, *, rgb_channels: int, rgb_tokens: int, tactile_tokens: int,
+                sensors: int = 2, lang_dim: int = 384, actions: bool = False, boxes: bool = False,
+                future: bool = False) -> int:
+    """Validate `batch` against the model config; returns B. Raises ValueError naming the key."""
+    if not isinstance(batch, Mapping):
+        raise ValueError(f"batch must be a dict of arrays keyed like the episode files, got {type(batch).__name__}")
+    B = batch_size_of(batch)
+    _check(batch, "obs/joint_pos", ("B", 6), B)
+    _check(batch, "obs/gripper", ("B",), B)
+    _check(batch, "lang_emb", ("B", lang_dim), B)
+    D = cfg.tactile_dim
+    if uses_cache(batch):
+        for cam in CAMERAS:
+            _check(batch, f"tokens/{cam}", ("B", rgb_tokens, rgb_channels), B)
+        _check(batch, "tokens/tactile_rgb", ("B", sensors, tactile_tokens, D), B)
+        if future:
+            _check(batch, "tokens/future_tactile_rgb", ("B", sensors, tactile_tokens, D), B)
+    else:
+        for cam in CAMERAS:
+            _check(batch, f"obs/{cam}", ("B", None, None, 3), B)
+        _check(batch, "obs/tactile_rgb", ("B", sensors, None, None, 3), B)
+        if future:
+            _check(batch, "future/tactile_rgb", ("B", sensors, None, None, 3), B)
+    if actions:
+        _check(batch, "action", ("B", cfg.chunk, cfg.action_dim), B)
+        _check(batch, "action_is_pad", ("B", cfg.chunk), B)
+    if boxes:
+        for key in ("obs/box_wrist", "obs/box_tpv"):
+            _check(batch, key, ("B", sensors, 5), B)
+    return B
+
+
+def proprio(batch: Mapping) -> torch.Tensor:
+    """Joint angles + gripper opening (B, 7) float32."""
+    q = torch.as_tensor(batch["obs/joint_pos"]).float()
+    g = torch.as_tensor(batch["obs/gripper"]).float().reshape(-1, 1)
+    return torch.cat([q, g], dim=1)
