@@ -97,16 +97,16 @@ class TrainConfig:
 class WorldModelConfig:
     """V-JEPA-style tactile world-model pretraining (§3.1.3, App. D)."""
 
-    clip_len: int = 8  # T: frames per clip
+    clip_len: int = 6  # T: frames per clip
     clip_stride: int = 2  # s: control steps between clip frames
-    horizon_max: int = 4  # N_max: masked future frames drawn from {1..N_max}
+    horizon_max: int = 3  # N_max: masked future frames drawn from {1..N_max}
     predictor_dim: int = 64  # narrow predictor width
     predictor_depth: int = 2  # predictor transformer blocks
     ema_start: float = 0.996  # EMA momentum at the first step
     ema_end: float = 1.0  # EMA momentum at the last step
     lr: float = 3e-4  # AdamW learning rate
-    batch_size: int = 16  # clips per step
-    steps: int = 1500  # pretraining steps per modality
+    batch_size: int = 8  # clips per step
+    steps: int = 300  # pretraining steps per modality
     predictor_heads: int = 4  # attention heads of the predictor
     encoder_scope: str = "frame"  # "frame": encoder attends within a frame (W_φ(I_τ), Eq. latent_encoder); "clip": across the clip
     spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style
