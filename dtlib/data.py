@@ -62,6 +62,7 @@ BOX_KEYS = ("obs/box_wrist", "obs/box_tpv")
 SMALL_KEYS = (*NORM_KEYS, *BOX_KEYS)
 SPLITS = ("train", "val", "all")
 STD_FLOOR = 1e-6
+MAX_OPEN_FILES = 64  # HDF5 handles kept open per worker process (least recently used closed first)
 
 
 @dataclass(frozen=True)
@@ -254,7 +255,11 @@ class EpisodeDataset(Dataset):
     def _file(self, e: int):
         if os.getpid() != self._pid:  # forked worker: never share HDF5 handles across processes
             self._handles, self._pid = {}, os.getpid()
-        if e not in self._handles:
+        if e in self._handles:
+            self._handles[e] = self._handles.pop(e)  # most recently used last
+        else:
+            if len(self._handles) >= MAX_OPEN_FILES:
+                self._handles.pop(next(iter(self._handles))).close()
             self._handles[e] = open_episode(self.files[e])
         return self._handles[e]
 

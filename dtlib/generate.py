@@ -333,7 +333,7 @@ def generate(engine: str, tasks: Sequence[str] | str, episodes: int, seed: int, 
 def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: Preset, out: Path,
               workers: int, rollout: RolloutFn | None, progress: bool,
               max_attempts: int) -> dict[str, dict[str, int]]:
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     csv_path = out / ATTEMPTS_CSV
     rows = read_attempts(csv_path)

@@ -187,3 +187,16 @@ def test_worker_processes_give_the_same_batches(folder):
     ref = [b["obs/tpv_rgb"] for b in DataLoader(ds, batch_size=7)]
     got = [b["obs/tpv_rgb"] for b in DataLoader(ds, batch_size=7, num_workers=2)]
     assert all(torch.equal(x, y) for x, y in zip(ref, got, strict=True))
+
+
+def test_open_file_cap(folder, monkeypatch):
+    monkeypatch.setattr(D, "MAX_OPEN_FILES", 2)
+    ds = _ds(folder, split="all")
+    order = np.random.default_rng(0).permutation(len(ds))
+    for i in order:
+        s = ds[int(i)]
+        assert len(ds._handles) <= 2
+        with h5py.File(ds.files[int(s["episode"])], "r") as f:
+            np.testing.assert_array_equal(s["obs/wrist_rgb"].numpy(), f["obs/wrist_rgb"][int(s["t"])])
+    ds.close()
+    assert ds._handles == {}
