@@ -200,3 +200,18 @@ def test_open_file_cap(folder, monkeypatch):
             np.testing.assert_array_equal(s["obs/wrist_rgb"].numpy(), f["obs/wrist_rgb"][int(s["t"])])
     ds.close()
     assert ds._handles == {}
+
+
+@settings(max_examples=20, deadline=None)
+@given(chunk=st.integers(1, 12), horizon=st.integers(0, 10), t=st.integers(0, 7))
+def test_padding_and_future_for_any_chunk(folder, chunk, horizon, t):
+    ds = D.EpisodeDataset(sorted((folder / "mujoco").glob("*.h5"))[:1], "smoke", split="all", normalize=False,
+                          chunk=chunk, dream_horizon=horizon)
+    T = len(ds)
+    t = min(t, T - 1)
+    s = ds[t]
+    valid = min(chunk, T - t)
+    assert int((~s["action_is_pad"]).sum()) == valid and not s["action_is_pad"][:valid].any()
+    with h5py.File(ds.files[0], "r") as f:
+        np.testing.assert_array_equal(s["action"][:valid].numpy(), f["action"][t:t + valid])
+        np.testing.assert_array_equal(s["future/tactile_rgb"].numpy(), f["obs/tactile_rgb"][min(t + horizon, T - 1)])

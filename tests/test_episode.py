@@ -298,3 +298,15 @@ def test_list_episodes_skips_temporary_and_hidden(tmp_path):
 def test_data_readme_documents_the_schema():
     readme = (ROOT / "data" / "README.md").read_text()
     assert E.schema_markdown() in readme, "data/README.md is out of date: paste dtlib.episode.schema_markdown()"
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(T=st.integers(1, 6), H=st.integers(1, 5), W=st.integers(1, 5), h=st.integers(1, 4), w=st.integers(1, 4),
+       K=st.integers(1, 3), seed=st.integers(0, 2**31 - 1))
+def test_round_trip_any_sizes(tmp_path, T, H, W, h, w, K, seed):
+    arrays, attrs = fake_episode(T=T, seed=seed, H=H, W=W, h=h, w=w, K=K)
+    ep = E.read_episode(E.write_episode(tmp_path / "p.h5", arrays, attrs))
+    assert ep.dims == {"T": T, "H": H, "W": W, "h": h, "w": w, "K": K}
+    for key, value in arrays.items():
+        assert ep[key].dtype == value.dtype
+        np.testing.assert_array_equal(ep[key], value)
