@@ -1,0 +1,471 @@
+"""The world model W_φ: V-JEPA-style masked latent forecasting on tactile (or RGB) clips (§3.1.3, App. D).
+
+```
+ clip (B, T, 3, H, W) ──► teacher ViT (EMA of student, no grad) ──► z_teacher (B, T·n, D) ──┐ targets at M
+        │                                                                                     │
+        └─ mask: last N frames hidden (N ~ U{1..N_max}), optional spatial block tube          ▼
+           context frames ──► student ViT ──► (B, |C|, D) ──► predictor (narrow, width d_p):  L = mean_{t∈M}
+                                                 linear D→d_p, + mask tokens at M, + 3-D      ‖z_teacher(t) − ẑ(t)‖²
+                                                 sin-cos (time, row, col), blocks, d_p→D ──► ẑ (B, |M|, D)
+```
+
+* Teacher / student: the same `dtlib.vit.ViT`. With `encoder_scope="frame"` (default) each frame's
+  patches attend only among themselves, so the encoder is exactly the per-image map
+  z_τ = W_φ(I_τ) of Eq. (latent_encoder) that Stage 2 loads frozen; the temporal structure lives in the
+  predictor, whose tokens are spatio-temporal (patch + frame position). `encoder_scope="clip"` lets the
+  encoder attend across frames too (with a temporal sin-cos embedding), as V-JEPA does.
+* Teacher: θ̄ ← m θ̄ + (1 − m) θ with m rising linearly from `ema_start` to `ema_end` (App. D.1).
+* Loss (App. D.2): squared L2 over masked indices only (averaged over them); V-JEPA's L1 and
+  layer-normed targets are options (`loss`, `norm_targets`).
+* Collapse watch (vjepa2#56, #74): every `log_every` steps the teacher targets' mean per-dimension std
+  and effective rank (Roy & Vetterli 2007) are logged; below `collapse_std` / `collapse_rank` after
+  `collapse_after` steps the run stops with `CollapseError`.
+* Checkpoints (atomic) hold model, optimizer, EMA teacher, sampler RNG and torch RNG state; resuming
+  reproduces the uninterrupted run's losses exactly.
+
+CLI: `python -m dtlib pretrain-world-model --preset P --data DIR --out DIR [--modality tactile|rgb]`.
+Frozen-encoder contract: `WorldModel.encode(tactile_images) -> patch tokens (B, n, D)` and
+`load_encoder(checkpoint)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dtlib.config import ModelConfig, Preset, WorldModelConfig
+from dtlib.jepa_data import MODALITIES, ClipSampler, Streams, clips_to_float
+from dtlib.jepa_masks import ClipMask, sample_mask
+from dtlib.vit import Block, ViT, sincos_1d, sincos_2d, to_input
+
+ENCODER_SCOPES = ("frame", "clip")
+LOSSES = ("l2", "l1")
+CHECKPOINT = "checkpoint.pt"
+
+
+class CollapseError(RuntimeError):
+    """The teacher's embeddings collapsed (constant or low-rank); training stopped."""
+
+
+def sincos_3d(dim: int, clip_len: int, grid_hw: tuple[int, int]) -> torch.Tensor:
+    """(T·gh·gw, dim) fixed embedding: a quarter of the channels for time, the rest for (row, col)."""
+    dim_t = 4 * (dim // 16) if dim >= 16 else 2
+    if (dim - dim_t) % 4 or dim_t % 2:
+        raise ValueError(f"predictor_dim must be a multiple of 4 (≥ 16 preferred), got {dim}")
+    n = grid_hw[0] * grid_hw[1]
+    temporal = sincos_1d(dim_t, torch.arange(clip_len)).repeat_interleave(n, dim=0)
+    spatial = sincos_2d(dim - dim_t, grid_hw).repeat(clip_len, 1)
+    return torch.cat([temporal, spatial], dim=1)
+
+
+class Predictor(nn.Module):
+    """Narrow transformer: context tokens + mask tokens (with positions) → teacher-space predictions."""
+
+    def __init__(self, dim: int, pred_dim: int, depth: int, heads: int, clip_len: int,
+                 grid_hw: tuple[int, int]):
+        super().__init__()
+        if pred_dim % heads:
+            raise ValueError(f"predictor_dim must be a multiple of predictor_heads, got {pred_dim}, {heads}")
+        self.embed = nn.Linear(dim, pred_dim)
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, pred_dim))
+        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        self.register_buffer("pos", sincos_3d(pred_dim, clip_len, grid_hw), persistent=False)
+        self.blocks = nn.ModuleList(Block(pred_dim, heads) for _ in range(depth))
+        self.norm = nn.LayerNorm(pred_dim)
+        self.out = nn.Linear(pred_dim, dim)
+
+    def forward(self, context: torch.Tensor, context_index: torch.Tensor,
+                target_index: torch.Tensor) -> torch.Tensor:
+        """context (B, |C|, D) at flat indices `context_index` → predictions (B, |M|, D) at `target_index`."""
+        b = context.shape[0]
+        x = self.embed(context) + self.pos[context_index]
+        m = self.mask_token.expand(b, len(target_index), -1) + self.pos[target_index]
+        x = torch.cat([x, m], dim=1)
+        for block in self.blocks:
+            x = block(x)
+        return self.out(self.norm(x[:, context.shape[1]:]))
+
+
+class WorldModel(nn.Module):
+    """Student + EMA teacher + predictor over clips of one modality ("tactile" or "rgb")."""
+
+    def __init__(self, encoder_kwargs: dict, wm: WorldModelConfig, modality: str = "tactile"):
+        super().__init__()
+        if modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
+        if wm.encoder_scope not in ENCODER_SCOPES:
+            raise ValueError(f"encoder_scope must be one of {ENCODER_SCOPES}, got {wm.encoder_scope!r}")
+        if wm.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {wm.loss!r}")
+        self.modality = modality
+        self.encoder_kwargs = dict(encoder_kwargs)
+        self.scope = wm.encoder_scope
+        self.clip_len = wm.clip_len
+        self.loss_kind = wm.loss
+        self.norm_targets = wm.norm_targets
+        self.student = ViT(**encoder_kwargs)
+        self.teacher = copy.deepcopy(self.student)
+        for p in self.teacher.parameters():
+            p.requires_grad_(False)
+        self.grid_hw = self.student.grid_hw
+        self.image_hw = self.student.image_hw
+        self.dim = self.student.dim
+        self.predictor = Predictor(self.dim, wm.predictor_dim, wm.predictor_depth, wm.predictor_heads,
+                                   wm.clip_len, self.grid_hw)
+        self.register_buffer("time_pos", sincos_1d(self.dim, torch.arange(wm.clip_len)), persistent=False)
+
+    # ----- encoders -------------------------------------------------------------------------------
+    def encode_clip(self, vit: ViT, clips: torch.Tensor, frames: list[int],
+                    keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Tokens of `frames` of `clips` (B, T, 3, H, W), patches `keep` only → (B, len(frames)·n_keep, D)."""
+        b = clips.shape[0]
+        x = vit.embed(clips[:, frames].reshape(-1, *clips.shape[2:]))
+        if keep is not None:
+            x = x[:, keep]
+        n = x.shape[1]
+        if self.scope == "frame":
+            y = vit.run_blocks(x)
+        else:
+            x = x.reshape(b, len(frames), n, -1) + self.time_pos[frames][None, :, None]
+            y = vit.run_blocks(x.reshape(b, len(frames) * n, -1))
+        return y.reshape(b, len(frames) * n, -1)
+
+    @torch.no_grad()
+    def encode(self, tactile_images: torch.Tensor) -> torch.Tensor:
+        """Frozen W_φ: images → teacher patch tokens (B, n, D).
+
+        Float input is (B, 3, H, W) in [0, 1] at `image_hw`; uint8 input is (..., h, w, 3) (episode
+        frames) and is resized (`dtlib.vit.to_input`). In "clip" scope a lone image sits at time 0.
+        """
+        x = tactile_images
+        if isinstance(x, np.ndarray) or x.dtype == torch.uint8:
+            x = to_input(x, self.image_hw)
+        self.teacher.check_images(x, "tactile_images")
+        return self.encode_clip(self.teacher, x[:, None], [0])
+
+    @torch.no_grad()
+    def targets(self, clips: torch.Tensor, frames: list[int] | None = None) -> torch.Tensor:
+        """Teacher latents of the tokens of `frames` (default: the full clip) → (B, F·n, D).
+
+        The teacher always sees the complete, unmasked clip (App. D.1); in "frame" scope frames are
+        encoded independently, so only the requested ones are computed. Layer-normed if configured.
+        """
+        if self.scope == "clip" or frames is None:
+            frames_all = list(range(clips.shape[1]))
+            z = self.encode_clip(self.teacher, clips, frames_all)
+            if frames is not None:
+                n = self.grid_hw[0] * self.grid_hw[1]
+                z = z.reshape(z.shape[0], len(frames_all), n, -1)[:, frames].reshape(z.shape[0], -1, z.shape[-1])
+        else:
+            z = self.encode_clip(self.teacher, clips, list(frames))
+        return F.layer_norm(z, z.shape[-1:]) if self.norm_targets else z
+
+    def predict(self, clips: torch.Tensor, mask: ClipMask) -> torch.Tensor:
+        """Student + predictor: ẑ (B, |M|, D) at `mask.target_index()` from the visible tokens."""
+        keep = mask.keep_patches
+        ctx = self.encode_clip(self.student, clips, mask.context_frames, None if bool(keep.all()) else keep)
+        return self.predictor(ctx, mask.context_index(), mask.target_index())
+
+    def loss(self, clips: torch.Tensor, mask: ClipMask) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss over masked indices, the teacher latents computed) for float clips (B, T, 3, H, W)."""
+        if clips.ndim != 5 or clips.shape[1] != self.clip_len:
+            raise ValueError(f"clips must be (B, {self.clip_len}, 3, H, W), got {tuple(clips.shape)}")
+        tgt = mask.target_index()
+        n = mask.num_patches
+        if self.scope == "frame":  # per-frame teacher: only the frames holding targets are needed
+            frames = sorted({int(i) // n for i in tgt})
+            z = self.targets(clips, frames)
+            where = {f: j for j, f in enumerate(frames)}
+            target = z[:, torch.tensor([where[int(i) // n] * n + int(i) % n for i in tgt])]
+        else:
+            z = self.targets(clips)
+            target = z[:, tgt]
+        pred = self.predict(clips, mask)
+        if self.loss_kind == "l2":
+            value = (pred - target).pow(2).sum(-1).mean()
+        else:
+            value = (pred - target).abs().mean()
+        return value, z
+
+    @torch.no_grad()
+    def update_teacher(self, momentum: float) -> None:
+        """θ̄ ← m θ̄ + (1 − m) θ (buffers copied)."""
+        t = list(self.teacher.parameters())
+        s = list(self.student.parameters())
+        torch._foreach_mul_(t, momentum)
+        torch._foreach_add_(t, s, alpha=1.0 - momentum)
+
+
+def encoder_kwargs(model: ModelConfig, wm: WorldModelConfig, modality: str) -> dict:
+    """ViT sizes: the tactile ViT of `ModelConfig`; the RGB one at `wm.rgb_image_hw`, same width/depth."""
+    kw = dict(image_hw=tuple(model.tactile_image_hw), patch=model.tactile_patch, dim=model.tactile_dim,
+              depth=model.tactile_depth, heads=model.tactile_heads)
+    if modality == "rgb":
+        kw["image_hw"] = tuple(wm.rgb_image_hw)
+    return kw
+
+
+def build(preset: Preset, modality: str = "tactile", seed: int | None = None) -> WorldModel:
+    """A freshly initialised world model for `preset` (seeded)."""
+    torch.manual_seed(preset.world_model.seed if seed is None else seed)
+    return WorldModel(encoder_kwargs(preset.model, preset.world_model, modality), preset.world_model,
+                      modality)
+
+
+# ----- collapse watch -------------------------------------------------------------------------------
+def embedding_stats(z: torch.Tensor) -> dict[str, float]:
+    """Mean per-dimension std and effective rank (exp entropy of normalised singular values) of (…, D)."""
+    x = z.reshape(-1, z.shape[-1]).double()
+    std = x.std(dim=0, unbiased=False)
+    xc = x - x.mean(0)
+    eig = torch.linalg.eigvalsh(xc.T @ xc / max(len(x), 1)).clamp_min(0)
+    s = eig.sqrt()
+    if float(s.sum()) <= 0:
+        return {"std": float(std.mean()), "eff_rank": 0.0}
+    p = s / s.sum()
+    entropy = -(p[p > 0] * p[p > 0].log()).sum()
+    return {"std": float(std.mean()), "eff_rank": float(entropy.exp())}
+
+
+def check_collapse(stats: dict[str, float], step: int, wm: WorldModelConfig) -> None:
+    """Raise `CollapseError` with a clear message when the teacher's embeddings have collapsed."""
+    if step < wm.collapse_after:
+        return
+    if stats["std"] < wm.collapse_std or stats["eff_rank"] < wm.collapse_rank:
+        raise CollapseError(
+            f"representation collapse at step {step}: teacher per-dimension std {stats['std']:.2e} "
+            f"(threshold collapse_std={wm.collapse_std}), effective rank {stats['eff_rank']:.2f} "
+            f"(threshold collapse_rank={wm.collapse_rank}). Try a lower lr, ema_start closer to 1, "
+            f"norm_targets=True or spatial_mask=True (vjepa2#56, #74).")
+
+
+# ----- schedules, checkpoints -----------------------------------------------------------------------
+def ema_momentum(step: int, wm: WorldModelConfig) -> float:
+    """Linear from ema_start (step 0) to ema_end (last step)."""
+    frac = min(step / max(wm.steps - 1, 1), 1.0)
+    return wm.ema_start + (wm.ema_end - wm.ema_start) * frac
+
+
+def learning_rate(step: int, wm: WorldModelConfig) -> float:
+    """Linear warm-up over `warmup_steps`, then cosine decay to 10 % of `lr`."""
+    if step < wm.warmup_steps:
+        return wm.lr * (step + 1) / wm.warmup_steps
+    frac = (step - wm.warmup_steps) / max(wm.steps - wm.warmup_steps, 1)
+    return wm.lr * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0))))
+
+
+def make_optimizer(model: WorldModel, wm: WorldModelConfig) -> torch.optim.Optimizer:
+    params = [p for p in [*model.student.parameters(), *model.predictor.parameters()] if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": wm.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=wm.lr)
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename (never a half-written checkpoint)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _meta(model: WorldModel, preset: Preset) -> dict:
+    return {"modality": model.modality, "encoder_kwargs": model.encoder_kwargs, "preset": preset.name,
+            "world_model": asdict(preset.world_model)}
+
+
+def load_checkpoint(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def model_from_checkpoint(path: Path) -> WorldModel:
+    """Rebuild the world model saved in a checkpoint or snapshot."""
+    ck = load_checkpoint(path)
+    wm = WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v
+                             for k, v in ck["meta"]["world_model"].items()})
+    model = WorldModel(ck["meta"]["encoder_kwargs"], wm, ck["meta"]["modality"])
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def load_encoder(path: Path) -> WorldModel:
+    """The frozen W_φ for Stage 2: eval mode, no gradients; call `.encode(images)`."""
+    model = model_from_checkpoint(path)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+# ----- training -------------------------------------------------------------------------------------
+def snapshot_steps(wm: WorldModelConfig) -> list[int]:
+    """Steps (0 = initialisation … steps) at which snapshots for the heatmaps are written."""
+    return sorted({int(round(v)) for v in np.linspace(0, wm.steps, max(wm.snapshots, 2))})
+
+
+def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
+             stop_at: int | None = None, resume: bool = True, progress: bool = True,
+             checkpoint_every: int | None = None, extra_meta: dict | None = None) -> list[dict]:
+    """Train `model` for `preset.world_model.steps` steps (or until `stop_at`); return the log history.
+
+    Writes `out/checkpoint.pt` (every `checkpoint_every` steps and at the end) and
+    `out/snapshot_SSSSSS.pt` at `snapshot_steps`. With `resume`, continues from `out/checkpoint.pt`.
+    """
+    from tqdm.auto import tqdm
+
+    wm = preset.world_model
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    opt = make_optimizer(model, wm)
+    history: list[dict] = []
+    step = 0
+    ck_path = out / CHECKPOINT
+    if resume and ck_path.is_file():
+        ck = load_checkpoint(ck_path)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sampler.load_state_dict(ck["sampler"])
+        torch.set_rng_state(ck["torch_rng"])
+        step, history = ck["step"], ck["history"]
+    end = wm.steps if stop_at is None else min(stop_at, wm.steps)
+    every = checkpoint_every or max(wm.steps // 10, 1)
+    snaps = snapshot_steps(wm)
+    meta = {**_meta(model, preset), **(extra_meta or {})}
+
+    def save(kind: str) -> None:
+        state = {"model": model.state_dict(), "step": step, "meta": meta, "history": history}
+        if kind == "snapshot":
+            save_atomic(state, out / f"snapshot_{step:06d}.pt")
+        else:
+            save_atomic({**state, "optimizer": opt.state_dict(), "sampler": sampler.state_dict(),
+                         "torch_rng": torch.get_rng_state()}, ck_path)
+
+    if step == 0 and 0 in snaps:
+        save("snapshot")
+    model.train()
+    bar = tqdm(total=end, initial=step, desc=f"JEPA {model.modality}", disable=not progress)
+    t0 = time.perf_counter()
+    while step < end:
+        clips = clips_to_float(sampler.sample(wm.batch_size))
+        mask = sample_mask(wm.clip_len, model.grid_hw, wm.horizon_max, sampler.generator,
+                           wm.spatial_mask, wm.spatial_mask_scale)
+        for g in opt.param_groups:
+            g["lr"] = learning_rate(step, wm)
+        loss, z = model.loss(clips, mask)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if wm.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], wm.grad_clip)
+        opt.step()
+        model.update_teacher(ema_momentum(step, wm))
+        step += 1
+        entry = {"step": step, "loss": float(loss.detach()), "horizon": mask.horizon,
+                 "wall_s": time.perf_counter() - t0}
+        if step % wm.log_every == 0 or step == end:
+            entry.update(embedding_stats(z))
+        history.append(entry)
+        bar.update(1)
+        bar.set_postfix(loss=f"{entry['loss']:.4f}")
+        if step in snaps:
+            save("snapshot")
+        if step % every == 0 or step == end:
+            save("checkpoint")
+        if "std" in entry:
+            try:
+                check_collapse(entry, step, wm)
+            except CollapseError:
+                save("checkpoint")
+                bar.close()
+                raise
+    bar.close()
+    return history
+
+
+def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str = "tactile",
+                          progress: bool = True, stop_at: int | None = None) -> dict:
+    """Load streams of `modality` from the episode files under `data`, pretrain, return a summary.
+
+    The episode split (train / held-out for probes and forecasting) is seeded and stored in
+    `out/split.json`; the summary holds `history`, `wall_s`, `clips_per_s`, `checkpoint`.
+    """
+    from dtlib.jepa_data import episode_files, load_streams, pick_episodes, split_episodes
+
+    wm = preset.world_model
+    files = pick_episodes(episode_files(data), wm.train_episodes)
+    train, held = split_episodes(len(files), wm.holdout_fraction, wm.seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    split = {"files": [str(f) for f in files], "train": train, "holdout": held}
+    (out / "split.json").write_text(json.dumps(split, indent=1))
+    kw = encoder_kwargs(preset.model, wm, modality)
+    streams = load_streams([files[i] for i in train], modality, kw["image_hw"], wm.clip_stride)
+    summary = pretrain_streams(preset, streams, out, modality, progress=progress, stop_at=stop_at)
+    summary["split"] = split
+    return summary
+
+
+def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str = "tactile",
+                     progress: bool = True, stop_at: int | None = None) -> dict:
+    """Pretrain on already loaded streams (see `pretrain_from_dataset`)."""
+    wm = preset.world_model
+    model = build(preset, modality)
+    sampler = ClipSampler(streams.frames, wm.clip_len, wm.seed)
+    ck = Path(out) / CHECKPOINT
+    start = load_checkpoint(ck)["step"] if ck.is_file() else 0
+    t0 = time.perf_counter()
+    history = pretrain(model, sampler, preset, out, stop_at=stop_at, progress=progress)
+    wall = time.perf_counter() - t0
+    done = len(history) - start
+    return {"history": history, "wall_s": wall, "steps_run": done,
+            "clips_per_s": done * wm.batch_size / wall if done else float("nan"),
+            "checkpoint": str(ck), "model": model.eval()}
+
+
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    from dtlib.config import get_preset
+    from dtlib.paths import data_dir
+
+    preset = get_preset(args.preset)
+    if args.steps is not None:
+        from dataclasses import replace
+
+        preset = replace(preset, world_model=replace(preset.world_model, steps=args.steps))
+    data = Path(args.data) if args.data else data_dir(args.preset)
+    out = Path(args.out) if args.out else data_dir(args.preset) / f"world_model_{args.modality}"
+    if args.fresh and (out / CHECKPOINT).is_file():
+        (out / CHECKPOINT).unlink()
+    try:
+        summary = pretrain_from_dataset(preset, data, out, args.modality, progress=True)
+    except CollapseError as err:
+        print(f"stopped: {err}")
+        return 2
+    h = summary["history"]
+    print(f"final loss: {h[-1]['loss']:.5f}" if h else "nothing to do")
+    print(f"checkpoint: {summary['checkpoint']}")
+    print(f"wall_s: {summary['wall_s']:.1f}")
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pretrain-world-model", help="V-JEPA-style pretraining of the tactile / RGB world model")
+    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--data", default=None, help="folder of episode files (default data/<preset>/)")
+    p.add_argument("--out", default=None, help="output folder (default data/<preset>/world_model_<modality>)")
+    p.add_argument("--modality", default="tactile", choices=list(MODALITIES))
+    p.add_argument("--steps", type=int, default=None, help="override the preset's step count")
+    p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out")
+    p.set_defaults(func=_cmd_pretrain)

@@ -1,0 +1,299 @@
+"""dtlib.world_model / jepa_masks / jepa_data: masks, loss over masked indices, EMA, collapse watch,
+checkpoint resume, the frozen-encoder contract, the CLI."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dtlib.config import get_preset
+from dtlib.jepa_data import (
+    ClipSampler,
+    clips_to_float,
+    split_episodes,
+    streams_from_arrays,
+    synthetic_episode,
+    tactile_labels,
+)
+from dtlib.jepa_masks import ClipMask, block_mask, future_mask, sample_mask
+from dtlib.world_model import (
+    CHECKPOINT,
+    CollapseError,
+    WorldModel,
+    build,
+    check_collapse,
+    ema_momentum,
+    embedding_stats,
+    encoder_kwargs,
+    load_encoder,
+    pretrain,
+    sincos_3d,
+)
+
+SMOKE = get_preset("smoke")
+
+
+def tiny_preset(**wm):
+    base = dict(steps=6, batch_size=2, log_every=2, collapse_after=10_000, snapshots=3)
+    base.update(wm)
+    return replace(SMOKE, world_model=replace(SMOKE.world_model, **base))
+
+
+def smoke_streams(n=2, steps=24, modality="tactile", preset=SMOKE):
+    eps = [synthetic_episode(steps, preset.sim.tactile_hw, preset.sim.image_hw, seed=i) for i in range(n)]
+    kw = encoder_kwargs(preset.model, preset.world_model, modality)
+    return streams_from_arrays(eps, modality, kw["image_hw"], preset.world_model.clip_stride)
+
+
+# ----- masks ----------------------------------------------------------------------------------------
+@settings(max_examples=25, deadline=None)
+@given(clip_len=st.integers(2, 8), gh=st.integers(1, 4), gw=st.integers(1, 5), spatial=st.booleans(),
+       seed=st.integers(0, 1000), data=st.data())
+def test_mask_partitions_tokens(clip_len, gh, gw, spatial, seed, data):
+    horizon_max = data.draw(st.integers(1, clip_len - 1))
+    m = sample_mask(clip_len, (gh, gw), horizon_max, torch.Generator().manual_seed(seed), spatial)
+    n = gh * gw
+    ctx, tgt = set(m.context_index().tolist()), set(m.target_index().tolist())
+    assert ctx.isdisjoint(tgt) and ctx | tgt == set(range(clip_len * n))
+    assert 1 <= m.horizon <= horizon_max and ctx
+    future = set(range((clip_len - m.horizon) * n, clip_len * n))
+    assert future <= tgt  # every patch of the hidden future frames is a target
+    assert all(i // n < clip_len - m.horizon for i in ctx)  # the student never sees the future
+    if not spatial:
+        assert tgt == future
+
+
+def test_block_mask_area_and_never_everything():
+    g = torch.Generator().manual_seed(0)
+    areas = [block_mask((6, 8), 0.25, g).mean() for _ in range(200)]
+    assert 0.15 < np.mean(areas) < 0.35
+    assert all(not block_mask((1, 2), 0.9, g).all() for _ in range(20))
+
+
+def test_mask_rejects_bad_horizon():
+    with pytest.raises(ValueError, match="horizon"):
+        future_mask(4, (2, 2), 4)
+    with pytest.raises(ValueError, match="horizon_max"):
+        sample_mask(4, (2, 2), 0, torch.Generator())
+
+
+def test_sincos_3d_distinct_positions():
+    pos = sincos_3d(16, 3, (2, 2))
+    assert pos.shape == (12, 16)
+    assert len({tuple(r.round(decimals=5).tolist()) for r in pos}) == 12
+
+
+# ----- data -----------------------------------------------------------------------------------------
+def test_tactile_labels_against_hand_computation():
+    depth = np.zeros((2, 4, 6), np.float32)
+    depth[1, 1, 4] = 0.5  # one pixel pressed: row 1, column 4
+    shear = np.zeros((2, 4, 6, 2), np.float32)
+    shear[1, 1, 4] = (0.0, -0.3)
+    lab = tactile_labels(depth, shear)
+    assert np.isnan(lab["contact_position"][0]).all() and np.isnan(lab["slip_direction"][0]).all()
+    np.testing.assert_allclose(lab["contact_position"][1], [4.5 / 6, 1.5 / 4])
+    np.testing.assert_allclose(lab["indentation_depth"][:, 0], [0.0, 0.5])
+    np.testing.assert_allclose(lab["slip_direction"][1], [0.0, -1.0])
+
+
+def test_streams_and_sampler_are_seeded():
+    s = smoke_streams()
+    assert len(s.frames) == 4 and s.view == [0, 1, 0, 1] and s.episode == [0, 0, 1, 1]
+    assert s.frames[0].shape == (12, *SMOKE.model.tactile_image_hw, 3)
+    a = ClipSampler(s.frames, 4, seed=3).sample(5)
+    b = ClipSampler(s.frames, 4, seed=3).sample(5)
+    assert a.shape == (5, 4, *SMOKE.model.tactile_image_hw, 3) and torch.equal(a, b)
+    with pytest.raises(ValueError, match="clip_len"):
+        ClipSampler(s.frames, 99, seed=0)
+    with pytest.raises(ValueError, match="modality"):
+        streams_from_arrays([], "audio", (8, 8), 1)
+
+
+def test_split_holds_out_whole_episodes():
+    train, held = split_episodes(8, 0.25, seed=1)
+    assert len(held) == 2 and set(train) | set(held) == set(range(8)) and not set(train) & set(held)
+    assert split_episodes(8, 0.25, seed=1) == (train, held)
+
+
+# ----- model ----------------------------------------------------------------------------------------
+def clips(b=2, preset=SMOKE, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    h, w = preset.model.tactile_image_hw
+    return torch.rand(b, preset.world_model.clip_len, 3, h, w, generator=g)
+
+
+@pytest.mark.parametrize("scope", ["frame", "clip"])
+def test_student_never_sees_masked_frames(scope):
+    p = tiny_preset(encoder_scope=scope)
+    model = build(p)
+    x = clips(preset=p)
+    mask = future_mask(p.world_model.clip_len, model.grid_hw, 2)
+    y = x.clone()
+    y[:, -2:] = torch.rand_like(y[:, -2:])  # change only the hidden future
+    assert torch.equal(model.predict(x, mask), model.predict(y, mask))
+    assert not torch.equal(model.targets(x), model.targets(y))
+
+
+def test_loss_is_l2_over_masked_indices_only():
+    p = tiny_preset()
+    model = build(p)
+    x = clips(preset=p)
+    mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(0), True)
+    loss, _ = model.loss(x, mask)
+    full = model.targets(x)  # independent reference: full clip, then pick M
+    pred = model.predict(x, mask)
+    ref = ((pred - full[:, mask.target_index()]) ** 2).sum(-1).mean()
+    assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+    l1 = WorldModel(model.encoder_kwargs, replace(p.world_model, loss="l1"))
+    l1.load_state_dict(model.state_dict())
+    assert l1.loss(x, mask)[0].item() == pytest.approx((pred - full[:, mask.target_index()]).abs().mean().item(),
+                                                       rel=1e-5)
+
+
+def test_norm_targets_are_layer_normed():
+    p = tiny_preset(norm_targets=True)
+    z = build(p).targets(clips(preset=p))
+    assert torch.allclose(z.mean(-1), torch.zeros(z.shape[:-1]), atol=1e-5)
+
+
+def test_ema_update_matches_formula_and_teacher_gets_no_grad():
+    p = tiny_preset()
+    model = build(p)
+    with torch.no_grad():
+        for q in model.student.parameters():
+            q.add_(torch.randn_like(q) * 0.1)
+    t0 = [q.clone() for q in model.teacher.parameters()]
+    s0 = [q.clone() for q in model.student.parameters()]
+    model.update_teacher(0.9)
+    for t, a, b in zip(model.teacher.parameters(), t0, s0, strict=True):
+        assert torch.allclose(t, 0.9 * a + 0.1 * b, atol=1e-7)
+    loss, _ = model.loss(clips(preset=p), future_mask(p.world_model.clip_len, model.grid_hw, 1))
+    loss.backward()
+    assert all(q.grad is None for q in model.teacher.parameters())
+    assert any(q.grad is not None for q in model.student.parameters())
+    wm = p.world_model
+    assert ema_momentum(0, wm) == wm.ema_start and ema_momentum(wm.steps - 1, wm) == pytest.approx(wm.ema_end)
+
+
+def test_encode_is_the_frozen_per_image_teacher():
+    p = tiny_preset()
+    model = build(p)
+    h, w = p.model.tactile_image_hw
+    imgs = torch.rand(3, 3, h, w)
+    tok = model.encode(imgs)
+    assert tok.shape == (3, model.student.num_patches, p.model.tactile_dim)
+    assert torch.allclose(tok, model.teacher(imgs), atol=1e-6)
+    u8 = (imgs.permute(0, 2, 3, 1) * 255).round().to(torch.uint8)
+    assert model.encode(u8).shape == tok.shape
+    with pytest.raises(ValueError, match="tactile_images"):
+        model.encode(torch.rand(3, 3, h + 1, w))
+
+
+def test_bad_config_names_field():
+    kw = encoder_kwargs(SMOKE.model, SMOKE.world_model, "tactile")
+    with pytest.raises(ValueError, match="encoder_scope"):
+        WorldModel(kw, replace(SMOKE.world_model, encoder_scope="video"))
+    with pytest.raises(ValueError, match="loss"):
+        WorldModel(kw, replace(SMOKE.world_model, loss="huber"))
+    with pytest.raises(ValueError, match="modality"):
+        WorldModel(kw, SMOKE.world_model, "audio")
+    with pytest.raises(ValueError, match="clips"):
+        build(SMOKE).loss(torch.rand(1, 2, 3, 8, 8), future_mask(4, (3, 4), 1))
+
+
+# ----- collapse watch -------------------------------------------------------------------------------
+def test_embedding_stats_reference_values():
+    const = torch.ones(50, 8)
+    assert embedding_stats(const) == {"std": 0.0, "eff_rank": 0.0}
+    iso = torch.randn(4000, 8, generator=torch.Generator().manual_seed(0))
+    st_iso = embedding_stats(iso)
+    assert st_iso["std"] == pytest.approx(1.0, abs=0.05) and st_iso["eff_rank"] == pytest.approx(8, abs=0.2)
+    rank1 = torch.randn(500, 1) * torch.randn(1, 8)
+    assert embedding_stats(rank1)["eff_rank"] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_collapse_stops_with_clear_message(tmp_path):
+    wm = replace(SMOKE.world_model, collapse_after=0)
+    with pytest.raises(CollapseError, match="collapse at step 5"):
+        check_collapse({"std": 0.0, "eff_rank": 0.0}, 5, wm)
+    check_collapse({"std": 0.5, "eff_rank": 4.0}, 5, wm)
+    p = tiny_preset(collapse_after=0, collapse_rank=1e6)  # impossible threshold: must stop at first log
+    with pytest.raises(CollapseError, match="effective rank"):
+        pretrain(build(p), ClipSampler(smoke_streams().frames, 4, 0), p, tmp_path, progress=False)
+    assert (tmp_path / CHECKPOINT).is_file()
+
+
+# ----- training, checkpoints ------------------------------------------------------------------------
+def test_resume_reproduces_uninterrupted_losses(tmp_path):
+    p = tiny_preset()
+    frames = smoke_streams().frames
+    full = pretrain(build(p), ClipSampler(frames, 4, 0), p, tmp_path / "a", progress=False)
+    assert len(full) == 6 and all(np.isfinite(h["loss"]) for h in full)
+    first = pretrain(build(p), ClipSampler(frames, 4, 0), p, tmp_path / "b", stop_at=3, progress=False,
+                     checkpoint_every=3)
+    assert len(first) == 3
+    resumed = pretrain(build(p, seed=123), ClipSampler(frames, 4, 99), p, tmp_path / "b", progress=False)
+    assert [h["loss"] for h in resumed] == [h["loss"] for h in full]
+    a, b = load_encoder(tmp_path / "a" / CHECKPOINT), load_encoder(tmp_path / "b" / CHECKPOINT)
+    x = clips(1, p)[0]
+    assert torch.equal(a.encode(x), b.encode(x))
+    assert not any(q.requires_grad for q in a.parameters())
+    assert not list((tmp_path / "b").glob("*.tmp*"))  # atomic writes leave no temporary files
+    assert sorted(f.name for f in (tmp_path / "a").glob("snapshot_*.pt")) == [
+        "snapshot_000000.pt", "snapshot_000003.pt", "snapshot_000006.pt"]
+
+
+def test_training_lowers_the_loss(tmp_path):
+    p = tiny_preset(steps=30, lr=1e-3, warmup_steps=3, batch_size=4, snapshots=2)
+    hist = pretrain(build(p), ClipSampler(smoke_streams(n=3, steps=40).frames, 4, 0), p, tmp_path,
+                    progress=False)
+    assert np.mean([h["loss"] for h in hist[-5:]]) < 0.7 * np.mean([h["loss"] for h in hist[:5]])
+
+
+def test_rgb_modality_runs(tmp_path):
+    p = tiny_preset(steps=2)
+    s = smoke_streams(modality="rgb")
+    assert s.frames[0].shape[1:3] == tuple(p.world_model.rgb_image_hw)
+    hist = pretrain(build(p, "rgb"), ClipSampler(s.frames, 4, 0), p, tmp_path, progress=False)
+    assert len(hist) == 2 and load_encoder(tmp_path / CHECKPOINT).modality == "rgb"
+
+
+def test_mask_dataclass_validates():
+    with pytest.raises(ValueError, match="spatial_hidden"):
+        ClipMask(clip_len=3, grid_hw=(1, 2), horizon=1, spatial_hidden=(True, True))
+    batch = clips_to_float(torch.full((1, 2, 4, 4, 3), 255, dtype=torch.uint8))
+    assert batch.shape == (1, 2, 3, 4, 4) and float(batch.max()) == 1.0
+
+
+def write_synthetic_dataset(folder, n=3, steps=24):
+    """Schema-valid episode files whose tactile / RGB fields are moving-blob sequences."""
+    from test_episode import fake_episode
+
+    from dtlib.episode import write_episode
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        h, w = SMOKE.sim.tactile_hw
+        H, W = SMOKE.sim.image_hw
+        arrays, attrs = fake_episode(T=steps, seed=i, H=H, W=W, h=h, w=w, K=1)
+        syn = synthetic_episode(steps, (h, w), (H, W), seed=i)
+        arrays.update({k: v for k, v in syn.items() if k in arrays})
+        write_episode(folder / f"ep{i}.h5", arrays, attrs)
+
+
+@pytest.mark.parametrize("modality", ["tactile", "rgb"])
+def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
+    from dtlib.__main__ import main
+
+    write_synthetic_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    rc = main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "data"), "--out", str(out),
+               "--modality", modality, "--steps", "2"])
+    assert rc == 0 and "final loss" in capsys.readouterr().out
+    enc = load_encoder(out / CHECKPOINT)
+    assert enc.modality == modality and (out / "split.json").is_file()
+    with pytest.raises(ValueError, match="data"):
+        main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "none"), "--out", str(out)])
