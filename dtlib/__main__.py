@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = [
     "dtlib.notebooks",
     "dtlib.generate",
+    "dtlib.viewer",
     "dtlib.world_model",
 ]
 

@@ -1,0 +1,102 @@
+"""Screenshots of a running viewer through headless Chromium (the test and notebook 09 use it).
+
+viser's client is WebGL; on a machine without a GPU Chromium renders it in software
+(SwiftShader through ANGLE: ``--use-angle=swiftshader --enable-unsafe-swiftshader``). Playwright
+drives the system Chromium (`find_chromium`: ``$DTLIB_CHROMIUM``, ``/usr/bin/chromium``, or
+``chromium`` / ``chromium-browser`` on PATH); nothing is downloaded. The screenshot is taken once
+the canvas exists, the GUI shows `wait_text`, and the scene had `wait_s` seconds to draw.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CHROMIUM_ARGS = (
+    "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+    "--disable-gpu-sandbox", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--no-first-run",
+)
+# viser's "software WebGL rendering detected" toast would cover part of the scene in every shot
+HIDE_NOTIFICATIONS_CSS = ".mantine-Notifications-root { display: none !important; }"
+
+
+def find_chromium() -> str | None:
+    """Path of a Chromium executable, or None when this machine has none."""
+    env = os.environ.get("DTLIB_CHROMIUM")
+    if env:
+        return env if Path(env).is_file() else None
+    if Path("/usr/bin/chromium").is_file():
+        return "/usr/bin/chromium"
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@dataclass(frozen=True)
+class Screenshot:
+    """What `screenshot` saw."""
+
+    path: Path  # PNG written
+    image: np.ndarray  # (H, W, 3) uint8 RGB of the whole page
+    canvas_box: tuple[int, int, int, int]  # (x, y, width, height) of the WebGL canvas in the page, px
+    page_text: str  # visible text of the page (the GUI panel)
+    seconds: float  # wall time from launch to shot
+
+
+def screenshot(url: str, path: str | os.PathLike, wait_s: float = 2.0, size: tuple[int, int] = (1100, 700),
+               wait_text: str | None = None, timeout_s: float = 45.0, hide_gui: bool = False) -> Screenshot:
+    """Open `url` in headless Chromium and save a PNG of the page to `path`.
+
+    Waits (each step at most `timeout_s`) for the canvas, for `wait_text` in the page when given,
+    then `wait_s` more for the scene to draw. `hide_gui` hides viser's control panel (for figures).
+    Raises RuntimeError when no Chromium exists, TimeoutError when the page does not come up.
+    """
+    from PIL import Image
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+    from playwright.sync_api import sync_playwright
+
+    exe = find_chromium()
+    if exe is None:
+        raise RuntimeError("no Chromium found (install Debian's `chromium` or set DTLIB_CHROMIUM)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    ms = int(1000 * timeout_s)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=list(CHROMIUM_ARGS), headless=True, timeout=ms)
+        try:
+            page = browser.new_page(viewport={"width": int(size[0]), "height": int(size[1])})
+            page.set_default_timeout(ms)
+            try:
+                page.goto(url, wait_until="load")
+                page.add_style_tag(content=HIDE_NOTIFICATIONS_CSS)
+                canvas = page.wait_for_selector("canvas", state="visible")
+                if wait_text is not None:
+                    page.get_by_text(wait_text, exact=False).first.wait_for(state="visible")
+            except PlaywrightTimeout as err:
+                raise TimeoutError(f"viewer at {url} did not come up within {timeout_s} s: {err}") from err
+            if hide_gui:
+                page.add_style_tag(content=".mantine-Paper-root, .mantine-Notifications-root "
+                                           "{ visibility: hidden !important; }")
+            page.wait_for_timeout(int(1000 * wait_s))
+            page.screenshot(path=str(path), timeout=ms)
+            bb = canvas.bounding_box() or {"x": 0, "y": 0, "width": size[0], "height": size[1]}
+            text = page.inner_text("body")
+        finally:
+            browser.close()
+    image = np.asarray(Image.open(path).convert("RGB"))
+    box = tuple(int(round(bb[k])) for k in ("x", "y", "width", "height"))
+    return Screenshot(path, image, box, text, time.monotonic() - t0)
+
+
+def coloured_fraction(image: np.ndarray, min_chroma: int = 40) -> float:
+    """Fraction of pixels with chroma ``max(rgb) − min(rgb) ≥ min_chroma`` (the grey/white UI has ~0)."""
+    img = np.asarray(image, dtype=np.int16)
+    if img.ndim != 3 or img.shape[2] < 3 or img.size == 0:
+        raise ValueError(f"image must be an (H, W, 3) array, got shape {img.shape}")
+    chroma = img[..., :3].max(-1) - img[..., :3].min(-1)
+    return float((chroma >= min_chroma).mean())

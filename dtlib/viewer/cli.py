@@ -1,0 +1,56 @@
+"""`python -m dtlib view`: serve one episode in the browser until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _episode_source(args: argparse.Namespace):
+    from dtlib.config import get_preset
+
+    if args.episode is not None:
+        return args.episode
+    if args.synthetic:
+        from dtlib.viewer.standin import synthetic_episode
+
+        return synthetic_episode(get_preset(args.preset), steps=args.steps, seed=args.seed or 0)
+    try:
+        from dtlib.rollout import run_expert_episode
+    except ImportError as err:
+        raise SystemExit(f"--task needs dtlib.rollout (the MuJoCo twin, issue 3), which this checkout "
+                         f"lacks ({err}); use --episode FILE or --synthetic") from err
+    arrays, meta = run_expert_episode(args.task, args.seed or 0, get_preset(args.preset), engine="mujoco")
+    if arrays is None:
+        raise SystemExit(f"the expert failed on {args.task} seed {args.seed}: {meta.get('failure_reason')}")
+    return arrays, meta
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dtlib.viewer.app import serve_forever, start_viewer
+
+    if sum(x is not None and x is not False for x in (args.episode, args.task, args.synthetic or None)) != 1:
+        raise SystemExit("give exactly one of --episode FILE, --task T (with --seed S) or --synthetic")
+    try:
+        handle = start_viewer(_episode_source(args), port=args.port, host=args.host)
+    except ValueError as err:
+        raise SystemExit(f"dtlib view: {err}") from err
+    print("Ctrl-C to stop.", flush=True)
+    serve_forever(handle, seconds=args.seconds)
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    """Register `view`."""
+    from dtlib.episode import TASK_NAMES
+
+    p = subparsers.add_parser("view", help="inspect an episode's scene in the browser (viser)")
+    p.add_argument("--episode", help="an episode file (*.h5)")
+    p.add_argument("--task", choices=TASK_NAMES, help="roll out the expert on this task and show it")
+    p.add_argument("--seed", type=int, default=None, help="seed of the rollout (with --task)")
+    p.add_argument("--synthetic", action="store_true", help="show the synthetic demo episode")
+    p.add_argument("--steps", type=int, default=48, help="steps of the synthetic episode")
+    p.add_argument("--preset", default="smoke", help="preset of --task / --synthetic (smoke, cpu, paper)")
+    p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
+    p.set_defaults(func=_run)
