@@ -357,6 +357,7 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
     if step == 0 and 0 in snaps:
         save("snapshot")
     model.train()
+    wall0 = history[-1]["wall_s"] if history else 0.0  # cumulative over resumed runs
     bar = tqdm(total=end, initial=step, desc=f"JEPA {model.modality}", disable=not progress)
     t0 = time.perf_counter()
     while step < end:
@@ -374,7 +375,7 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
         model.update_teacher(ema_momentum(step, wm))
         step += 1
         entry = {"step": step, "loss": float(loss.detach()), "horizon": mask.horizon,
-                 "wall_s": time.perf_counter() - t0}
+                 "wall_s": wall0 + time.perf_counter() - t0}
         if step % wm.log_every == 0 or step == end:
             entry.update(embedding_stats(z))
         history.append(entry)
@@ -431,6 +432,7 @@ def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str 
     wall = time.perf_counter() - t0
     done = len(history) - start
     return {"history": history, "wall_s": wall, "steps_run": done,
+            "train_wall_s": history[-1]["wall_s"] if history else 0.0,
             "clips_per_s": done * wm.batch_size / wall if done else float("nan"),
             "checkpoint": str(ck), "model": model.eval()}
 

@@ -1,0 +1,219 @@
+"""What the world model learned: linear probes, latent forecasting vs. copy, retrieval, heatmaps (§3.1.3).
+
+* Linear probes (held out by episode): frozen teacher tokens → pooled features (mean over patches +
+  a coarse 2×2 average-pool grid, so position survives) → ridge regression (α picked by grouped
+  cross-validation over training episodes) → R² and RMSE on held-out episodes. The same probe on the
+  same architecture at random initialisation is the reference the pretrained encoder must beat.
+  Per-finger targets (contact position, indentation depth, slip direction) use one finger's frame;
+  per-step targets (in-hand offset; RGB: object position, gripper pose) concatenate both views.
+* Forecasting: with the last N frames of a held-out clip hidden, the predicted latent ẑ(t+N) of the
+  last frame is compared with the teacher's z(t+N), and with the "nothing changes" baseline z(t)
+  (the last context frame): mean squared L2 per token and cosine similarity, per N.
+* Retrieval: a predicted future frame is shown as the training frame whose teacher latent is nearest.
+* Heatmaps (paper Fig. heatmap): per-patch cosine similarity of predicted vs. target latents of the
+  hidden future frames, at the snapshots saved across training.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+import torch.nn.functional as F
+
+from dtlib.jepa_data import RGB_TARGETS, TACTILE_TARGETS, Streams
+from dtlib.jepa_masks import future_mask
+from dtlib.world_model import WorldModel, model_from_checkpoint
+
+PER_VIEW_TARGETS = ("contact_position", "indentation_depth", "slip_direction")
+ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
+
+
+@torch.no_grad()
+def encode_frames(model: WorldModel, frames: np.ndarray, batch: int = 64) -> torch.Tensor:
+    """Teacher tokens of uint8 frames (M, H, W, 3) at the model's input size → (M, n, D)."""
+    out = []
+    for i in range(0, len(frames), batch):
+        x = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch])).permute(0, 3, 1, 2).float() / 255
+        out.append(model.encode(x))
+    return torch.cat(out) if out else torch.zeros(0, model.student.num_patches, model.dim)
+
+
+def pooled_features(tokens: torch.Tensor, grid_hw: tuple[int, int], pool: tuple[int, int] = (2, 2)) -> np.ndarray:
+    """(M, n, D) tokens → (M, D·(1 + pool_h·pool_w)) features: patch mean + coarse grid average."""
+    m, n, d = tokens.shape
+    grid = tokens.reshape(m, *grid_hw, d).permute(0, 3, 1, 2)
+    coarse = F.adaptive_avg_pool2d(grid, (min(pool[0], grid_hw[0]), min(pool[1], grid_hw[1])))
+    return torch.cat([tokens.mean(1), coarse.flatten(1)], dim=1).double().numpy()
+
+
+def r2_score(y: np.ndarray, pred: np.ndarray) -> float:
+    """Coefficient of determination averaged over output columns (1 − SSE/SST per column)."""
+    y, pred = np.asarray(y, float).reshape(len(y), -1), np.asarray(pred, float).reshape(len(y), -1)
+    sst = ((y - y.mean(0)) ** 2).sum(0)
+    sse = ((y - pred) ** 2).sum(0)
+    ok = sst > 0
+    return float(np.mean(1 - sse[ok] / sst[ok])) if ok.any() else float("nan")
+
+
+def ridge_fit(x: np.ndarray, y: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Ridge on standardised x: returns (mean, scale, weights, bias) so ŷ = ((x − mean)/scale) W + b."""
+    mu, sd = x.mean(0), x.std(0) + 1e-8
+    xs = (x - mu) / sd
+    b = y.mean(0)
+    w = np.linalg.solve(xs.T @ xs + alpha * np.eye(xs.shape[1]), xs.T @ (y - b))
+    return mu, sd, w, b
+
+
+def ridge_predict(params, x: np.ndarray) -> np.ndarray:
+    mu, sd, w, b = params
+    return ((x - mu) / sd) @ w + b
+
+
+def ridge_probe(x_train, y_train, groups, x_test, y_test, alphas=ALPHAS, folds: int = 3) -> dict[str, float]:
+    """Fit ridge with α chosen by grouped k-fold CV (groups = episodes); R², RMSE on the test split."""
+    y_train = np.asarray(y_train, float).reshape(len(y_train), -1)
+    y_test = np.asarray(y_test, float).reshape(len(y_test), -1)
+    uniq = np.unique(groups)
+    fold_of = {g: i % folds for i, g in enumerate(uniq)}
+    fold = np.array([fold_of[g] for g in groups])
+    best, best_score = alphas[0], -np.inf
+    if len(uniq) >= 2:
+        for a in alphas:
+            scores = []
+            for k in range(min(folds, len(uniq))):
+                tr, va = fold != k, fold == k
+                if tr.sum() < 2 or va.sum() < 2:
+                    continue
+                scores.append(r2_score(y_train[va], ridge_predict(ridge_fit(x_train[tr], y_train[tr], a), x_train[va])))
+            if scores and np.nanmean(scores) > best_score:
+                best, best_score = a, float(np.nanmean(scores))
+    pred = ridge_predict(ridge_fit(x_train, y_train, best), x_test)
+    return {"r2": r2_score(y_test, pred), "rmse": float(np.sqrt(np.mean((y_test - pred) ** 2))), "alpha": best}
+
+
+def _subsample(streams: Streams, max_frames: int) -> list[np.ndarray]:
+    """Per stream, indices of an evenly spaced subset so that the total is ≤ max_frames."""
+    total = streams.num_frames
+    every = max(1, int(np.ceil(total / max(max_frames, 1))))
+    return [np.arange(0, len(f), every) for f in streams.frames]
+
+
+def probe_dataset(model: WorldModel, streams: Streams, max_frames: int = 2000) -> dict:
+    """Features and labels of an evenly spaced subset of `streams` (for `probe_table`)."""
+    idx = _subsample(streams, max_frames)
+    feats = [pooled_features(encode_frames(model, f[i]), model.grid_hw)
+             for f, i in zip(streams.frames, idx, strict=True)]
+    return {"feats": feats, "idx": idx, "episode": list(streams.episode), "view": list(streams.view),
+            "labels": {k: [v[i] for v, i in zip(vals, idx, strict=True)] for k, vals in streams.labels.items()}}
+
+
+def _design(ds: dict, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xs, ys, gs = [], [], []
+    if target in PER_VIEW_TARGETS:
+        for f, y, e in zip(ds["feats"], ds["labels"][target], ds["episode"], strict=True):
+            xs.append(f)
+            ys.append(y)
+            gs.append(np.full(len(f), e))
+    else:  # one row per step: concatenate the views of the episode
+        by_ep: dict[int, list[int]] = {}
+        for s, e in enumerate(ds["episode"]):
+            by_ep.setdefault(e, []).append(s)
+        for e, ss in by_ep.items():
+            ss = sorted(ss, key=lambda s: ds["view"][s])
+            xs.append(np.concatenate([ds["feats"][s] for s in ss], axis=1))
+            ys.append(ds["labels"][target][ss[0]])
+            gs.append(np.full(len(xs[-1]), e))
+    x, y, g = np.concatenate(xs), np.concatenate(ys), np.concatenate(gs)
+    y = y.reshape(len(y), -1)
+    ok = np.isfinite(y).all(1)
+    return x[ok], y[ok], g[ok]
+
+
+def probe_table(encoders: dict[str, WorldModel], train: Streams, test: Streams,
+                targets: tuple[str, ...] | None = None, max_frames: int = 2000) -> pd.DataFrame:
+    """Rows (target, encoder, metric ∈ {r2, rmse}, value, n_train, n_test) for each encoder and target."""
+    if targets is None:
+        targets = TACTILE_TARGETS if train.modality == "tactile" else RGB_TARGETS
+    rows = []
+    for name, model in encoders.items():
+        tr, te = probe_dataset(model, train, max_frames), probe_dataset(model, test, max_frames // 2)
+        for target in targets:
+            xtr, ytr, gtr = _design(tr, target)
+            xte, yte, _ = _design(te, target)
+            if len(xtr) < 5 or len(xte) < 2:
+                continue
+            res = ridge_probe(xtr, ytr, gtr, xte, yte)
+            for metric in ("r2", "rmse"):
+                rows.append({"target": target, "encoder": name, "metric": metric, "value": res[metric],
+                             "n_train": len(xtr), "n_test": len(xte)})
+    return pd.DataFrame(rows, columns=["target", "encoder", "metric", "value", "n_train", "n_test"])
+
+
+def eval_clips(streams: Streams, clip_len: int, max_clips: int = 256) -> np.ndarray:
+    """Evenly spaced clips (uint8 (B, T, H, W, 3)) from `streams`, deterministic."""
+    starts = [(i, s) for i, f in enumerate(streams.frames) for s in range(len(f) - clip_len + 1)]
+    if not starts:
+        raise ValueError(f"no held-out stream is long enough for clip_len={clip_len}")
+    pick = np.unique(np.linspace(0, len(starts) - 1, min(max_clips, len(starts))).round().astype(int))
+    return np.stack([streams.frames[starts[j][0]][starts[j][1]:starts[j][1] + clip_len] for j in pick])
+
+
+@torch.no_grad()
+def forecast_curve(model: WorldModel, clips_u8: np.ndarray, horizons=None, batch: int = 32) -> pd.DataFrame:
+    """Per N: error of ẑ(t+N) vs z(t+N) and of the copy baseline z(t) (mean squared L2 per token, cosine)."""
+    model.eval()
+    t_len = clips_u8.shape[1]
+    horizons = list(horizons or range(1, t_len))
+    n = model.student.num_patches
+    rows = []
+    for h in horizons:
+        mask = future_mask(t_len, model.grid_hw, h)
+        acc = {"pred_error": [], "copy_error": [], "pred_cos": [], "copy_cos": []}
+        for i in range(0, len(clips_u8), batch):
+            x = torch.from_numpy(clips_u8[i:i + batch]).permute(0, 1, 4, 2, 3).float() / 255
+            z = model.targets(x, [t_len - 1 - h, t_len - 1])
+            now, true = z[:, :n], z[:, n:]
+            pred = model.predict(x, mask)[:, -n:]
+            acc["pred_error"].append((pred - true).pow(2).sum(-1).mean(1))
+            acc["copy_error"].append((now - true).pow(2).sum(-1).mean(1))
+            acc["pred_cos"].append(F.cosine_similarity(pred, true, dim=-1).mean(1))
+            acc["copy_cos"].append(F.cosine_similarity(now, true, dim=-1).mean(1))
+        vals = {k: torch.cat(v) for k, v in acc.items()}
+        rows.append({"horizon": h, **{k: float(v.mean()) for k, v in vals.items()},
+                     "pred_better_fraction": float((vals["pred_error"] < vals["copy_error"]).float().mean()),
+                     "n_clips": len(clips_u8)})
+    return pd.DataFrame(rows)
+
+
+@torch.no_grad()
+def predict_future_tokens(model: WorldModel, clip_u8: np.ndarray, horizon: int) -> torch.Tensor:
+    """Predicted latents of the `horizon` hidden frames of one clip (T, H, W, 3) → (horizon, n, D)."""
+    model.eval()
+    x = torch.from_numpy(clip_u8[None]).permute(0, 1, 4, 2, 3).float() / 255
+    pred = model.predict(x, future_mask(clip_u8.shape[0], model.grid_hw, horizon))
+    return pred.reshape(horizon, model.student.num_patches, -1)
+
+
+def nearest(query: torch.Tensor, bank: torch.Tensor) -> np.ndarray:
+    """Index into `bank` (K, n, D) of the nearest (L2 over all tokens) entry for each query (Q, n, D)."""
+    return torch.cdist(query.flatten(1)[None], bank.flatten(1)[None])[0].argmin(1).numpy()
+
+
+@torch.no_grad()
+def similarity_maps(snapshots: list[Path], clip_u8: np.ndarray, horizon: int) -> tuple[list[int], np.ndarray]:
+    """(steps, maps (S, horizon, gh, gw)): per-patch cos(ẑ, z_teacher) of the hidden frames per snapshot."""
+    steps, maps = [], []
+    for path in snapshots:
+        model = model_from_checkpoint(path)
+        x = torch.from_numpy(clip_u8[None]).permute(0, 1, 4, 2, 3).float() / 255
+        t_len = clip_u8.shape[0]
+        mask = future_mask(t_len, model.grid_hw, horizon)
+        pred = model.predict(x, mask)
+        true = model.targets(x, list(range(t_len - horizon, t_len)))
+        cos = F.cosine_similarity(pred, true, dim=-1).reshape(horizon, *model.grid_hw)
+        maps.append(cos.numpy())
+        steps.append(int(torch.load(path, map_location="cpu", weights_only=False)["step"]))
+    return steps, np.stack(maps)

@@ -1,0 +1,97 @@
+"""dtlib.jepa_eval: probes, forecasting against the copy baseline, retrieval, heatmaps."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from dtlib.config import get_preset
+from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
+from dtlib.jepa_eval import (
+    eval_clips,
+    forecast_curve,
+    nearest,
+    pooled_features,
+    probe_table,
+    r2_score,
+    ridge_probe,
+    similarity_maps,
+)
+from dtlib.world_model import build, encoder_kwargs, pretrain
+
+SMOKE = get_preset("smoke")
+
+
+def streams(n, modality="tactile", seed0=0):
+    eps = [synthetic_episode(30, SMOKE.sim.tactile_hw, SMOKE.sim.image_hw, seed=seed0 + i) for i in range(n)]
+    kw = encoder_kwargs(SMOKE.model, SMOKE.world_model, modality)
+    return streams_from_arrays(eps, modality, kw["image_hw"], 2)
+
+
+def test_r2_reference_values():
+    y = np.array([[1.0], [2.0], [3.0]])
+    assert r2_score(y, y) == 1.0
+    assert r2_score(y, np.full_like(y, 2.0)) == 0.0
+    assert r2_score(y, np.array([[1.0], [2.0], [4.0]])) == pytest.approx(1 - 1 / 2)
+
+
+def test_ridge_probe_recovers_linear_map_held_out_by_group():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 5))
+    w = rng.normal(size=(5, 2))
+    y = x @ w + 0.01 * rng.normal(size=(300, 2))
+    groups = np.repeat(np.arange(10), 30)
+    res = ridge_probe(x[:240], y[:240], groups[:240], x[240:], y[240:])
+    assert res["r2"] > 0.99 and res["rmse"] < 0.05
+    noise = ridge_probe(x[:240], rng.normal(size=(240, 1)), groups[:240], x[240:], rng.normal(size=(60, 1)))
+    assert noise["r2"] < 0.1
+
+
+def test_pooled_features_hold_the_mean():
+    tok = torch.randn(3, 6, 4)
+    f = pooled_features(tok, (2, 3))
+    assert f.shape == (3, 4 * 5)
+    np.testing.assert_allclose(f[:, :4], tok.mean(1).double().numpy(), atol=1e-6)
+
+
+def test_forecast_copy_baseline_is_zero_on_static_clips_and_matches_hand_computation():
+    model = build(SMOKE)
+    h, w = SMOKE.model.tactile_image_hw
+    frame = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    static = np.broadcast_to(frame, (3, 4, h, w, 3)).copy()
+    df = forecast_curve(model, static, horizons=[1, 2])
+    assert list(df.horizon) == [1, 2] and np.allclose(df.copy_error, 0, atol=1e-8)
+    moving = eval_clips(streams(1), 4, max_clips=2)
+    row = forecast_curve(model, moving, horizons=[2]).iloc[0]
+    x = torch.from_numpy(moving).permute(0, 1, 4, 2, 3).float() / 255
+    z = model.targets(x)  # independent reference from the full clip
+    n = model.student.num_patches
+    from dtlib.jepa_masks import future_mask
+    with torch.no_grad():
+        pred = model.predict(x, future_mask(4, model.grid_hw, 2))[:, -n:]
+    assert row.pred_error == pytest.approx(float((pred - z[:, -n:]).pow(2).sum(-1).mean()), rel=1e-5)
+    assert row.copy_error == pytest.approx(float((z[:, n:2 * n] - z[:, -n:]).pow(2).sum(-1).mean()), rel=1e-5)
+
+
+def test_nearest_finds_itself():
+    bank = torch.randn(10, 4, 3)
+    assert nearest(bank[[7, 2]] + 1e-4, bank).tolist() == [7, 2]
+
+
+@pytest.mark.parametrize("modality", ["tactile", "rgb"])
+def test_probe_table_columns(modality):
+    df = probe_table({"pretrained": build(SMOKE, modality), "random": build(SMOKE, modality, seed=1)},
+                     streams(4, modality), streams(2, modality, seed0=10), max_frames=200)
+    assert list(df.columns[:4]) == ["target", "encoder", "metric", "value"]
+    assert set(df.encoder) == {"pretrained", "random"} and set(df.metric) == {"r2", "rmse"}
+    assert np.isfinite(df.value).all() and len(df) >= 4
+
+
+def test_similarity_maps_over_snapshots(tmp_path):
+    p = replace(SMOKE, world_model=replace(SMOKE.world_model, steps=2, batch_size=2, snapshots=2))
+    pretrain(build(p), ClipSampler(streams(2).frames, 4, 0), p, tmp_path, progress=False)
+    snaps = sorted(tmp_path.glob("snapshot_*.pt"))
+    steps, maps = similarity_maps(snaps, eval_clips(streams(1), 4, 1)[0], 2)
+    assert steps == [0, 2] and maps.shape == (2, 2, *build(p).grid_hw)
+    assert (np.abs(maps) <= 1 + 1e-6).all()
