@@ -217,3 +217,32 @@ def similarity_maps(snapshots: list[Path], clip_u8: np.ndarray, horizon: int) ->
         maps.append(cos.numpy())
         steps.append(int(torch.load(path, map_location="cpu", weights_only=False)["step"]))
     return steps, np.stack(maps)
+
+
+@torch.no_grad()
+def most_changing_clip(model: WorldModel, clips_u8: np.ndarray, horizon: int) -> int:
+    """Index of the clip whose last frame's teacher latent moved most over `horizon` frames."""
+    x = torch.from_numpy(clips_u8).permute(0, 1, 4, 2, 3).float() / 255
+    t_len, n = clips_u8.shape[1], model.student.num_patches
+    z = model.targets(x, [t_len - 1 - horizon, t_len - 1])
+    return int((z[:, :n] - z[:, n:]).pow(2).sum(-1).mean(1).argmax())
+
+
+def frame_bank(model: WorldModel, streams: Streams, max_frames: int = 2000) -> tuple[np.ndarray, torch.Tensor]:
+    """(frames (K, H, W, 3), teacher tokens (K, n, D)) of an evenly spaced subset of `streams`."""
+    idx = _subsample(streams, max_frames)
+    frames = np.concatenate([f[i] for f, i in zip(streams.frames, idx, strict=True)])
+    return frames, encode_frames(model, frames)
+
+
+@torch.no_grad()
+def retrieval_example(model: WorldModel, clip_u8: np.ndarray, horizon: int, bank_frames: np.ndarray,
+                      bank_tokens: torch.Tensor) -> dict[str, np.ndarray]:
+    """Last context frame, true future frames, and the bank frames nearest to ẑ(t+k) and to z(t)."""
+    t_len = clip_u8.shape[0]
+    pred = predict_future_tokens(model, clip_u8, horizon)
+    x = torch.from_numpy(clip_u8[None]).permute(0, 1, 4, 2, 3).float() / 255
+    now = model.targets(x, [t_len - 1 - horizon]).reshape(1, model.student.num_patches, -1)
+    return {"context": clip_u8[t_len - 1 - horizon], "truth": clip_u8[t_len - horizon:],
+            "retrieved": bank_frames[nearest(pred, bank_tokens)],
+            "copy": bank_frames[nearest(now, bank_tokens).repeat(horizon)]}

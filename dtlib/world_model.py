@@ -419,6 +419,18 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     return summary
 
 
+def split_streams(preset: Preset, out: Path, modality: str) -> tuple[Streams, Streams]:
+    """(train, held-out) streams of the episode split stored in `out/split.json` by a pretraining run."""
+    from dtlib.jepa_data import load_streams
+
+    split = json.loads((Path(out) / "split.json").read_text())
+    files = [Path(f) for f in split["files"]]
+    kw = encoder_kwargs(preset.model, preset.world_model, modality)
+    load = lambda ids: load_streams([files[i] for i in ids], modality, kw["image_hw"],  # noqa: E731
+                                    preset.world_model.clip_stride)
+    return load(split["train"]), load(split["holdout"])
+
+
 def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str = "tactile",
                      progress: bool = True, stop_at: int | None = None) -> dict:
     """Pretrain on already loaded streams (see `pretrain_from_dataset`)."""
