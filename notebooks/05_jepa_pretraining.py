@@ -1,0 +1,178 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% tags=["parameters"]
+PRESET = "cpu"
+
+# %% [markdown]
+# # 05 · The tactile world model W_φ: V-JEPA-style pretraining (§3.1.3, App. D)
+#
+# The paper's W_φ is a V-JEPA 2 ViT-L pretrained on unlabeled tactile sequences and then frozen,
+# $z_\tau = W_\phi(I_\tau)$ (Eq. latent_encoder). No hub weights exist offline, so we pretrain our own on
+# the simulated tactile streams with the recipe of App. D:
+#
+# * an **EMA teacher** sees the complete clip and produces target latents; its weights follow the
+#   student, $\bar\theta \leftarrow m\bar\theta + (1-m)\theta$, with $m$ rising from `ema_start` to `ema_end`;
+# * the **student** sees a temporally masked clip: from a clip of $T$ frames with stride $s$ a horizon
+#   $N\in\{1..N_{max}\}$ is drawn and the last $N$ frames are hidden (App. D.3; spatial block masks are an
+#   option); a narrow **predictor** with mask tokens and spatio-temporal positions predicts the teacher's
+#   latents of the hidden patches;
+# * the loss is the squared L2 over the masked indices only (App. D.2):
+#   $\mathcal{L} = \sum_{t\in M}\lVert z_{teacher}(t) - \hat z_{student}(t)\rVert_2^2$ (we average over $M$).
+#
+# One reading had to be chosen: our encoder attends **within a frame** (`encoder_scope="frame"`), so the
+# frozen encoder is exactly the per-image map $W_\phi(I_\tau)$ that Stage 2 calls on one tactile image, and
+# the temporal structure lives in the predictor (V-JEPA's encoder also attends across frames: option
+# `encoder_scope="clip"`). The same recipe pretrains an RGB encoder on the wrist and third-person streams
+# (the world-model-target ablation of §4.3). The cpu preset is far smaller than ViT-L (see `dtlib.config`).
+
+# %%
+import numpy as np
+import pandas as pd
+import torch
+
+from dtlib.config import get_preset
+from dtlib.generate import ensure_dataset
+from dtlib.jepa_eval import (
+    eval_clips,
+    forecast_curve,
+    frame_bank,
+    most_changing_clip,
+    probe_table,
+    retrieval_example,
+    similarity_maps,
+)
+from dtlib.jepa_masks import sample_mask
+from dtlib.jepa_plots import draw_mask, plot_forecast, plot_heatmaps, plot_predictions, plot_training
+from dtlib.paths import data_dir, figures_dir
+from dtlib.world_model import CHECKPOINT, load_encoder, model_from_checkpoint, pretrain_from_dataset, split_streams
+
+torch.set_num_threads(2)
+preset = get_preset(PRESET)
+wm = preset.world_model
+FIG = figures_dir(PRESET)
+data = ensure_dataset(PRESET)
+out = {m: data_dir(PRESET) / f"world_model_{m}" for m in ("tactile", "rgb")}
+print(preset.model.tactile_image_hw, wm)
+
+# %% [markdown]
+# ## Pretraining (resumes from `data/<preset>/world_model_<modality>/checkpoint.pt` when present)
+#
+# Same as `python -m dtlib pretrain-world-model --preset cpu --modality tactile` (and `--modality rgb`).
+# The collapse watch logs the teacher's per-dimension std and effective rank and stops the run with a
+# clear message if they fall below `collapse_std` / `collapse_rank` (vjepa2#56, #74).
+
+# %%
+summaries = {m: pretrain_from_dataset(preset, data, out[m], m, progress=False) for m in out}
+for m, s in summaries.items():
+    h = s["history"]
+    print(f"{m}: {len(h)} steps, final loss {h[-1]['loss']:.4f}, pretraining wall time "
+          f"{s['train_wall_s']:.0f} s, steps run now {s['steps_run']}, clips/s {s['clips_per_s']:.2f}")
+print(f"pretraining wall time, tactile + RGB: {sum(s['train_wall_s'] for s in summaries.values()):.0f} s")
+
+# %%
+fig = plot_training({m: s["history"] for m, s in summaries.items()}, wm.collapse_std, wm.collapse_rank)
+fig.savefig(FIG / "05_training.png", dpi=120)
+
+# %% [markdown]
+# ## The masking scheme on a held-out tactile clip
+#
+# Grey patches are hidden from the student and are the prediction targets: the last $N$ frames
+# (temporal mask, what we train with in this preset) and, with `spatial_mask=True`, also a block tube
+# through the context frames.
+
+# %%
+streams = {m: split_streams(preset, out[m], m) for m in out}
+models = {m: load_encoder(out[m] / CHECKPOINT) for m in out}
+clips = {m: eval_clips(streams[m][1], wm.clip_len, max_clips=256) for m in out}
+pick = most_changing_clip(models["tactile"], clips["tactile"], wm.horizon_max)
+clip = clips["tactile"][pick]
+g = torch.Generator().manual_seed(1)
+fig = draw_mask(clip, sample_mask(wm.clip_len, models["tactile"].grid_hw, wm.horizon_max, g))
+fig.savefig(FIG / "05_mask_temporal.png", dpi=120)
+fig = draw_mask(clip, sample_mask(wm.clip_len, models["tactile"].grid_hw, wm.horizon_max, g, spatial=True,
+                                  spatial_scale=wm.spatial_mask_scale), "with the optional spatial block tube")
+fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
+
+# %% [markdown]
+# ## What the frozen encoder knows: linear probes held out by episode
+#
+# Ridge probes from pooled frozen teacher tokens to privileged state never seen in pretraining (tactile:
+# contact position, indentation depth, slip direction, in-hand offset; RGB: target-object position and
+# gripper pose). "random" is the **same network at its initialisation** (snapshot of step 0), so the gap
+# is what pretraining added. R² is on held-out episodes (1 is perfect, 0 is predicting the mean).
+
+# %%
+tables = []
+for m in out:
+    encoders = {"pretrained": models[m], "random": model_from_checkpoint(out[m] / "snapshot_000000.pt")}
+    tables.append(probe_table(encoders, *streams[m], max_frames=3000 if PRESET != "smoke" else 200))
+probes = pd.concat(tables, ignore_index=True)
+probes[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes.csv", index=False)
+probes.pivot_table(index=["target", "metric"], columns="encoder", values="value")
+
+# %%
+r2 = probes[probes.metric == "r2"].pivot_table(index="target", columns="encoder", values="value")
+wins = (r2["pretrained"] > r2["random"]).sum()
+print(f"pretrained beats its random initialisation on {wins} of {len(r2)} targets (R², held-out episodes)")
+print((r2["pretrained"] - r2["random"]).round(3).to_string())
+
+# %% [markdown]
+# ## Forecasting: is ẑ(t+N) closer to the teacher's z(t+N) than "nothing changes", z(t)?
+#
+# On held-out clips the last N frames are hidden; we compare the predicted latent of the last frame with
+# the teacher's latent of that frame, and with the copy baseline z(t) of the last context frame.
+
+# %%
+curves = {m: forecast_curve(models[m], clips[m]) for m in out}
+forecast = pd.concat([c.assign(modality=m, horizon_steps=c.horizon * wm.clip_stride) for m, c in curves.items()],
+                     ignore_index=True)
+forecast.to_csv(FIG / "05_forecast.csv", index=False)
+fig = plot_forecast(curves, wm.clip_stride)
+fig.savefig(FIG / "05_forecast.png", dpi=120)
+forecast
+
+# %% [markdown]
+# ## Embedding heatmaps across training (paper Fig. heatmap)
+#
+# Per patch of the hidden future frames of the clip above: cosine similarity between the predicted latent
+# and the teacher's latent, at snapshots from initialisation to the end of pretraining. Each snapshot is
+# scored against its own teacher.
+
+# %%
+snaps = sorted(out["tactile"].glob("snapshot_*.pt"))
+steps, maps = similarity_maps(snaps, clip, wm.horizon_max)
+fig = plot_heatmaps(steps, maps)
+fig.savefig(FIG / "05_heatmaps.png", dpi=120)
+print("mean cosine per snapshot:", dict(zip(steps, maps.mean(axis=(1, 2, 3)).round(3), strict=True)))
+
+# %% [markdown]
+# ## What the prediction retrieves (paper Fig. predictions)
+#
+# Top: the true future tactile frames of the held-out clip. Middle: the training frame whose teacher latent
+# is nearest to the predicted latent ẑ(t+k). Bottom: the same retrieval for the copy baseline z(t), which
+# by construction shows one frame for every k. We have no decoder; retrieval is our window into the latents.
+
+# %%
+bank_frames, bank_tokens = frame_bank(models["tactile"], streams["tactile"][0], max_frames=2000)
+ex = retrieval_example(models["tactile"], clip, wm.horizon_max, bank_frames, bank_tokens)
+fig = plot_predictions(ex["context"], ex["truth"], ex["retrieved"], ex["copy"])
+fig.savefig(FIG / "05_predictions.png", dpi=120)
+err = np.abs(ex["retrieved"].astype(float) - ex["truth"]).mean()
+err_copy = np.abs(ex["copy"].astype(float) - ex["truth"]).mean()
+print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy baseline {err_copy:.1f})")
+
+# %% [markdown]
+# The numbers above are what this run measured; the closing note of issue 7 and the README quote them
+# for the cpu preset. Where pretrained and random encoders tie, or where the copy baseline wins, that is
+# the result on our simulated data, not the paper's claim.
