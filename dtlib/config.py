@@ -176,7 +176,7 @@ def _paper() -> Preset:
         sim=SimConfig(image_hw=(480, 640), tactile_hw=(240, 320), episodes_per_task=1000, workers=8),
         model=ModelConfig(
             hidden_dim=512, ff_dim=3200, enc_layers=4, dec_layers=7, heads=8, latent_dim=32,
-            chunk=45, kl_weight=10.0, rgb_image_hw=(480, 640), rgb_frozen=False, rgb_layers=4,
+            chunk=45, kl_weight=10.0, rgb_image_hw=(480, 640), rgb_frozen=True, rgb_layers=4,
             cvae_layers=4, forecaster_hidden=1024,
             tactile_image_hw=(224, 224), tactile_patch=16, tactile_dim=1024, tactile_depth=24,
             tactile_heads=16, adapter_hidden=512, adapter_depth=3, adapter_dropout=0.1,

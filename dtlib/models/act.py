@@ -69,7 +69,7 @@ class ACTPolicy(nn.Module):
         self.cfg = cfg
         d = cfg.hidden_dim
         self.rgb = nn.ModuleDict({cam: RGBEncoder(d, cfg.rgb_image_hw, cfg.rgb_layers, cfg.rgb_frozen,
-                                                  cfg.rgb_weights) for cam in B_.CAMERAS})
+                                                  cfg.rgb_weights, seed=i) for i, cam in enumerate(B_.CAMERAS)})
         self.tactile = TactileEncoder(cfg, SENSORS, vit)
         self.lang_dim = lang_dim(cfg)
         self.grid_hw = self.rgb["tpv_rgb"].grid_hw
@@ -123,6 +123,12 @@ class ACTPolicy(nn.Module):
                                              data_root() / "cache" / "lang")
         return self._language
 
+    def lang_embedding(self, batch: Mapping) -> torch.Tensor:
+        """`lang_emb` (B, L) if given, else the cached embedding of each `instruction`."""
+        if "lang_emb" in batch:
+            return torch.as_tensor(batch["lang_emb"]).float()
+        return self.language().embed(list(batch["instruction"]))
+
     def check(self, batch: Mapping, *, actions: bool = False, boxes: bool = False, future: bool = False) -> int:
         return B_.check_batch(batch, self.cfg, rgb_channels=self.rgb_channels, rgb_tokens=self.num_rgb_tokens,
                               tactile_tokens=self.tactile.vit.num_patches, sensors=SENSORS,
@@ -130,18 +136,22 @@ class ACTPolicy(nn.Module):
 
     def frozen_features(self, batch: Mapping) -> tuple[list[torch.Tensor], torch.Tensor]:
         """RGB trunk features [(B, G, C)] × 2 and tactile patch tokens (B, S, N, D), cached or computed."""
-        if B_.uses_cache(batch):
+        if B_.rgb_cached(batch):
+            if not self.cfg.rgb_frozen:
+                raise ValueError("tokens/tpv_rgb: cached RGB features need rgb_frozen=True (the trunk trains)")
             rgb = [torch.as_tensor(batch[f"tokens/{cam}"]).float() for cam in B_.CAMERAS]
-            tac = torch.as_tensor(batch["tokens/tactile_rgb"]).float()
         else:
             rgb = [self.rgb[cam].features(batch[f"obs/{cam}"], f"obs/{cam}") for cam in B_.CAMERAS]
+        if B_.tactile_cached(batch):
+            tac = torch.as_tensor(batch["tokens/tactile_rgb"]).float()
+        else:
             tac = self.tactile.patch_tokens(batch["obs/tactile_rgb"])
         return rgb, tac
 
     def future_latent(self, batch: Mapping) -> torch.Tensor:
         """Stop-gradient target z_τ(t+N) = mean-pooled frozen W_φ tokens of frame t+N: (B, S·D)."""
         with torch.no_grad():
-            if B_.uses_cache(batch):
+            if B_.tactile_cached(batch):
                 tok = torch.as_tensor(batch["tokens/future_tactile_rgb"]).float()
             else:
                 tok = self.tactile.patch_tokens(batch["future/tactile_rgb"], "future/tactile_rgb")
@@ -177,7 +187,7 @@ class ACTPolicy(nn.Module):
         rgb = torch.cat([self.rgb[cam].tokens(f) for cam, f in zip(B_.CAMERAS, rgb_feat, strict=True)], 1)
         tac = self.tactile_proj(self.tactile.pooled(tac_tokens))
         head = torch.stack([self.latent_proj(latent), self.proprio(prop),
-                            self.lang_proj(torch.as_tensor(batch["lang_emb"]).float())], dim=1)
+                            self.lang_proj(self.lang_embedding(batch))], dim=1)
         x = torch.cat([head + self.extra_pos[:3], rgb + self.rgb_pos, tac + self.extra_pos[3:]], dim=1)
         g = self.num_rgb_tokens
         tap = None

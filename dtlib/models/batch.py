@@ -1,7 +1,8 @@
 """Batch dictionaries the models read, keyed like the episode files (docs/CONTRACTS.md, DESIGN §5).
 
 A sample is one control step t of an episode. Observation keys keep the HDF5 paths; the policy
-sees either raw images or the frozen encoders' cached tokens (`dtlib.models.token_cache`):
+sees raw images or the frozen encoders' cached tokens (`dtlib.models.token_cache`), chosen per
+modality by which key is present (the tactile ViT is always frozen; RGB only when `rgb_frozen`):
 
 | key | shape | meaning |
 |---|---|---|
@@ -11,11 +12,15 @@ sees either raw images or the frozen encoders' cached tokens (`dtlib.models.toke
 | `tokens/tactile_rgb` | (B, S, N, D) | frozen ViT patch tokens (cached path) |
 | `obs/joint_pos` | (B, 6) | joint angles, rad (normalised by the data pipeline) |
 | `obs/gripper` | (B,) | gripper opening |
-| `lang_emb` | (B, L) | frozen instruction embedding (`LanguageEncoder.embed`) |
+| `lang_emb` | (B, L) | frozen instruction embedding (`LanguageEncoder.embed`) … |
+| `instruction` | list of B str | … or the instructions themselves (embedded once, then cached) |
 | `obs/box_wrist`, `obs/box_tpv` | (B, S, 5) | sensor boxes ``u0 v0 u1 v1 visibility`` (HSA) |
 | `action` | (B, chunk, 7) | expert action chunk a_t … a_{t+H−1} (training) |
 | `action_is_pad` | (B, chunk) bool | True where the chunk ran past the episode end |
 | `future/tactile_rgb` / `tokens/future_tactile_rgb` | like the t versions | frame t+N for L_W (Stage 2) |
+| `future/is_pad` | (B,) bool | optional: t+N ran past the episode end (masked out of L_W) |
+
+These are the keys of `dtlib.data.EpisodeDataset` (plus the cached-token keys).
 
 `check_batch` raises a ValueError naming the first missing, mis-shaped or non-finite key.
 """
@@ -54,9 +59,14 @@ def batch_size_of(batch: Mapping) -> int:
     raise ValueError("batch is missing key 'obs/joint_pos' (expected shape (B, 6))")
 
 
-def uses_cache(batch: Mapping) -> bool:
-    """True when the batch carries cached encoder tokens instead of images."""
+def rgb_cached(batch: Mapping) -> bool:
+    """True when the batch carries cached RGB trunk features instead of camera images."""
     return "tokens/tpv_rgb" in batch
+
+
+def tactile_cached(batch: Mapping) -> bool:
+    """True when the batch carries cached tactile-ViT patch tokens instead of tactile images."""
+    return "tokens/tactile_rgb" in batch
 
 
 def check_batch(batch: Mapping, cfg, *, rgb_channels: int, rgb_tokens: int, tactile_tokens: int,
@@ -68,17 +78,23 @@ def check_batch(batch: Mapping, cfg, *, rgb_channels: int, rgb_tokens: int, tact
     B = batch_size_of(batch)
     _check(batch, "obs/joint_pos", ("B", 6), B)
     _check(batch, "obs/gripper", ("B",), B)
-    _check(batch, "lang_emb", ("B", lang_dim), B)
+    if "lang_emb" in batch or "instruction" not in batch:
+        _check(batch, "lang_emb", ("B", lang_dim), B)
+    else:
+        texts = batch["instruction"]
+        if isinstance(texts, str) or len(texts) != B or not all(isinstance(t, str) for t in texts):
+            raise ValueError(f"batch['instruction'] must be a list of {B} strings")
     D = cfg.tactile_dim
-    if uses_cache(batch):
-        for cam in CAMERAS:
+    for cam in CAMERAS:
+        if rgb_cached(batch):
             _check(batch, f"tokens/{cam}", ("B", rgb_tokens, rgb_channels), B)
+        else:
+            _check(batch, f"obs/{cam}", ("B", None, None, 3), B)
+    if tactile_cached(batch):
         _check(batch, "tokens/tactile_rgb", ("B", sensors, tactile_tokens, D), B)
         if future:
             _check(batch, "tokens/future_tactile_rgb", ("B", sensors, tactile_tokens, D), B)
     else:
-        for cam in CAMERAS:
-            _check(batch, f"obs/{cam}", ("B", None, None, 3), B)
         _check(batch, "obs/tactile_rgb", ("B", sensors, None, None, 3), B)
         if future:
             _check(batch, "future/tactile_rgb", ("B", sensors, None, None, 3), B)

@@ -17,9 +17,10 @@
   folder; instruction embeddings are computed once and cached (memory and disk).
 - Proprioception: a 2-layer MLP (joint angles + gripper opening).
 
-Frozen parts run under ``torch.no_grad`` and stay in eval mode, so their outputs can be cached once
-per frame (`dtlib.models.token_cache`): `RGBEncoder.features` and the ViT's patch tokens are what the
-cache stores; the trainable projection, adapter and pooling run on top.
+Frozen parts run under ``torch.no_grad``, stay in eval mode and, without a weights file, are built
+from fixed seeds (independent of the global RNG), so every policy of a config shares them and their
+outputs can be cached once per frame (`dtlib.models.token_cache`): `RGBEncoder.features` and the
+ViT's patch tokens are what the cache stores; the trainable projection, adapter and pooling run on top.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET18_CHANNELS = (64, 128, 256, 512)  # output channels after layer1..layer4
 MINILM_DIM = 384  # all-MiniLM-L6-v2 sentence-embedding width
+FROZEN_SEED_TACTILE = 1000  # seed of the tactile ViT when no weights file is given (RGB trunks: 0, 1)
 
 
 def rgb_grid_hw(image_hw: tuple[int, int], layers: int) -> tuple[int, int]:
@@ -73,14 +75,16 @@ class RGBEncoder(nn.Module):
     """ResNet-18 trunk (to stage `layers`) + 1×1 projection: images (B, H, W, 3) → tokens (B, G, d)."""
 
     def __init__(self, hidden_dim: int, image_hw: tuple[int, int], layers: int = 2, frozen: bool = True,
-                 weights: str = ""):
+                 weights: str = "", seed: int = 0):
         super().__init__()
         self.image_hw = tuple(int(v) for v in image_hw)
         self.layers = layers
         self.grid_hw = rgb_grid_hw(self.image_hw, layers)
         self.stride = 2 ** (layers + 1)
         self.channels = RESNET18_CHANNELS[layers - 1]
-        net = torchvision.models.resnet18(weights=None)
+        with torch.random.fork_rng():  # the same trunk for every policy built from one config
+            torch.manual_seed(seed)
+            net = torchvision.models.resnet18(weights=None)
         if weights:
             path = Path(weights)
             if not path.is_file():
@@ -204,7 +208,11 @@ class TactileEncoder(nn.Module):
 
     def __init__(self, cfg, sensors: int = 2, vit: ViT | None = None):
         super().__init__()
-        self.vit = vit if vit is not None else from_config(cfg)
+        if vit is None:
+            with torch.random.fork_rng():  # a seeded W_φ until pretrained weights are given
+                torch.manual_seed(FROZEN_SEED_TACTILE)
+                vit = from_config(cfg)
+        self.vit = vit
         if cfg.tactile_weights:
             path = Path(cfg.tactile_weights)
             if not path.is_file():

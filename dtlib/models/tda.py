@@ -122,7 +122,8 @@ class ThinkDreamAct(nn.Module):
             terms["total"] = losses.stage1_loss(terms["action"], terms["kl"], terms["hsa"], train_cfg,
                                                 self.cfg.kl_weight)
         else:
-            terms["world_model"] = losses.world_model_loss(out.dream, out.target)
+            valid = ~torch.as_tensor(batch["future/is_pad"]).bool() if "future/is_pad" in batch else None
+            terms["world_model"] = losses.world_model_loss(out.dream, out.target, valid)
             terms["total"] = losses.stage2_loss(terms["action"], terms["kl"], terms["hsa"], terms["world_model"],
                                                 train_cfg, self.cfg.kl_weight)
         return terms

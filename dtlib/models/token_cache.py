@@ -1,0 +1,158 @@
+"""Frozen-encoder tokens computed once per frame and stored on disk (issue 6; DESIGN §8).
+
+The `cpu` preset cannot afford to run the RGB trunks and the tactile ViT at every training step, and
+does not need to: they are frozen (App. B freezes the ResNets and the V-JEPA ViT). `build_token_cache`
+runs them over every frame of a list of episode files and writes, per episode,
+
+    <stem>.tpv_rgb.npy     (T, G, C)     float16   ResNet trunk features (before the trainable 1×1 projection)
+    <stem>.wrist_rgb.npy   (T, G, C)     float16
+    <stem>.tactile_rgb.npy (T, S, N, D)  float16   ViT patch tokens (before the trainable adapter)
+
+into ``data/cache/tokens/<key>/``, each file written atomically (temporary file + rename), plus
+``manifest.json`` last. The key is a SHA-256 over the encoders' fingerprint (every frozen weight,
+the input sizes) and the episode files (name, size, modification time), so another dataset or
+another encoder checkpoint gets another folder, and an interrupted build resumes where it stopped.
+`TokenCache.attach(batch, files)` adds the ``tokens/…`` keys to a batch of `dtlib.data.EpisodeDataset`
+(using its ``episode`` and ``t`` entries; the future frame is ``min(t+N, T−1)`` like the dataset's).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from dtlib.models.batch import CAMERAS
+
+STREAMS = (*CAMERAS, "tactile_rgb")
+
+
+def encoder_fingerprint(policy) -> str:
+    """SHA-256 over the frozen encoders' weights and input sizes of an `ACTPolicy`."""
+    h = hashlib.sha256()
+    cfg = policy.cfg
+    h.update(repr((cfg.rgb_image_hw, cfg.rgb_layers, cfg.tactile_image_hw, cfg.tactile_patch)).encode())
+    modules = [policy.rgb[cam].trunk for cam in CAMERAS] + [policy.tactile.vit]
+    for module in modules:
+        for name, t in sorted(module.state_dict().items()):
+            h.update(name.encode())
+            h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def dataset_fingerprint(files: Sequence[str | os.PathLike]) -> str:
+    """SHA-256 over the episode files' names, sizes and modification times."""
+    h = hashlib.sha256()
+    for f in files:
+        st = Path(f).stat()
+        h.update(f"{Path(f).name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def cache_dir_for(files: Sequence[str | os.PathLike], policy, root: Path | None = None) -> Path:
+    """The cache folder of (these episode files, these encoders)."""
+    from dtlib.paths import data_root
+
+    root = Path(root) if root is not None else data_root() / "cache" / "tokens"
+    key = hashlib.sha256((encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()).hexdigest()[:24]
+    return root / key
+
+
+def _save_atomic(path: Path, array: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.save(fh, array)
+    os.replace(tmp, path)
+
+
+def _stem(path: str | os.PathLike) -> str:
+    p = Path(path)
+    return f"{p.parent.name}__{p.stem}"
+
+
+@torch.no_grad()
+def episode_tokens(policy, path: str | os.PathLike, batch_size: int = 32) -> dict[str, np.ndarray]:
+    """Frozen features of every frame of one episode file: {stream: float16 array}."""
+    from dtlib.episode import open_episode
+
+    out: dict[str, list[np.ndarray]] = {s: [] for s in STREAMS}
+    with open_episode(path) as ep:
+        T = ep.steps
+        for t0 in range(0, T, batch_size):
+            sl = slice(t0, min(T, t0 + batch_size))
+            for cam in CAMERAS:
+                out[cam].append(policy.rgb[cam].features(ep.read(f"obs/{cam}", sl), f"obs/{cam}").numpy())
+            out["tactile_rgb"].append(policy.tactile.patch_tokens(ep.read("obs/tactile_rgb", sl)).numpy())
+    return {k: np.concatenate(v).astype(np.float16) for k, v in out.items()}
+
+
+def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | None = None,
+                      batch_size: int = 32, progress: bool = True) -> Path:
+    """Compute (or resume) the token cache of `files` for `policy`'s frozen encoders; returns its folder."""
+    files = [Path(f) for f in files]
+    if not files:
+        raise ValueError("files must list at least one episode file")
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(f"episode files not found: {missing[:3]}")
+    folder = cache_dir_for(files, policy, root)
+    if (folder / "manifest.json").is_file():
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    was_training = policy.training
+    policy.eval()
+    try:
+        for f in tqdm(files, desc="token cache", disable=not progress):
+            if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in STREAMS):
+                continue
+            for stream, arr in episode_tokens(policy, f, batch_size).items():
+                _save_atomic(folder / f"{_stem(f)}.{stream}.npy", arr)
+    finally:
+        policy.train(was_training)
+    manifest = {"files": [str(f) for f in files], "streams": list(STREAMS), "encoders": encoder_fingerprint(policy)}
+    tmp = folder / f".manifest.json.tmp{os.getpid()}"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, folder / "manifest.json")
+    return folder
+
+
+class TokenCache:
+    """Read-only view of a built cache folder (memory-mapped arrays)."""
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        manifest = self.folder / "manifest.json"
+        if not manifest.is_file():
+            raise ValueError(f"token cache {self.folder} is incomplete (no manifest.json); rebuild it")
+        self.manifest = json.loads(manifest.read_text())
+        self._arrays: dict[tuple[str, str], np.ndarray] = {}
+
+    def episode(self, path: str | os.PathLike, stream: str) -> np.ndarray:
+        key = (_stem(path), stream)
+        if key not in self._arrays:
+            f = self.folder / f"{key[0]}.{stream}.npy"
+            if not f.is_file():
+                raise ValueError(f"token cache {self.folder} has no {stream} tokens for episode {path}")
+            self._arrays[key] = np.load(f, mmap_mode="r")
+        return self._arrays[key]
+
+    def attach(self, batch: Mapping, files: Sequence[str | os.PathLike], dream_horizon: int | None = None) -> dict:
+        """A copy of `batch` with ``tokens/…`` keys for its (episode, t), images dropped."""
+        eps = torch.as_tensor(batch["episode"]).tolist()
+        ts = torch.as_tensor(batch["t"]).tolist()
+        out = {k: v for k, v in batch.items() if k not in ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb",
+                                                             "future/tactile_rgb")}
+        for stream in STREAMS:
+            arrs = [self.episode(files[e], stream) for e in eps]
+            out[f"tokens/{stream}"] = torch.from_numpy(np.stack([a[t] for a, t in zip(arrs, ts, strict=True)])
+                                                       .astype(np.float32))
+            if stream == "tactile_rgb" and dream_horizon is not None:
+                fut = [a[min(t + dream_horizon, len(a) - 1)] for a, t in zip(arrs, ts, strict=True)]
+                out["tokens/future_tactile_rgb"] = torch.from_numpy(np.stack(fut).astype(np.float32))
+        return out
