@@ -132,11 +132,15 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
 
 
-def world_model_loss(dream: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L_W: squared error of the dream to the stop-gradient target, mean over dims and batch."""
-    if dream.shape != target.shape:
-        raise ValueError(f"dream and target must have the same shape, got {tuple(dream.shape)}, {tuple(target.shape)}")
-    return (dream - target.detach()).pow(2).mean()
+def world_model_loss(dream: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """L_W: squared error of the dream (B, Z) to the stop-gradient target, mean over dims and valid rows."""
+    if dream.shape != target.shape or dream.ndim != 2:
+        raise ValueError(f"dream and target must both be (B, Z), got {tuple(dream.shape)}, {tuple(target.shape)}")
+    per = (dream - target.detach()).pow(2).mean(1)
+    if valid is None:
+        return per.mean()
+    w = valid.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp_min(1.0)
 
 
 def stage1_loss(l_action: torch.Tensor, l_kl: torch.Tensor, l_hsa: torch.Tensor, train_cfg,
