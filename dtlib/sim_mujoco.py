@@ -1,0 +1,319 @@
+"""The MuJoCo digital twin: `MujocoBackend` implements `dtlib.tasks.SimBackend` (§4.1, App. A).
+
+One compiled model per task variant (built by `dtlib.mjcf.build_mjcf` from the engine-agnostic
+`dtlib.tasks` objects) with its renderers, cached for the life of the backend.
+
+Stepping: the paper's reference is physics 1/60 s with 2 substeps at 30 Hz control. Tight-tolerance
+contact (0.4–0.8 mm clearances, a friction grasp) needs a finer MuJoCo timestep: the default
+`MjcfOptions.timestep` is 1/240 s, i.e. 8 MuJoCo steps per 30 Hz control step (recorded in every
+episode's ``physics_dt`` attribute). The arm's joint targets are interpolated linearly over the
+substeps of a control step; pushes (`dtlib.tasks.Push`) are applied as constant external forces.
+
+Observations (`observe`): TPV and wrist RGB (``mujoco.Renderer``, EGL, cheap visual quality),
+per-finger indentation maps from an orthographic depth render looking out of each pad (only scene
+and object geom groups visible, so the pad and fingers never occlude), the shear field, and the
+normal force on each pad.
+
+Indentation (mm, ≥ 0): ``clip(TACTILE_CAM_BACK − depth, 0, GEL_THICKNESS)`` — the object's depth
+below the undeformed gel surface. Pixel (i, j) of a ``h × w`` map is the sensor-frame point
+``x = (j + ½ − w/2)·s``, ``y = (i + ½ − h/2)·s`` with ``s = GEL_FIELD[0] / h`` (x along the finger
+towards the tip, y across it).
+
+Shear (mm, sensor x, y): the gel sticks to the object where they touch, so the gel surface at a
+contact pixel has moved with the object's material point since contact began:
+``shear(p) = p − T_s_o(t₀) · T_s_o(t)⁻¹ · p`` (tangential part), zero outside the contact.
+The reference ``t₀`` is the start of the episode (after the grasp settled) or the first step of a
+new contact.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from dtlib import kinematics as kin
+from dtlib import mjcf
+from dtlib.tasks import (
+    TOOL_DOWN,
+    EpisodeSpec,
+    TaskVariant,
+    fixture_transform,
+    grasp_transform,
+    occluder_pose,
+    rot_z,
+    transform,
+)
+
+SETTLE_TIME = 0.25  # s of physics after placing the grasped object, before the first observation
+
+
+def _pose7(T: np.ndarray) -> np.ndarray:
+    return np.r_[T[:3, 3], mjcf.mat_to_quat(T[:3, :3])]
+
+
+class MujocoBackend:
+    """MuJoCo twin of the four tasks (see module docstring)."""
+
+    engine = "mujoco"
+
+    def __init__(self, image_hw: tuple[int, int] = (72, 128), tactile_hw: tuple[int, int] = (120, 160),
+                 control_hz: float = 30.0, options: mjcf.MjcfOptions | None = None, render: bool = True):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import mujoco
+
+        self._mj = mujoco
+        self.image_hw = tuple(image_hw)
+        self.tactile_hw = tuple(tactile_hw)
+        self.options = options or mjcf.MjcfOptions()
+        self.physics_dt = float(self.options.timestep)
+        if control_hz <= 0:
+            raise ValueError(f"control_hz must be positive, got {control_hz}")
+        self.control_hz = float(control_hz)
+        self.substeps = max(1, int(round(1.0 / (self.control_hz * self.physics_dt))))
+        self.render_enabled = render
+        self._cache: dict[tuple[str, str], dict] = {}
+        self.spec: EpisodeSpec | None = None
+        h, w = self.tactile_hw
+        s = kin.GEL_FIELD[0] / h
+        xs = (np.arange(w) + 0.5 - w / 2) * s
+        ys = (np.arange(h) + 0.5 - h / 2) * s
+        gx, gy = np.meshgrid(xs, ys)
+        self._grid = np.stack([gx, gy, np.zeros_like(gx), np.ones_like(gx)], -1)  # (h, w, 4) sensor frame
+
+    # -------------------------------------------------------------------------------- building
+    def model_for(self, variant: TaskVariant) -> dict:
+        """The compiled model, data and renderers of `variant` (built once)."""
+        key = (variant.task, variant.name)
+        if key in self._cache:
+            return self._cache[key]
+        mj = self._mj
+        xml = mjcf.build_mjcf((variant.held, variant.fixture), self.image_hw, self.tactile_hw, self.options)
+        model = mj.MjModel.from_xml_string(xml)
+        entry = {"model": model, "data": mj.MjData(model), "scratch": mj.MjData(model), "variant": variant}
+        name = lambda kind, n: mj.mj_name2id(model, kind, n)  # noqa: E731
+        entry["flange_site"] = name(mj.mjtObj.mjOBJ_SITE, "flange")
+        entry["gel_sites"] = [name(mj.mjtObj.mjOBJ_SITE, f"gel_{s}") for s in kin.SENSOR_SIDES]
+        entry["pad_geoms"] = [name(mj.mjtObj.mjOBJ_GEOM, f"pad_{s}") for s in kin.SENSOR_SIDES]
+        entry["finger_geoms"] = [name(mj.mjtObj.mjOBJ_GEOM, f"finger_{s}") for s in kin.SENSOR_SIDES]
+        entry["finger_qpos"] = [model.jnt_qposadr[name(mj.mjtObj.mjOBJ_JOINT, f"finger_{s}")] for s in kin.SENSOR_SIDES]
+        bodies = {}
+        for obj in (variant.held, variant.fixture):
+            bid = name(mj.mjtObj.mjOBJ_BODY, obj.name)
+            geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == bid]
+            entry_obj = {"body": bid, "geoms": geoms, "free": obj.free}
+            if obj.free:
+                jid = model.body_jntadr[bid]
+                entry_obj["qpos"], entry_obj["dof"] = model.jnt_qposadr[jid], model.jnt_dofadr[jid]
+            else:
+                entry_obj["mocap"] = model.body_mocapid[bid]
+            bodies[obj.name] = entry_obj
+        entry["bodies"] = bodies
+        entry["occluder"] = model.body_mocapid[name(mj.mjtObj.mjOBJ_BODY, "occluder")]
+        if True:  # renderers are built once per model; `render_enabled` only switches observe()
+            entry["rgb"] = mj.Renderer(model, *self.image_hw)
+            entry["tac"] = mj.Renderer(model, *self.tactile_hw)
+            entry["tac"].enable_depth_rendering()
+            opt_tpv, opt_wrist, opt_tac = mj.MjvOption(), mj.MjvOption(), mj.MjvOption()
+            for opt, groups in ((opt_tpv, (0, 1, 2, 5)), (opt_wrist, (0, 1, 2)), (opt_tac, (0, 2))):
+                opt.geomgroup[:] = [1 if g in groups else 0 for g in range(6)]
+                opt.sitegroup[:] = 0
+            entry["opts"] = (opt_tpv, opt_wrist, opt_tac)
+            entry["cams"] = [name(mj.mjtObj.mjOBJ_CAMERA, c) for c in ("tpv", "wrist", "tac_left", "tac_right")]
+        self._cache[key] = entry
+        return entry
+
+    # -------------------------------------------------------------------------------- SimBackend
+    def reset(self, spec: EpisodeSpec) -> None:
+        """Pose the scene for `spec`, place the held object in the closed gripper and let it settle."""
+        from dtlib.expert import solve_ik
+
+        mj = self._mj
+        e = self.model_for(spec.variant)
+        self.spec, self._e = spec, e
+        m, d = e["model"], e["data"]
+        mj.mj_resetData(m, d)
+        v = spec.variant
+        for obj in (v.held, v.fixture):
+            m.geom_friction[e["bodies"][obj.name]["geoms"], 0] = spec.object_friction
+        m.geom_friction[e["pad_geoms"], 0] = spec.pad_friction
+        m.geom_friction[e["finger_geoms"], 0] = spec.pad_friction
+        T_fix = fixture_transform(spec)
+        self._place(v.fixture.name, T_fix)
+        d.mocap_pos[e["occluder"]] = occluder_pose(spec)[:3, 3]
+        yaw = spec.fixture_yaw + spec.start_yaw
+        T_start = transform(rot_z(yaw) @ TOOL_DOWN, spec.start_flange)
+        q, ok, _ = solve_ik(self, T_start, kin.NOVA2_HOME)
+        if not ok:
+            raise RuntimeError(f"start pose of seed {spec.seed} is unreachable")
+        d.qpos[:6] = q
+        d.ctrl[:6] = q
+        half = v.grip_width / 2 - mjcf.GEL_RECESS + 0.0002
+        for adr in e["finger_qpos"]:
+            d.qpos[adr] = half
+        d.ctrl[6:8] = 0.0
+        self._place(v.held.name, kin.forward_kinematics(q) @ grasp_transform(v, spec.in_hand))
+        mj.mj_forward(m, d)
+        for _ in range(int(round(SETTLE_TIME / self.physics_dt))):
+            mj.mj_step(m, d)
+        mj.mj_forward(m, d)
+        self._q_cmd = d.qpos[:6].copy()
+        self._shear_ref: list[np.ndarray | None] = [None, None]
+        self._contact_prev = [False, False]
+        self._init_shear = True
+
+    def _place(self, name: str, T: np.ndarray) -> None:
+        e, d = self._e, self._e["data"]
+        b = e["bodies"][name]
+        if b["free"]:
+            d.qpos[b["qpos"]:b["qpos"] + 7] = _pose7(T)
+            d.qvel[b["dof"]:b["dof"] + 6] = 0.0
+        else:
+            d.mocap_pos[b["mocap"]] = T[:3, 3]
+            d.mocap_quat[b["mocap"]] = mjcf.mat_to_quat(T[:3, :3])
+
+    def joint_pos(self) -> np.ndarray:
+        return self._e["data"].qpos[:6].copy()
+
+    def _site_pose(self, d, sid: int) -> np.ndarray:
+        return transform(d.site_xmat[sid].reshape(3, 3), d.site_xpos[sid])
+
+    def flange_pose(self) -> np.ndarray:
+        return self._site_pose(self._e["data"], self._e["flange_site"])
+
+    def sensor_poses(self) -> np.ndarray:
+        """``T_base_sensor`` of both gel sites, (2, 4, 4)."""
+        d = self._e["data"]
+        return np.stack([self._site_pose(d, s) for s in self._e["gel_sites"]])
+
+    def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mj, e = self._mj, self._e if self.spec is not None else None
+        if e is None:
+            raise RuntimeError("reset the backend before asking for a Jacobian")
+        m, s = e["model"], e["scratch"]
+        s.qpos[:6] = q
+        mj.mj_kinematics(m, s)
+        mj.mj_comPos(m, s)
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mj.mj_jacSite(m, s, jacp, jacr, e["flange_site"])
+        return self._site_pose(s, e["flange_site"]), np.vstack([jacp[:, :6], jacr[:, :6]])
+
+    def gripper_opening(self) -> float:
+        d = self._e["data"]
+        return float(sum(d.qpos[a] for a in self._e["finger_qpos"]))
+
+    def object_pose(self, name: str) -> np.ndarray:
+        e, d = self._e, self._e["data"]
+        if name not in e["bodies"]:
+            raise ValueError(f"object must be one of {sorted(e['bodies'])}, got {name!r}")
+        bid = e["bodies"][name]["body"]
+        return transform(d.xmat[bid].reshape(3, 3), d.xpos[bid])
+
+    def _contact_normal_sum(self, geoms_a: set[int], geoms_b: set[int]) -> float:
+        mj, e = self._mj, self._e
+        m, d = e["model"], e["data"]
+        total, f6 = 0.0, np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if (c.geom1 in geoms_a and c.geom2 in geoms_b) or (c.geom2 in geoms_a and c.geom1 in geoms_b):
+                mj.mj_contactForce(m, d, i, f6)
+                total += abs(f6[0])
+        return total
+
+    def pad_forces(self) -> np.ndarray:
+        """Normal force (N) on each gel pad from anything it touches, (2,)."""
+        e = self._e
+        others = set(range(e["model"].ngeom))
+        return np.array([self._contact_normal_sum({g}, others - {g}) for g in e["pad_geoms"]])
+
+    def support_force(self) -> float:
+        e, v = self._e, self.spec.variant
+        held, fixture = e["bodies"][v.held.name]["geoms"], e["bodies"][v.fixture.name]["geoms"]
+        return self._contact_normal_sum(set(held), set(fixture))
+
+    def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
+        mj, e = self._mj, self._e
+        m, d = e["model"], e["data"]
+        q_target = np.asarray(q_target, dtype=float)
+        if q_target.shape != (6,) or not np.isfinite(q_target).all():
+            raise ValueError(f"q_target must be 6 finite joint angles, got {q_target}")
+        opening = float(np.clip(opening_target, 0.0, kin.GRIPPER_MAX_OPENING))
+        d.xfrc_applied[:] = 0.0
+        for push in self.spec.pushes:
+            if push.start <= step_index < push.start + push.steps:
+                d.xfrc_applied[e["bodies"][push.body]["body"], :3] = push.force
+        d.ctrl[6:8] = opening / 2
+        q0 = self._q_cmd
+        for k in range(1, self.substeps + 1):
+            d.ctrl[:6] = q0 + (q_target - q0) * (k / self.substeps)
+            mj.mj_step(m, d)
+        self._q_cmd = q_target.copy()
+        d.xfrc_applied[:] = 0.0
+        mj.mj_forward(m, d)  # derived quantities (poses, cameras, contacts) of the state after the step
+
+    # -------------------------------------------------------------------------------- observations
+    def render_rgb(self) -> tuple[np.ndarray, np.ndarray]:
+        """TPV and wrist RGB, each (H, W, 3) uint8."""
+        e = self._e
+        r, d = e["rgb"], e["data"]
+        out = []
+        for cam, opt in zip(e["cams"][:2], e["opts"][:2], strict=True):
+            r.update_scene(d, cam, opt)
+            out.append(r.render().copy())
+        return out[0], out[1]
+
+    def render_indentation(self) -> np.ndarray:
+        """Indentation maps of both pads, (2, h, w) float32, mm."""
+        e = self._e
+        r, d = e["tac"], e["data"]
+        maps = []
+        for cam in e["cams"][2:]:
+            r.update_scene(d, cam, e["opts"][2])
+            depth = r.render()
+            maps.append(np.clip(mjcf.TACTILE_CAM_BACK - depth, 0.0, kin.GEL_THICKNESS) * 1000.0)
+        return np.stack(maps).astype(np.float32)
+
+    def shear_field(self, indentation: np.ndarray) -> np.ndarray:
+        """Shear of both gels, (2, h, w, 2) float32, mm (see module docstring)."""
+        held = self.object_pose(self.spec.variant.held.name)
+        sensors = self.sensor_poses()
+        out = np.zeros(indentation.shape + (2,), dtype=np.float32)
+        for k in range(2):
+            contact = indentation[k] > 0
+            T_s_o = np.linalg.inv(sensors[k]) @ held
+            if not contact.any():
+                self._shear_ref[k] = None
+                continue
+            if self._shear_ref[k] is None or self._init_shear:
+                self._shear_ref[k] = T_s_o
+            M = self._shear_ref[k] @ np.linalg.inv(T_s_o)
+            p0 = self._grid @ M.T
+            disp = (self._grid[..., :2] - p0[..., :2]) * 1000.0
+            out[k][contact] = disp[contact]
+        self._init_shear = False
+        return out
+
+    def observe(self) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        if self.render_enabled:
+            obs["tpv_rgb"], obs["wrist_rgb"] = self.render_rgb()
+            depth = self.render_indentation()
+            obs["tactile_depth"] = depth
+            obs["tactile_shear"] = self.shear_field(depth)
+        obs["contact_force"] = self.pad_forces().astype(np.float32)
+        return obs
+
+    def close(self) -> None:
+        """Free the renderers (GL contexts)."""
+        for e in self._cache.values():
+            for key in ("rgb", "tac"):
+                if key in e:
+                    e[key].close()
+        self._cache.clear()
+
+
+def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Rotation angle (rad) of ``R1ᵀ R2``."""
+    c = (np.trace(R1.T @ R2) - 1) / 2
+    return float(math.acos(np.clip(c, -1.0, 1.0)))

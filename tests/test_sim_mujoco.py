@@ -1,0 +1,175 @@
+"""The MuJoCo twin against independent references: DH kinematics, camera projection, gel geometry."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dtlib import kinematics as kin
+from dtlib import mjcf
+from dtlib.camera import tpv_camera, wrist_camera
+from dtlib.config import get_preset
+from dtlib.rollout import get_backend
+from dtlib.tasks import inv, sample_episode
+
+
+@pytest.fixture(scope="module")
+def bare():
+    model = mujoco.MjModel.from_xml_string(mjcf.build_mjcf())
+    return model, mujoco.MjData(model)
+
+
+def _site(model, data, name):
+    sid = model.site(name).id
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = data.site_xmat[sid].reshape(3, 3), data.site_xpos[sid]
+    return T
+
+
+@settings(max_examples=60, deadline=None)
+@given(q=st.lists(st.floats(-math.pi, math.pi), min_size=6, max_size=6),
+       opening=st.floats(0.0, kin.GRIPPER_MAX_OPENING))
+def test_mujoco_poses_match_dh_kinematics(bare, q, opening):
+    model, data = bare
+    q = np.array(q)
+    data.qpos[:6] = q
+    for side in kin.SENSOR_SIDES:
+        data.qpos[model.joint(f"finger_{side}").qposadr[0]] = opening / 2
+    mujoco.mj_kinematics(model, data)
+    np.testing.assert_allclose(_site(model, data, "flange"), kin.forward_kinematics(q), atol=1e-9)
+    for side in kin.SENSOR_SIDES:
+        np.testing.assert_allclose(_site(model, data, f"gel_{side}"), kin.sensor_pose(q, side, opening), atol=1e-9)
+
+
+def test_link_frames_follow_the_dh_chain(bare):
+    model, data = bare
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-3, 3, 6)
+    data.qpos[:6] = q
+    mujoco.mj_kinematics(model, data)
+    ours = kin.link_poses(q)
+    for i in range(1, 6):  # body link{i} sits at DH frame i with the hinge's own rotation Rz(q_i)
+        bid = model.body(f"link{i}").id
+        expected = ours[i - 1] @ np.array([[math.cos(q[i]), -math.sin(q[i]), 0, 0],
+                                           [math.sin(q[i]), math.cos(q[i]), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        np.testing.assert_allclose(data.xpos[bid], expected[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(data.xmat[bid].reshape(3, 3), expected[:3, :3], atol=1e-9)
+
+
+def _ball_scene(hw):
+    xml = mjcf.build_mjcf(image_hw=hw).replace(
+        "</worldbody>",
+        '<body name="ball" mocap="true" pos="0.5 -0.4 0.02"><geom type="sphere" size="0.008" material="flat" '
+        'contype="0" conaffinity="0"/></body></worldbody>').replace(
+        "<worldbody>", '<asset><material name="flat" rgba="1 0 0 1" emission="1" specular="0"/></asset><worldbody>')
+    model = mujoco.MjModel.from_xml_string(xml)
+    return model, mujoco.MjData(model)
+
+
+def _red_centroid(img):
+    img = img.astype(int)
+    red = (img[..., 0] > 150) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    ii, jj = np.nonzero(red)
+    assert len(ii) > 3, f"marker not visible ({len(ii)} px)"
+    return np.array([jj.mean(), ii.mean()])
+
+
+def test_rendered_cameras_match_camera_projection():
+    H, W = 360, 640
+    model, data = _ball_scene((H, W))
+    data.qpos[:6] = kin.NOVA2_HOME
+    renderer = mujoco.Renderer(model, H, W)
+    T_ee = kin.forward_kinematics(kin.NOVA2_HOME)
+    cases = [("tpv", tpv_camera(W, H), np.array(P)) for P in [(0.5, -0.4, 0.02), (0.9, -0.2, 0.05), (0.3, -0.7, 0.0)]]
+    wrist = wrist_camera(T_ee, W, H)
+    flange_points = [(-0.07, 0.08, 0.22), (-0.03, -0.06, 0.27)]  # clear of the fingers, above the table
+    cases += [("wrist", wrist, T_ee[:3, :3] @ np.array(p) + T_ee[:3, 3]) for p in flange_points]
+    for cam, camera, P in cases:
+        data.mocap_pos[model.body("ball").mocapid[0]] = P
+        mujoco.mj_forward(model, data)
+        renderer.update_scene(data, cam)
+        img = renderer.render()
+        uv = _red_centroid(img)
+        expected, _ = camera.project(P)
+        assert np.abs(uv - expected).max() < 0.6, (cam, uv, expected)
+    renderer.close()
+
+
+def test_home_pose_and_fixtures_lie_in_the_tpv_image():
+    cam = tpv_camera(128, 72)
+    for seed in range(20):
+        for task in ("peg_in_hole", "tool_stabilization"):
+            spec = sample_episode(task, seed)
+            uv, depth = cam.project(np.array(spec.fixture_pos))
+            assert depth > 0 and cam.in_image(uv)
+    uv, _ = cam.project(kin.forward_kinematics(kin.NOVA2_HOME)[:3, 3])
+    assert cam.in_image(uv)
+
+
+@pytest.fixture(scope="module")
+def backend():
+    preset = get_preset("smoke")
+    return get_backend("mujoco", preset)
+
+
+def test_indentation_map_puts_a_pressed_peg_at_its_sensor_line(backend):
+    spec = sample_episode("peg_in_hole", 0)
+    assert spec.variant.name == "round"
+    backend.reset(spec)
+    e = backend.model_for(spec.variant)
+    m, d = e["model"], e["data"]
+    for adr in e["finger_qpos"]:  # open wide, then lay the peg's side `sink` deep into the left gel
+        d.qpos[adr] = 0.03
+    mujoco.mj_forward(m, d)
+    T_s = backend.sensor_poses()[0]
+    y0, sink = -0.003, 0.0005
+    r = spec.variant.grip_width / 2
+    R = T_s[:3, :3] @ np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]])  # peg x, y, z = sensor y, z, x
+    centre = T_s[:3, :3] @ np.array([0.0, y0, r - sink]) + T_s[:3, 3]
+    T_peg = np.eye(4)
+    T_peg[:3, :3] = R
+    T_peg[:3, 3] = centre - R[:, 2] * spec.variant.held.shapes[0].size[1]  # origin at the peg tip
+    backend._place(spec.variant.held.name, T_peg)
+    mujoco.mj_forward(m, d)
+    depth = backend.render_indentation()
+    h, w = depth.shape[1:]
+    s = kin.GEL_FIELD[0] / h
+    y = (np.arange(h) + 0.5 - h / 2) * s
+    # independent reference: a cylinder of radius r sunk `sink` into a plane
+    expected = np.clip(sink - (r - np.sqrt(np.clip(r * r - (y - y0) ** 2, 0, None))), 0, None) * 1000
+    np.testing.assert_allclose(depth[0].mean(axis=1), expected, atol=0.02)
+    assert depth[1].max() == 0.0  # nothing touches the right gel
+
+
+def test_grasp_holds_through_an_insertion():
+    """DESIGN §9: elliptic cones + impratio + noslip keep the in-hand pose through the whole insertion."""
+    from dtlib.expert import Expert, solve_ik
+
+    be = get_backend("mujoco", get_preset("smoke"))
+    be.render_enabled = False
+    spec = sample_episode("peg_in_hole", 1)
+    be.reset(spec)
+    expert = Expert(be, spec)
+    start = inv(be.flange_pose()) @ be.object_pose("peg")
+    drift, inserted = 0.0, False
+    for t, (T_cmd, opening) in enumerate(expert.plan()):
+        if expert.phase in ("release", "retreat"):
+            break
+        q, ok, _ = solve_ik(be, T_cmd, be.joint_pos())
+        assert ok
+        be.step(q, opening, t)
+        now = inv(be.flange_pose()) @ be.object_pose("peg")
+        push = any(p.start <= t < p.start + p.steps + 3 for p in spec.pushes)
+        if not push and expert.phase == "insert":
+            drift = max(drift, float(np.linalg.norm(now[:3, 3] - start[:3, 3])))
+        if expert.phase != "insert":
+            start = now
+        inserted = inserted or expert.phase == "insert"
+    be.render_enabled = True
+    assert inserted
+    assert drift < 0.0005  # < 0.5 mm of in-hand motion while the peg goes into the 0.4 mm-per-side hole
