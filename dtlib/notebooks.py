@@ -26,7 +26,8 @@ def _read_py(py_path: Path):
     nb = jupytext.read(py_path, fmt="py:percent")
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nb.metadata["jupytext"] = {"formats": "ipynb,py:percent"}
-    for cell in nb.cells:
+    for i, cell in enumerate(nb.cells):
+        cell["id"] = f"cell-{i:03d}"  # deterministic ids: re-syncing an unchanged notebook changes nothing
         if cell.cell_type == "code":
             cell.outputs = []
             cell.execution_count = None
