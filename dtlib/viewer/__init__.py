@@ -12,10 +12,20 @@ Modules: `mjscene` (generic MjModel → viser geoms), `chunks` (Δ-pose chunks �
 when the simulator's are not available), `cli`.
 """
 
-from dtlib.viewer.app import ViewerHandle, draw_boxes, load_episode, serve_forever, start_viewer
-from dtlib.viewer.browser import coloured_fraction, find_chromium, screenshot
-from dtlib.viewer.chunks import TDAChunks, integrate_chunk
+from dtlib.viewer.app import (
+    ViewerHandle,
+    camera_url,
+    demo_episode,
+    draw_boxes,
+    free_port,
+    load_episode,
+    serve_forever,
+    start_viewer,
+)
+from dtlib.viewer.browser import coloured_fraction, find_chromium, screenshot, screenshots
+from dtlib.viewer.chunks import TDAChunks, integrate_chunk, synthetic_tda
 from dtlib.viewer.cli import add_cli
 
-__all__ = ["TDAChunks", "ViewerHandle", "add_cli", "coloured_fraction", "draw_boxes", "find_chromium",
-           "integrate_chunk", "load_episode", "screenshot", "serve_forever", "start_viewer"]
+__all__ = ["TDAChunks", "ViewerHandle", "add_cli", "camera_url", "coloured_fraction", "demo_episode", "draw_boxes",
+           "find_chromium", "free_port", "integrate_chunk", "load_episode", "screenshot", "screenshots",
+           "serve_forever", "start_viewer", "synthetic_tda"]

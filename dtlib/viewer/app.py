@@ -213,10 +213,10 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
     mj = MujocoLayer(server, scene_model.model, root="/scene", groups=scene_model.groups)
     tpv = tpv_camera(int(W), int(H))
     fov = 2 * math.atan2(H / 2, tpv.K[1, 1])
-    frustum = dict(fov=fov, aspect=W / H, scale=0.12, thickness=0.004, format="jpeg", jpeg_quality=90)
-    nodes["tpv"] = scene.add_camera_frustum("/cameras/tpv", color=(40, 40, 40), **frustum,
+    frustum = dict(fov=fov, aspect=W / H, format="jpeg", jpeg_quality=90, color=(40, 40, 40))
+    nodes["tpv"] = scene.add_camera_frustum("/cameras/tpv", scale=0.15, thickness=0.004, **frustum,
                                             **_pose_kwargs(tpv.T_base_cam))
-    nodes["wrist"] = scene.add_camera_frustum("/cameras/wrist", color=(40, 40, 40), **frustum)
+    nodes["wrist"] = scene.add_camera_frustum("/cameras/wrist", scale=0.06, thickness=0.002, **frustum)
     nodes["base_frame"] = scene.add_frame("/frames/base", axes_length=0.1, axes_radius=0.004)
     nodes["flange"] = scene.add_frame("/frames/flange", axes_length=0.05, axes_radius=0.002)
     gh, gw = kin.GEL_FIELD
@@ -347,6 +347,39 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
     thread = threading.Thread(target=player, name="dtlib-viewer-player", daemon=True)
     thread.start()
     handle._threads.append(thread)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port that is free on `host` right now (the OS picks it)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def camera_url(url: str, position: tuple[float, float, float], look_at: tuple[float, float, float]) -> str:
+    """`url` with viser's initial-camera parameters (world coordinates, m): a fixed view for figures."""
+    fmt = lambda v: ",".join(f"{float(x):.4f}" for x in v)  # noqa: E731
+    return f"{url}/?initialCameraPosition={fmt(position)}&initialCameraLookAt={fmt(look_at)}"
+
+
+def demo_episode(preset, task: str = "peg_in_hole", seed: int = 0) -> tuple[tuple[dict, dict], str]:
+    """An episode to show: the expert's rollout when `dtlib.rollout` exists, else the synthetic one.
+
+    Returns ``((arrays, attrs), what)`` with `what` saying which of the two it is.
+    """
+    try:
+        from dtlib.rollout import run_expert_episode
+    except ImportError:
+        from dtlib.viewer.standin import synthetic_episode
+
+        return synthetic_episode(preset, steps=48, seed=seed, task=task), "synthetic (dtlib.rollout missing)"
+    for attempt in range(seed, seed + 10):
+        arrays, meta = run_expert_episode(task, attempt, preset, engine="mujoco")
+        if arrays is not None:
+            return (arrays, meta), f"expert rollout, seed {attempt}"
+    raise RuntimeError(f"the expert failed on {task} for seeds {seed}..{seed + 9}")
 
 
 def serve_forever(handle: ViewerHandle, seconds: float | None = None) -> None:

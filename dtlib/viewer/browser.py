@@ -44,7 +44,7 @@ class Screenshot:
     image: np.ndarray  # (H, W, 3) uint8 RGB of the whole page
     canvas_box: tuple[int, int, int, int]  # (x, y, width, height) of the WebGL canvas in the page, px
     page_text: str  # visible text of the page (the GUI panel)
-    seconds: float  # wall time from launch to shot
+    seconds: float  # wall time from browser launch (first shot) or the previous shot to this one
 
 
 def screenshot(url: str, path: str | os.PathLike, wait_s: float = 2.0, size: tuple[int, int] = (1100, 700),
@@ -55,39 +55,76 @@ def screenshot(url: str, path: str | os.PathLike, wait_s: float = 2.0, size: tup
     then `wait_s` more for the scene to draw. `hide_gui` hides viser's control panel (for figures).
     Raises RuntimeError when no Chromium exists, TimeoutError when the page does not come up.
     """
-    from PIL import Image
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+    return screenshots([(url, path, hide_gui)], wait_s, size, wait_text, timeout_s)[0]
+
+
+def screenshots(shots: list[tuple[str, str | os.PathLike, bool]], wait_s: float = 2.0,
+                size: tuple[int, int] = (1100, 700), wait_text: str | None = None,
+                timeout_s: float = 45.0) -> list[Screenshot]:
+    """Several `(url, path, hide_gui)` shots from one browser launch (see `screenshot`).
+
+    Inside a running asyncio loop (a Jupyter kernel) the browser is driven from a worker thread,
+    since Playwright's sync API refuses to run on a thread that has a loop.
+    """
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    args = (list(shots), wait_s, size, wait_text, timeout_s)
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return _screenshots(*args)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(_screenshots, *args).result(timeout=len(shots) * (4 * timeout_s + wait_s))
+
+
+def _screenshots(shots: list, wait_s: float, size: tuple[int, int], wait_text: str | None,
+                 timeout_s: float) -> list[Screenshot]:
     from playwright.sync_api import sync_playwright
 
     exe = find_chromium()
     if exe is None:
         raise RuntimeError("no Chromium found (install Debian's `chromium` or set DTLIB_CHROMIUM)")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.monotonic()
     ms = int(1000 * timeout_s)
+    out = []
     with sync_playwright() as p:
+        t0 = time.monotonic()
         browser = p.chromium.launch(executable_path=exe, args=list(CHROMIUM_ARGS), headless=True, timeout=ms)
         try:
-            page = browser.new_page(viewport={"width": int(size[0]), "height": int(size[1])})
-            page.set_default_timeout(ms)
-            try:
-                page.goto(url, wait_until="load")
-                page.add_style_tag(content=HIDE_NOTIFICATIONS_CSS)
-                canvas = page.wait_for_selector("canvas", state="visible")
-                if wait_text is not None:
-                    page.get_by_text(wait_text, exact=False).first.wait_for(state="visible")
-            except PlaywrightTimeout as err:
-                raise TimeoutError(f"viewer at {url} did not come up within {timeout_s} s: {err}") from err
-            if hide_gui:
-                page.add_style_tag(content=".mantine-Paper-root, .mantine-Notifications-root "
-                                           "{ visibility: hidden !important; }")
-            page.wait_for_timeout(int(1000 * wait_s))
-            page.screenshot(path=str(path), timeout=ms)
-            bb = canvas.bounding_box() or {"x": 0, "y": 0, "width": size[0], "height": size[1]}
-            text = page.inner_text("body")
+            for url, path, hide_gui in shots:
+                out.append(_shoot(browser, url, Path(path), wait_s, size, wait_text, ms, hide_gui, t0))
+                t0 = time.monotonic()
         finally:
             browser.close()
+    return out
+
+
+def _shoot(browser, url: str, path: Path, wait_s: float, size: tuple[int, int], wait_text: str | None,
+           ms: int, hide_gui: bool, t0: float) -> Screenshot:
+    from PIL import Image
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    page = browser.new_page(viewport={"width": int(size[0]), "height": int(size[1])})
+    try:
+        page.set_default_timeout(ms)
+        try:
+            page.goto(url, wait_until="load")
+            page.add_style_tag(content=HIDE_NOTIFICATIONS_CSS)
+            canvas = page.wait_for_selector("canvas", state="visible")
+            if wait_text is not None:
+                page.get_by_text(wait_text, exact=False).first.wait_for(state="visible")
+        except PlaywrightTimeout as err:
+            raise TimeoutError(f"viewer at {url} did not come up within {ms / 1000} s: {err}") from err
+        text = page.inner_text("body")
+        if hide_gui:
+            page.add_style_tag(content=".mantine-Paper-root, .mantine-Notifications-root "
+                                       "{ visibility: hidden !important; }")
+        page.wait_for_timeout(int(1000 * wait_s))
+        page.screenshot(path=str(path), timeout=ms)
+        bb = canvas.bounding_box() or {"x": 0, "y": 0, "width": size[0], "height": size[1]}
+    finally:
+        page.close()
     image = np.asarray(Image.open(path).convert("RGB"))
     box = tuple(int(round(bb[k])) for k in ("x", "y", "width", "height"))
     return Screenshot(path, image, box, text, time.monotonic() - t0)

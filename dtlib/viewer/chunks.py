@@ -95,3 +95,28 @@ class TDAChunks:
     @property
     def steps(self) -> int:
         return int(self.draft.shape[0])
+
+
+def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float = 0.004) -> TDAChunks:
+    """Two stand-in chunks per step, for showing the layer before a policy is trained.
+
+    final = the recorded actions ``action[t : t + chunk]`` (zero-padded at the end); draft = final
+    plus a smooth seeded drift of up to `spread` m per step (what a first pass that has not yet
+    "felt the future" might propose). Neither is a policy's output.
+    """
+    actions = np.asarray(actions, dtype=float)
+    if actions.ndim != 2 or actions.shape[1] < 6:
+        raise ValueError(f"actions must be a (T, 7) array, got shape {actions.shape}")
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be an integer ≥ 1, got {chunk!r}")
+    T, D = actions.shape
+    padded = np.concatenate([actions, np.zeros((chunk, D))])
+    final = np.stack([padded[t : t + chunk] for t in range(T)])
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    ramp = np.sin(np.linspace(0, np.pi, chunk))[None, :, None]
+    wobble = (0.5 + 0.5 * np.sin(np.arange(T) / 7.0))[:, None, None]
+    draft = final.copy()
+    draft[..., :3] += spread * ramp * wobble * direction
+    return TDAChunks(draft, final)

@@ -31,7 +31,15 @@ def _run(args: argparse.Namespace) -> int:
     if sum(x is not None and x is not False for x in (args.episode, args.task, args.synthetic or None)) != 1:
         raise SystemExit("give exactly one of --episode FILE, --task T (with --seed S) or --synthetic")
     try:
-        handle = start_viewer(_episode_source(args), port=args.port, host=args.host)
+        source = _episode_source(args)
+        tda = None
+        if args.tda_demo:
+            from dtlib.viewer.app import load_episode
+            from dtlib.viewer.chunks import synthetic_tda
+
+            source = load_episode(source)
+            tda = synthetic_tda(source.arrays["action"], args.chunk or 16, seed=args.seed or 0)
+        handle = start_viewer(source, port=args.port, host=args.host, tda=tda, chunk=args.chunk)
     except ValueError as err:
         raise SystemExit(f"dtlib view: {err}") from err
     print("Ctrl-C to stop.", flush=True)
@@ -52,5 +60,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--preset", default="smoke", help="preset of --task / --synthetic (smoke, cpu, paper)")
     p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    p.add_argument("--chunk", type=int, default=None, help="action-chunk length H drawn (default: the preset's)")
+    p.add_argument("--tda-demo", action="store_true",
+                   help="show the Think–Dream–Act layer with synthetic draft/final chunks (no policy yet)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
     p.set_defaults(func=_run)
