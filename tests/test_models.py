@@ -12,6 +12,15 @@ from dtlib.models.encoders import RGBEncoder, TactileHead, box_token_masks, rgb_
 from dtlib.models.token_cache import TokenCache, build_token_cache
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small models run fastest on one thread, and much faster than on two when the cores are shared."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
 def make_batch(preset, b=3, seed=0, cached_model=None):
     g = torch.Generator().manual_seed(seed)
     cfg = preset.model
@@ -335,3 +344,34 @@ def test_paper_preset_one_optimisation_step_batch_2():
     assert model.policy.rgb["tpv_rgb"].proj.weight.grad is not None  # the 1×1 projection trains
     assert all(p.grad is None for p in model.policy.rgb["tpv_rgb"].trunk.parameters())  # frozen (App. B)
     assert all(p.grad is None for p in model.world_model.parameters())
+
+
+def test_hsa_probe_on_the_synthetic_stand_in_learns_alignment():
+    from dtlib.models import hsa_probe as hp
+    from dtlib.models.act import ACTPolicy
+
+    preset = get_preset("smoke")
+    frames = hp.synthetic_frames(preset, 24, seed=0)
+    assert "SYNTHETIC" in frames.source and len(frames) == 24
+    assert frames.tpv.shape == (24, *preset.sim.image_hw, 3) and frames.tactile.shape[1] == 2
+    assert (frames.box_wrist[:, :, 4].max(1) > 0).all()
+    again = hp.synthetic_frames(preset, 24, seed=0)
+    assert np.array_equal(frames.wrist, again.wrist) and np.array_equal(frames.box_tpv, again.box_tpv)
+    torch.manual_seed(0)
+    policy = ACTPolicy(preset.model)
+    feat = hp.frozen_features(policy, frames)
+    before = hp.evaluate(policy, feat)
+    history = hp.train_hsa(policy, feat, steps=40, batch_size=8, lr=3e-3, seed=0, progress=False)
+    after = hp.evaluate(policy, feat)
+    assert len(history) == 40 and np.isfinite(history).all()
+    assert float(after["hsa"]) < float(before["hsa"]) - 1.0
+    assert hp.hit_rate(after["sim_wrist"], feat.wrist_mask) > hp.chance_rate(feat.wrist_mask)
+
+
+def test_hit_rate_and_chance():
+    from dtlib.models.hsa_probe import chance_rate, hit_rate
+
+    mask = torch.tensor([[[True, False, False, False]], [[False, False, False, False]]])
+    sim = torch.tensor([[[0.9, 0.1, 0.0, 0.0]], [[0.0, 1.0, 0.0, 0.0]]])
+    assert hit_rate(sim, mask) == 1.0 and chance_rate(mask) == 0.25
+    assert hit_rate(-sim, mask) == 0.0
