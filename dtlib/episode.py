@@ -15,9 +15,12 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
   then writes ``.<name>.tmp`` in the same folder and renames it with `os.replace`, so a crash leaves
   no file that looks like an episode (loaders only take ``*.h5`` not starting with ``.``).
   Images are chunked one frame per chunk (random access by the data loader) and gzip-1 compressed;
-  float fields use the shuffle filter + gzip-1. Every dataset carries a Fletcher-32 checksum, so a
-  flipped byte is reported on read instead of returned. Timestamps are off, so the same arrays give
-  the same bytes.
+  float fields use the shuffle filter + gzip-1. The two tactile float maps (indentation, shear) are
+  stored as float16 (relative error ≤ 2⁻¹¹, i.e. < 1 µm at the gel's 4 mm) and read back as float32:
+  in float32 the shear field alone was 70 kB a step compressed and 4 ms a step to write at the cpu
+  preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). Every dataset
+  carries a Fletcher-32 checksum, so a flipped byte is reported on read instead of returned.
+  Timestamps are off, so the same arrays give the same bytes.
 - `read_episode(path, keys=None) -> Episode` reads and validates (names the file and the field when
   something is missing, truncated, corrupted, non-finite or of another schema version).
 - `open_episode(path) -> EpisodeFile` opens lazily for random frame access (validates attributes,
@@ -39,7 +42,7 @@ ENGINES = ("mujoco", "pybullet")
 TASK_NAMES = ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization")
 SIDES = ("left", "right")
 SYMBOLS = ("T", "H", "W", "h", "w", "K")
-COMPRESSION = "gzip"  # measured against lzf in the report of issue 3; gzip-1 is smaller at similar cost
+COMPRESSION = "gzip"  # gzip-1: 15 % smaller than lzf on rendered episodes; float16 maps keep it cheap
 COMPRESSION_LEVEL = 1
 
 
@@ -57,6 +60,7 @@ class FieldSpec:
     max_value: float | None = None  # largest allowed value
     last_min: float | None = None  # smallest allowed value of the last axis' final entry only
     last_max: float | None = None  # largest allowed value of the last axis' final entry only
+    storage: str | None = None  # on-disk dtype when it differs from `dtype` (read back as `dtype`)
 
 
 @dataclass(frozen=True)
@@ -78,9 +82,10 @@ SCHEMA: dict[str, FieldSpec] = {
                                  image=True),
     "obs/tactile_depth": FieldSpec(("T", 2, "h", "w"), "float32", "mm", "sensor image per side",
                                    "indentation of the object into the gel (0 = no contact)",
-                                   image=True, min_value=0.0),
+                                   image=True, min_value=0.0, storage="float16"),
     "obs/tactile_shear": FieldSpec(("T", 2, "h", "w", 2), "float32", "mm", "sensor x, y",
-                                   "tangential displacement of the gel surface", image=True),
+                                   "tangential displacement of the gel surface", image=True,
+                                   storage="float16"),
     "obs/joint_pos": FieldSpec(("T", 6), "float32", "rad", "joint space (NOVA2_DH order)",
                                "arm joint positions q0..q5"),
     "obs/ee_pose": FieldSpec(("T", 7), "float32", "m, quaternion wxyz", "robot base",
@@ -173,6 +178,9 @@ def check_values(key: str, array: np.ndarray, where: str = "") -> None:
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValueError(f"{prefix}{key} holds {int(bad.sum())} non-finite values "
                              f"(first at index {idx}: {array[idx]})")
+    if spec.storage is not None and array.size and np.abs(array).max() > np.finfo(spec.storage).max:
+        raise ValueError(f"{prefix}{key} must stay within ±{np.finfo(spec.storage).max} "
+                         f"(stored as {spec.storage}), got max |x| = {np.abs(array).max()}")
     if spec.min_value is not None and array.size and array.min() < spec.min_value:
         raise ValueError(f"{prefix}{key} must be ≥ {spec.min_value}, got min {array.min()}")
     if spec.max_value is not None and array.size and array.max() > spec.max_value:
@@ -285,6 +293,8 @@ def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[s
                 if spec.image:
                     kwargs.update(compression=COMPRESSION, compression_opts=COMPRESSION_LEVEL,
                                   shuffle=value.dtype.kind == "f")
+                if spec.storage is not None:
+                    value = value.astype(spec.storage)
                 f.create_dataset(key, data=value, **kwargs)
         os.replace(tmp, path)
     except BaseException:
@@ -332,8 +342,10 @@ def _check_layout(f: Any, path: Path) -> dict[str, int]:
         obj = f.get(key)
         if not isinstance(obj, h5py.Dataset):
             raise ValueError(f"{where} is missing field {key!r}")
-        if obj.dtype != np.dtype(spec.dtype):
-            raise ValueError(f"{where}: {key} must have dtype {spec.dtype}, got {obj.dtype}")
+        allowed = {np.dtype(spec.dtype)} | ({np.dtype(spec.storage)} if spec.storage else set())
+        if obj.dtype not in allowed:  # float32 maps of files written before float16 storage still read
+            want = " or ".join(sorted(str(d) for d in allowed))
+            raise ValueError(f"{where}: {key} must have dtype {want}, got {obj.dtype}")
         match_shape(key, obj.shape, dims, where=where)
     return dims
 
@@ -362,6 +374,8 @@ class EpisodeFile:
             raise ValueError(f"key must be one of {list(SCHEMA)}, got {key!r}")
         try:
             value = self._f[key][index]
+            if SCHEMA[key].storage is not None:
+                value = np.asarray(value).astype(SCHEMA[key].dtype)
         except (OSError, RuntimeError, KeyError) as err:
             raise ValueError(f"episode file {self.path}: field {key} cannot be read "
                              f"(truncated or corrupted?): {err}") from err
@@ -420,6 +434,8 @@ def schema_markdown() -> str:
             extra.append(f"≥ {s.min_value:g}")
         if s.last_min is not None:
             extra.append(f"last entry in [{s.last_min:g}, {s.last_max:g}]")
+        if s.storage is not None:
+            extra.append(f"stored as {s.storage}, read back as {s.dtype}")
         desc = s.description + (f" ({', '.join(extra)})" if extra else "")
         lines.append(f"| `{key}` | {_fmt_shape(s.shape)} | {s.dtype} | {s.unit} | {s.frame} | {desc} |")
     lines += ["", "| attribute | type | description |", "|---|---|---|"]

@@ -49,6 +49,12 @@ def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6
     return arrays, attrs
 
 
+def as_read(key: str, value: np.ndarray) -> np.ndarray:
+    """What reading back gives: fields with an on-disk float16 storage lose their low mantissa bits."""
+    storage = E.SCHEMA[key].storage
+    return value if storage is None else value.astype(storage).astype(value.dtype)
+
+
 def _md5(path: Path) -> str:
     return hashlib.md5(path.read_bytes()).hexdigest()
 
@@ -58,15 +64,16 @@ def test_round_trip_against_h5py(tmp_path):
     path = E.write_episode(tmp_path / "ep.h5", arrays, attrs)
     with h5py.File(path, "r") as f:  # independent reader
         for key, value in arrays.items():
-            assert f[key].dtype == value.dtype and f[key].shape == value.shape
-            np.testing.assert_array_equal(f[key][()], value)
+            assert f[key].dtype == (E.SCHEMA[key].storage or value.dtype) and f[key].shape == value.shape
+            np.testing.assert_array_equal(f[key][()], as_read(key, value))
         for name, value in attrs.items():
             assert f.attrs[name] == value
         assert f.attrs["schema_version"] == E.SCHEMA_VERSION
     ep = E.read_episode(path)
     assert ep.steps == 7 and ep.dims == {"T": 7, "H": 9, "W": 16, "h": 6, "w": 8, "K": 2}
     for key, value in arrays.items():
-        np.testing.assert_array_equal(ep[key], value)
+        assert ep[key].dtype == value.dtype
+        np.testing.assert_array_equal(ep[key], as_read(key, value))
     assert ep.attrs == {**attrs, "schema_version": 1}
     assert isinstance(ep.attrs["success"], bool) and isinstance(ep.attrs["seed"], int)
     sub = E.read_episode(path, keys=["action"])
@@ -309,4 +316,20 @@ def test_round_trip_any_sizes(tmp_path, T, H, W, h, w, K, seed):
     assert ep.dims == {"T": T, "H": H, "W": W, "h": h, "w": w, "K": K}
     for key, value in arrays.items():
         assert ep[key].dtype == value.dtype
-        np.testing.assert_array_equal(ep[key], value)
+        np.testing.assert_array_equal(ep[key], as_read(key, value))
+
+
+def test_float16_storage_is_close_idempotent_and_range_checked(tmp_path):
+    arrays, attrs = fake_episode()
+    ep = E.read_episode(E.write_episode(tmp_path / "a.h5", arrays, attrs))
+    for key in ("obs/tactile_depth", "obs/tactile_shear"):
+        x = arrays[key]
+        assert E.SCHEMA[key].storage == "float16"
+        np.testing.assert_allclose(ep[key], x, rtol=2.0**-11, atol=2.0**-25)  # half an ulp (subnormals: absolute)
+    again = E.read_episode(E.write_episode(tmp_path / "b.h5", ep.arrays, ep.attrs))
+    for key in E.SCHEMA:  # writing what was read loses nothing more
+        np.testing.assert_array_equal(again[key], ep[key])
+    shear = arrays["obs/tactile_shear"].copy()
+    shear[1, 0, 0, 0, 1] = 1e5
+    with pytest.raises(ValueError, match="obs/tactile_shear must stay within"):
+        E.write_episode(tmp_path / "c.h5", {**arrays, "obs/tactile_shear": shear}, attrs)
