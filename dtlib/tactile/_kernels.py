@@ -1,0 +1,51 @@
+"""Per-pixel loops of the optical model, compiled with numba (steps 2–4 of `optics.py`, fused in one pass).
+
+numpy would need (n, 6, 3) temporaries for the per-pixel polynomial and is ~10× slower on them; the loop
+below reads each pixel's surface neighbours, bins its slope exactly as the reference does, gathers the
+bin's 18 coefficients and evaluates the polynomial, with no temporaries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: int, h: int, w: int,
+              k_row: float, k_col: float, table: np.ndarray, nb: int, bg: np.ndarray,
+              out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Write clip(f0 + P_bin(x, y), 0, 1) for image pixels [r0:r1, c0:c1] into `out` (r1-r0, c1-c0, 3).
+
+    `ext` holds the deformed surface (mm) over rows [e0, …) and columns [f0, …), one pixel beyond the box
+    where the image allows; slopes at the image border repeat their inner neighbour's (the reference pads
+    its gradient maps by edge values). `table` is (nb·nb, 18): 6 monomials × 3 channels per bin, positions
+    normalised to [0, 1).
+    """
+    s_mag = (nb - 1) / (0.5 * math.pi)
+    s_dir = (nb - 1) / (2.0 * math.pi)
+    k_flat = min(int(math.pi * s_dir), nb - 1) * 18
+    for i in range(r0, r1):
+        ci = min(max(i, 1), h - 2)
+        y = i / h
+        for j in range(c0, c1):
+            cj = min(max(j, 1), w - 2)
+            x = j / w
+            t_row = (ext[ci - 1 - e0, cj - f0] - ext[ci + 1 - e0, cj - f0]) * k_row
+            t_col = (ext[ci - e0, cj - 1 - f0] - ext[ci - e0, cj + 1 - f0]) * k_col
+            m = math.sqrt(t_row * t_row + t_col * t_col)
+            if m == 0.0:  # flat gel: bin (0, φ = 0), no trigonometry
+                k = k_flat
+            else:
+                im = min(int(math.atan(m) * s_mag), nb - 1)
+                idr = min(int((math.atan2(t_row, t_col) + math.pi) * s_dir), nb - 1)
+                k = (im * nb + idr) * 18
+            xx = x * x
+            yy = y * y
+            xy = x * y
+            for c in range(3):
+                v = (table[k + c] * xx + table[k + 3 + c] * yy + table[k + 6 + c] * xy
+                     + table[k + 9 + c] * x + table[k + 12 + c] * y + table[k + 15 + c] + bg[i, j, c])
+                out[i - r0, j - c0, c] = min(max(v, 0.0), 1.0)

@@ -1,0 +1,89 @@
+"""Marker dots on the gel and their motion under shear, twist and dilation (FOTS-style, Zhao et al. 2023).
+
+The gel carries a regular grid of dark dots. A contact drags the gel surface with it: inside the contact the
+markers follow the object's tangential displacement (the `shear` field), and the surrounding gel follows with a
+Gaussian-weighted share of it,
+
+    d_shear(p) = (G_σ * (c·s))(p) / max((G_σ * c)(p), ½),      c = contact mask, s = shear (px),
+
+which equals `s` inside a large uniform contact, is continuous at the contact edge and decays like a Gaussian
+outside. Pressing also pushes the gel outward (dilation): d_dil = −κ σ ∇(G_σ * indentation_px). A marker is
+drawn where the rest texture, sampled at p − d(p), is dark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dtlib.tactile.calibration import smooth
+
+
+@dataclass(frozen=True)
+class MarkerConfig:
+    """The dot grid printed on the gel and how the gel around a contact moves."""
+
+    cols: int = 9  # markers across the image width
+    rows: int = 7  # markers down the image height
+    radius_mm: float = 0.3  # dot radius
+    darkness: float = 0.8  # fraction of the light a dot absorbs at its centre (0–1)
+    sigma_mm: float = 1.0  # σ of the Gaussian that spreads the contact's shear (and dilation) over the gel
+    dilation: float = 0.3  # κ: outward marker motion per unit indentation (dimensionless)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the field that is out of range."""
+        if self.cols < 1 or self.rows < 1:
+            raise ValueError(f"markers.cols/rows: expected ≥ 1, got {self.cols}×{self.rows}")
+        if not self.radius_mm > 0 or not self.sigma_mm > 0:
+            raise ValueError("markers.radius_mm and markers.sigma_mm: expected > 0")
+        if not 0.0 <= self.darkness <= 1.0:
+            raise ValueError(f"markers.darkness: expected in [0, 1], got {self.darkness}")
+
+
+def marker_centers(cfg: MarkerConfig, hw: tuple[int, int]) -> np.ndarray:
+    """(rows·cols, 2) rest positions (x, y) in pixels of an (h, w) image, row-major."""
+    h, w = hw
+    xs = (np.arange(cfg.cols) + 0.5) * w / cfg.cols
+    ys = (np.arange(cfg.rows) + 0.5) * h / cfg.rows
+    gx, gy = np.meshgrid(xs, ys)
+    return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def marker_texture(cfg: MarkerConfig, hw: tuple[int, int], px_mm: tuple[float, float],
+                   keep: np.ndarray | None = None) -> np.ndarray:
+    """(h, w) float32 rest coverage in [0, 1] (antialiased discs); `keep` (rows·cols bool) drops lost markers."""
+    h, w = hw
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    sx, sy = w / cfg.cols, h / cfg.rows
+    j = np.clip(np.floor(xx / sx), 0, cfg.cols - 1)
+    i = np.clip(np.floor(yy / sy), 0, cfg.rows - 1)
+    dx = (xx - (j + 0.5) * sx) * px_mm[1]
+    dy = (yy - (i + 0.5) * sy) * px_mm[0]
+    dist_px = np.hypot(dx, dy) / min(px_mm)  # distance in pixels of the finer axis
+    r_px = cfg.radius_mm / min(px_mm)
+    alpha = np.clip(r_px + 0.5 - dist_px, 0.0, 1.0)
+    if keep is not None:
+        alpha = alpha * keep[(i * cfg.cols + j).astype(np.intp)]
+    return alpha.astype(np.float32)
+
+
+def marker_displacement(indentation: np.ndarray, shear_px: np.ndarray | None, cfg: MarkerConfig,
+                        sigma_px: tuple[float, float], px_mm: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(dx, dy) in pixels of the gel surface over a crop, from its indentation (mm) and shear (px, (h, w, 2))."""
+    contact = (indentation > 0).astype(np.float32)
+    dx = np.zeros(indentation.shape, np.float32)
+    dy = np.zeros(indentation.shape, np.float32)
+    if shear_px is not None:
+        denom = np.maximum(smooth(contact, sigma_px), np.float32(0.5))
+        num = smooth(np.ascontiguousarray(shear_px * contact[..., None]), sigma_px)
+        dx += num[..., 0] / denom
+        dy += num[..., 1] / denom
+    if cfg.dilation > 0:
+        depth_px = smooth(indentation.astype(np.float32), sigma_px) / np.float32(min(px_mm))
+        gy, gx = np.gradient(depth_px)
+        k = np.float32(cfg.dilation * np.sqrt(sigma_px[0] * sigma_px[1]))
+        dx -= k * gx
+        dy -= k * gy
+    return dx, dy
+

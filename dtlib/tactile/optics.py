@@ -1,0 +1,269 @@
+"""The Taxim optical model (Si & Yuan, RA-L 2022) as a cached, resolution-specific renderer.
+
+Steps, for an indentation map δ (mm, ≥ 0 into the gel) sampled over the sensor's field:
+
+1. gel deformation: start from the gel surface z₀ = gel − δ and blur it with a pyramid of Gaussians
+   σ₁ > … > σ₆, pinning after each blur the pixels deeper than `contact_scale` × max δ back to the
+   object (they cannot move); one last small blur;
+2. surface normals: central differences of the deformed surface → slope magnitude θ = atan|∇z| and
+   direction φ = atan2(∂z/∂row, ∂z/∂col);
+3. lookup: bin θ into `bins` steps over [0, π/2] and φ over [−π, π]; each bin holds, per colour channel,
+   a quadratic polynomial in pixel position (x², y², xy, x, y, 1) fitted to the real sensor;
+4. image: that intensity added to the sensor's processed no-contact frame, clipped to [0, 1];
+5. markers (`markers.py`) and sensor imperfections (`noise.py`) on top.
+
+Everything that depends only on the resolution (resampled background and gel map, kernel sizes, pixel
+features, the marker texture, the no-contact frame) is computed once in `TactileRenderer`. Per frame, work is
+confined to the contact's bounding box grown by the blur pyramid's reach (outside it the image is exactly the
+no-contact frame), and the two widest blurs run on 4×/2× downsampled crops (they are smooth; the exact
+path is `fast_blur=False`). Shadows (Taxim's optional shadow table) are not modelled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dtlib.tactile._kernels import shade_box
+from dtlib.tactile.calibration import Calibration, gaussian_blur, kernel_size, load_calibration, resize, smooth
+from dtlib.tactile.markers import MarkerConfig, marker_displacement, marker_texture
+from dtlib.tactile.noise import SensorNoise, drift_field, drift_step, wear_pattern
+
+
+@dataclass(frozen=True)
+class _Level:
+    sigma: tuple[float, float]  # (σx, σy) in pixels of the full-resolution image
+    factor: int  # downsampling factor the blur runs at (1, 2 or 4)
+
+
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
+
+
+class TactileRenderer:
+    """GelSight-style RGB images of indentation maps at one resolution (calibration resampled and cached)."""
+
+    def __init__(self, hw: tuple[int, int], calib: str = "gelsight_mini", marker_config: MarkerConfig | None = None,
+                 field_mm: tuple[float, float] | None = None, fast_blur: bool = True):
+        """`hw` = (h, w) of the indentation maps and images; `field_mm` = (height, width) of the sensed area
+        (default: the calibration's own, 14.2 × 18.9 mm for the Mini); `fast_blur` = run wide blurs downsampled."""
+        if not (isinstance(hw, tuple | list) and len(hw) == 2 and all(isinstance(v, int | np.integer) for v in hw)
+                and min(hw) >= 8):
+            raise ValueError(f"hw: expected (h, w) integers ≥ 8, got {hw!r}")
+        self.hw = h, w = int(hw[0]), int(hw[1])
+        self.calib: Calibration = load_calibration(calib)
+        cal = self.calib
+        fh, fw = field_mm if field_mm is not None else cal.field_mm
+        if not (np.isfinite(fh) and np.isfinite(fw) and fh > 0 and fw > 0):
+            raise ValueError(f"field_mm: expected two positive sizes in mm, got {field_mm!r}")
+        self.px_mm = (fh / h, fw / w)  # mm per pixel along rows (y) and columns (x)
+        self.marker_config = marker_config if marker_config is not None else MarkerConfig()
+        self.marker_config.validate()
+
+        # blur sigmas are physical (mm): the reference's fractions of the calibration image, in our pixels
+        def px(rel: tuple[float, float]) -> tuple[float, float]:
+            return rel[0] * cal.width * cal.pixmm / self.px_mm[1], rel[1] * cal.height * cal.pixmm / self.px_mm[0]
+        self.levels = tuple(_Level(px(r), self._factor(px(r)) if fast_blur else 1) for r in cal.pyramid_sigma_rel)
+        self.final_sigma = px(cal.final_sigma_rel)
+        reach_x = sum((kernel_size(lv.sigma[0]) - 1) // 2 for lv in self.levels) + kernel_size(self.final_sigma[0]) // 2
+        reach_y = sum((kernel_size(lv.sigma[1]) - 1) // 2 for lv in self.levels) + kernel_size(self.final_sigma[1]) // 2
+        ms = self.marker_config.sigma_mm
+        self.margin = (max(reach_y, int(np.ceil(3 * ms / self.px_mm[0]))) + 4,
+                       max(reach_x, int(np.ceil(3 * ms / self.px_mm[1]))) + 4)
+        self.contact_scale = cal.contact_scale
+
+        # undeformed gel and its no-contact pyramid (zero for the flat Mini gel)
+        self.gel = resize(cal.gel_map, self.hw).astype(np.float32)
+        b = self.gel
+        self._pins: list[np.ndarray | None] = []
+        for lv in self.levels:
+            b = gaussian_blur(b, lv.sigma)
+            self._pins.append(None if not np.any(self.gel - b) else (self.gel - b).astype(np.float32))
+        self._base = gaussian_blur(b, self.final_sigma).astype(np.float32)
+
+        # lookup table with positions normalised to [0, 1): coefficient of x²·W², y²·H², xy·WH, x·W, y·H, 1
+        scale = np.array([cal.width**2, cal.height**2, cal.width * cal.height, cal.width, cal.height, 1.0])
+        # (pixel (i, j) sits at x = j·W/w, y = i·H/h calibration pixels, as linspace(0, W, w, endpoint=False))
+        self._table = np.ascontiguousarray((cal.poly * scale[None, None, :, None]).reshape(-1), np.float64)
+        self._bg = resize(cal.background, self.hw).astype(np.float32)
+        self._grid_x, self._grid_y = (g.astype(np.float32) for g in np.meshgrid(np.arange(w), np.arange(h)))
+
+        # the no-contact frame, through the same lookup as a contact frame
+        full = (0, h, 0, w)
+        self._flat = self.shade(self._base, full)  # (h, w, 3) float32 in [0, 1], no markers
+        self._alpha = marker_texture(self.marker_config, self.hw, self.px_mm)
+        self._flat_marked = self._flat * (1.0 - self.marker_config.darkness * self._alpha)[..., None]
+        self._bg_u8 = {False: _to_u8(self._flat), True: _to_u8(self._flat_marked)}
+        self._wear_cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.drift_state: np.ndarray | None = None  # AR(1) illumination drift carried between `render` calls
+
+    @staticmethod
+    def _factor(sigma: tuple[float, float]) -> int:
+        f = 1
+        while f < 4 and min(sigma) / (2 * f) >= 3.0:
+            f *= 2
+        return f
+
+    # ---------------------------------------------------------------- pieces of the pipeline (crop-wise)
+    def background(self, markers: bool = True) -> np.ndarray:
+        """The no-contact image, uint8 (h, w, 3) (a copy)."""
+        return self._bg_u8[bool(markers)].copy()
+
+    def crop(self, indentation: np.ndarray) -> tuple[int, int, int, int] | None:
+        """(r0, r1, c0, c1) of the region a frame can differ from the no-contact one in; None without contact."""
+        x, y, bw, bh = cv2.boundingRect((indentation > 0).view(np.uint8))
+        if bw == 0:
+            return None
+        h, w = self.hw
+        my, mx = self.margin
+        r0, c0 = max(0, (y - my) // 4 * 4), max(0, (x - mx) // 4 * 4)
+        r1, c1 = min(h, -(-(y + bh + my) // 4) * 4), min(w, -(-(x + bw + mx) // 4) * 4)
+        return r0, r1, c0, c1
+
+    def deform(self, indentation: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """Deformed gel surface height (mm, ≤ 0 = towards the camera) over `box` (step 1)."""
+        r0, r1, c0, c1 = box
+        sub = indentation[r0:r1, c0:c1].astype(np.float32)
+        mask = sub > self.contact_scale * float(sub.max())
+        d = -sub  # deviation from the no-contact pyramid, which is exactly zero away from the contact
+        for lv, pin in zip(self.levels, self._pins, strict=True):
+            d = self._blur(d, lv)
+            np.copyto(d, -sub if pin is None else pin[r0:r1, c0:c1] - sub, where=mask)
+        d = gaussian_blur(d, self.final_sigma)
+        return self._base[r0:r1, c0:c1] + d
+
+    @staticmethod
+    def _blur(img: np.ndarray, lv: _Level) -> np.ndarray:
+        return smooth(img, lv.sigma, lv.factor) if lv.factor > 1 else gaussian_blur(img, lv.sigma)
+
+    def slopes(self, surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(θ = atan|∇z|, φ = atan2(∂z/∂row, ∂z/∂col)) of a full (h, w) surface in mm (step 2, for display)."""
+        t_row = (surface[:-2, 1:-1] - surface[2:, 1:-1]) * (0.5 / self.px_mm[0])
+        t_col = (surface[1:-1, :-2] - surface[1:-1, 2:]) * (0.5 / self.px_mm[1])
+        theta = np.pad(np.arctan(np.hypot(t_row, t_col)), 1, mode="edge")
+        return theta, np.pad(np.arctan2(t_row, t_col), 1, mode="edge")
+
+    def shade(self, surface: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """Steps 2–4 over `box`: slope bins → calibrated polynomial → + f0, clipped; float32 (h', w', 3) in [0, 1]."""
+        r0, r1, c0, c1 = box
+        h, w = self.hw
+        e0, e1, f0, f1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
+        ext = self._base[e0:e1, f0:f1].copy()
+        ext[r0 - e0:r0 - e0 + (r1 - r0), c0 - f0:c0 - f0 + (c1 - c0)] = surface
+        out = np.empty((r1 - r0, c1 - c0, 3), np.float32)
+        shade_box(ext, e0, f0, r0, r1, c0, c1, h, w, 0.5 / self.px_mm[0], 0.5 / self.px_mm[1],
+                  self._table, self.calib.bins, self._bg, out)
+        return out
+
+    def _markers(self, img: np.ndarray, indentation: np.ndarray, shear: np.ndarray | None,
+                 box: tuple[int, int, int, int], alpha_rest: np.ndarray) -> None:
+        r0, r1, c0, c1 = box
+        cfg = self.marker_config
+        sub = indentation[r0:r1, c0:c1]
+        shear_px = None
+        if shear is not None:
+            shear_px = shear[r0:r1, c0:c1].astype(np.float32) / np.array(
+                [self.px_mm[1], self.px_mm[0]], np.float32)
+        sigma_px = (cfg.sigma_mm / self.px_mm[1], cfg.sigma_mm / self.px_mm[0])
+        dx, dy = marker_displacement(sub, shear_px, cfg, sigma_px, self.px_mm)
+        alpha = cv2.remap(alpha_rest, self._grid_x[r0:r1, c0:c1] - dx, self._grid_y[r0:r1, c0:c1] - dy,
+                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        img *= (1.0 - cfg.darkness * alpha)[..., None]
+
+    # ---------------------------------------------------------------- frames
+    def _frame(self, indentation: np.ndarray, shear: np.ndarray | None, markers: bool,
+               noise: SensorNoise | None, rng: np.random.Generator | None,
+               drift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        box = self.crop(indentation)
+        if noise is None:
+            out = self._bg_u8[markers].copy()
+            if box is not None:
+                r0, r1, c0, c1 = box
+                img = self.shade(self.deform(indentation, box), box)
+                if markers:
+                    self._markers(img, indentation, shear, box, self._alpha)
+                out[r0:r1, c0:c1] = _to_u8(img)
+            return out, drift
+        alpha_rest, flat_marked, wear = self._wear(noise)
+        img = (flat_marked if markers else self._flat).copy()
+        if box is not None:
+            r0, r1, c0, c1 = box
+            crop = self.shade(self.deform(indentation, box), box)
+            if markers:
+                self._markers(crop, indentation, shear, box, alpha_rest)
+            img[r0:r1, c0:c1] = crop
+        if noise.wear_strength > 0:
+            half = 0.5 * wear[..., None]
+            img = img * (1.0 - half) + half * self._flat.mean(axis=(0, 1))
+        if noise.blur_sigma_px > 0:
+            s = noise.blur_sigma_px
+            img = cv2.GaussianBlur(img, (kernel_size(s), kernel_size(s)), s, borderType=cv2.BORDER_REFLECT_101)
+        if noise.drift_std > 0:
+            drift = drift_step(drift, noise, rng)
+            img = img + drift_field(drift, self.hw)
+        if noise.read_std > 0:
+            img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise.read_std / 255.0)
+        return _to_u8(img), drift
+
+    def _wear(self, noise: SensorNoise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = (noise.marker_loss, noise.wear_strength, noise.wear_radius_mm, noise.wear_seed)
+        if key not in self._wear_cache:
+            cfg = self.marker_config
+            keep, wear = wear_pattern(noise, cfg.rows * cfg.cols, self.hw, self.px_mm)
+            alpha = marker_texture(cfg, self.hw, self.px_mm, keep=keep)
+            marked = self._flat * (1.0 - cfg.darkness * alpha)[..., None]
+            self._wear_cache[key] = (alpha, marked, wear)
+        return self._wear_cache[key]
+
+    def render_frames(self, indentation_mm: np.ndarray, shear: np.ndarray | None = None, markers: bool = True,
+                      noise: SensorNoise | None = None, rng: np.random.Generator | int | None = None,
+                      drift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render (h, w) or (N, h, w) maps; returns (images, final drift state). A batch is a sequence in time."""
+        ind, sh, batched = self._check(indentation_mm, shear)
+        if noise is not None:
+            if not isinstance(noise, SensorNoise):
+                raise ValueError(f"noise: expected a SensorNoise or None, got {type(noise).__name__}")
+            noise.validate()
+            if rng is None or isinstance(rng, int | np.integer):
+                rng = np.random.default_rng(0 if rng is None else int(rng))
+            elif not isinstance(rng, np.random.Generator):
+                raise ValueError(f"rng: expected a numpy Generator, an int seed or None, got {type(rng).__name__}")
+        out = np.empty(ind.shape + (3,), np.uint8)
+        for i in range(ind.shape[0]):
+            out[i], drift = self._frame(ind[i], None if sh is None else sh[i], bool(markers), noise, rng, drift)
+        return (out if batched else out[0]), drift
+
+    def render(self, indentation_mm: np.ndarray, shear: np.ndarray | None = None, markers: bool = True,
+               noise: SensorNoise | None = None, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """uint8 (h, w, 3) or (N, h, w, 3); the illumination drift continues from the previous call (`reset`)."""
+        out, self.drift_state = self.render_frames(indentation_mm, shear, markers, noise, rng, self.drift_state)
+        return out
+
+    def reset(self) -> None:
+        """Forget the drift state (a new episode)."""
+        self.drift_state = None
+
+    def _check(self, indentation: np.ndarray, shear: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, bool]:
+        ind = np.asarray(indentation)
+        if ind.ndim not in (2, 3) or ind.shape[-2:] != self.hw:
+            raise ValueError(f"indentation_mm: expected shape {self.hw} or (N, *{self.hw}), got {ind.shape}")
+        if not np.issubdtype(ind.dtype, np.number) or np.issubdtype(ind.dtype, np.complexfloating):
+            raise ValueError(f"indentation_mm: expected a real array, got dtype {ind.dtype}")
+        ind = ind.astype(np.float32, copy=False)
+        if not np.all(np.isfinite(ind)):
+            raise ValueError("indentation_mm: contains non-finite values (NaN or inf)")
+        if ind.size and float(ind.min()) < 0:
+            raise ValueError(f"indentation_mm: expected ≥ 0 (mm into the gel), min is {float(ind.min())}")
+        batched = ind.ndim == 3
+        ind = ind if batched else ind[None]
+        sh = None
+        if shear is not None:
+            sh = np.asarray(shear)
+            if sh.shape != ind.shape + (2,) and not (not batched and sh.shape == ind.shape[1:] + (2,)):
+                raise ValueError(f"shear: expected shape {ind.shape[int(not batched):] + (2,)}, got {sh.shape}")
+            sh = sh.astype(np.float32, copy=False).reshape(ind.shape + (2,))
+            if not np.all(np.isfinite(sh)):
+                raise ValueError("shear: contains non-finite values (NaN or inf)")
+        return np.ascontiguousarray(ind), sh, batched
