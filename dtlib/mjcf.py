@@ -17,7 +17,7 @@ Everything here is derived from `dtlib.kinematics` and `dtlib.camera` — no han
   DESIGN §9; a depth render with groups avoids the issue altogether).
 - ``tpv`` and ``wrist`` cameras use the paper's K scaled to the preset resolution through MuJoCo's
   ``focalpixel``/``principal``/``sensorsize``/``resolution`` attributes (tested against
-  `Camera.project`). Rendering is made cheap with ``<quality offsamples="0" shadowsize="0" numslices="64"/>``, no
+  `Camera.project`). Rendering is made cheap with ``<quality offsamples="0" shadowsize="0" numslices="40" numstacks="2" numquads="1"/>``, no
   reflections, no shadows (DESIGN §8).
 - Grasp creep (DESIGN §9): ``cone="elliptic"``, ``impratio`` and ``noslip_iterations`` from the
   options (`MjcfOptions`).
@@ -125,7 +125,7 @@ def _arm_xml(opts: MjcfOptions, gripper: str) -> str:
         child_pos = fixed[i][:3, 3]
         geom = ""
         if float(np.linalg.norm(child_pos)) > 1e-6:
-            geom = (f'<geom type="capsule" fromto="0 0 0 {_fmt(child_pos)}" size="{radii[i]}" '
+            geom = (f'<geom type="cylinder" fromto="0 0 0 {_fmt(child_pos)}" size="{radii[i]}" '
                     f'group="{GROUP_ROBOT}" contype="0" conaffinity="0" rgba="0.85 0.86 0.88 1" mass="0.6"/>')
         pose = "" if i == 0 else _pose_attr(fixed[i - 1])
         inner = (
@@ -232,14 +232,15 @@ def build_mjcf(
   <size memory="8M"/>
   <statistic extent="1.5" center="0.4 -0.3 0.2"/>
   <visual>
-    <quality offsamples="0" shadowsize="0" numslices="64"/>
+    <quality offsamples="0" shadowsize="0" numslices="40" numstacks="2" numquads="1"/>
+    <global offwidth="{max(image_hw[1], tactile_hw[1])}" offheight="{max(image_hw[0], tactile_hw[0])}"/>
     <map znear="0.001" zfar="4"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.55 0.55 0.55" specular="0 0 0"/>
     <rgba haze="0.8 0.85 0.9 1"/>
   </visual>
   <default><geom solref="0.004 1" solimp="0.95 0.99 0.0005" condim="4"/></default>
   <worldbody>
-    <geom name="table" type="plane" size="1.2 1.2 0.01" pos="0 0 0" rgba="0.62 0.55 0.45 1" group="{GROUP_SCENE}"
+    <geom name="table" type="plane" size="1.2 1.2 0.6" pos="0 0 0" rgba="0.62 0.55 0.45 1" group="{GROUP_SCENE}"
           friction="1 0.005 0.0001"/>
     {tpv}
     {arm}

@@ -12,10 +12,10 @@ ends or at ``preset.sim.max_steps``. Only successful episodes return arrays: the
 test (`dtlib.tasks.step_ok`) must hold over its final window (`dtlib.tasks.success_window`); an
 IK failure, a non-finite value or a missing modality at any step discards the episode (App. A.4).
 
-Tactile RGB: rendered from the indentation map and shear by `dtlib.tactile.render_rgb` when the
-optics module provides it; until then `placeholder_tactile_rgb` (a flat grey gel shaded by the
-indentation) fills the field and ``meta["tactile_optics"]`` says ``"placeholder"``, so the RGB can
-be re-rendered from the stored maps without re-simulating.
+Tactile RGB: rendered from the stored indentation map and shear by `dtlib.tactile` (Taxim-style
+optics over our gel field); if that package is missing, `placeholder_tactile_rgb` (a grey gel shaded
+by the indentation) fills the field and ``meta["tactile_optics"]`` says ``"placeholder"``. Either
+way the RGB is a pure function of the stored maps: it can be re-rendered without re-simulating.
 """
 
 from __future__ import annotations
@@ -26,12 +26,13 @@ from typing import Any
 import numpy as np
 
 from dtlib import mjcf
-from dtlib.camera import sensor_box, tpv_camera, wrist_camera
+from dtlib.camera import WRIST_T_EE_CAM, sensor_box, tpv_camera
 from dtlib.config import Preset, get_preset
 from dtlib.expert import Expert, action_from, solve_ik
+from dtlib.kinematics import GEL_FIELD, sensor_surface_points
 from dtlib.tasks import check_task, in_hand_offset, inv, sample_episode, step_ok, success_window
 
-ENGINES = ("mujoco",)
+ENGINES = ("mujoco", "pybullet")
 _BACKENDS: dict[tuple, Any] = {}
 
 
@@ -40,6 +41,13 @@ def get_backend(engine: str, preset: Preset):
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     key = (engine, preset.sim.image_hw, preset.sim.tactile_hw, preset.sim.control_hz, preset.sim.mujoco_dt)
+    if engine == "pybullet":  # the "real" twin (dtlib.sim_pybullet)
+        key = key[:4] + (preset.sim.pybullet_dt,)
+    if key not in _BACKENDS and engine == "pybullet":
+        from dtlib.sim_pybullet import PybulletBackend
+
+        _BACKENDS[key] = PybulletBackend(preset.sim.image_hw, preset.sim.tactile_hw, preset.sim.control_hz,
+                                         preset.sim.pybullet_dt)
     if key not in _BACKENDS:
         from dtlib.sim_mujoco import MujocoBackend
 
@@ -49,30 +57,44 @@ def get_backend(engine: str, preset: Preset):
 
 
 def placeholder_tactile_rgb(depth_mm: np.ndarray) -> np.ndarray:
-    """Stand-in GelSight image until `dtlib.tactile.render_rgb` exists: grey gel darkened by indentation."""
-    d = np.clip(np.asarray(depth_mm, dtype=np.float32), 0.0, None)
+    """Stand-in GelSight image until `dtlib.tactile.render_rgb` exists: grey gel shaded by the indentation."""
+    d = np.maximum(np.asarray(depth_mm, dtype=np.float32), 0.0)
     gy, gx = np.gradient(d, axis=(-2, -1))
-    base = np.array([150.0, 150.0, 160.0], dtype=np.float32)
-    shade = 60.0 * np.stack([gx, gy, -0.5 * (gx + gy)], -1) - 20.0 * d[..., None]
-    return np.clip(base + shade, 0, 255).astype(np.uint8)
+    shade = np.stack([gx, gy, -0.5 * (gx + gy)], -1) * 60.0 - 20.0 * d[..., None]
+    return np.minimum(np.maximum(shade + np.float32(150.0), 0.0), 255.0).astype(np.uint8)
 
 
-def tactile_rgb(depth_mm: np.ndarray, shear_mm: np.ndarray, seed: int) -> tuple[np.ndarray, str]:
-    """Tactile RGB for (T, 2, h, w) maps and which optics produced it ("dtlib.tactile" or "placeholder")."""
+_TACTILE: dict[tuple[int, int], Any] = {}
+
+
+def tactile_rgb(depth_mm: np.ndarray, shear_mm: np.ndarray, noise: tuple | None = None,
+                seed: int = 0) -> tuple[np.ndarray, str]:
+    """Tactile RGB for (T, 2, h, w) maps and which optics produced it ("dtlib.tactile" or "placeholder").
+
+    Uses `dtlib.tactile.TactileRenderer` over our gel field (`GEL_FIELD`, 18 × 24 mm) with markers and
+    no sensor noise (noise belongs to the "real" PyBullet domain); one time sequence per finger.
+    """
     try:
-        from dtlib.tactile import render_rgb  # the optics issue's function (docs/CONTRACTS.md)
+        from dtlib.tactile import TactileRenderer
     except ImportError:
         return placeholder_tactile_rgb(depth_mm), "placeholder"
-    rng = np.random.default_rng([int(seed), 7])
+    hw = (int(depth_mm.shape[-2]), int(depth_mm.shape[-1]))
+    if hw not in _TACTILE:
+        _TACTILE[hw] = TactileRenderer(hw, field_mm=tuple(1000.0 * x for x in GEL_FIELD))
+    renderer = _TACTILE[hw]
     out = np.empty(depth_mm.shape + (3,), dtype=np.uint8)
-    for t in range(depth_mm.shape[0]):
-        for k in range(depth_mm.shape[1]):
-            out[t, k] = render_rgb(depth_mm[t, k], shear=shear_mm[t, k], rng=rng)
+    for k in range(depth_mm.shape[1]):
+        renderer.reset()
+        if noise is None:
+            out[:, k] = renderer.render(depth_mm[:, k], shear_mm[:, k], markers=True)
+        else:  # the "real" twin's worn, noisy sensors (one SensorNoise per finger; dtlib.sim_pybullet)
+            out[:, k] = renderer.render(depth_mm[:, k], shear_mm[:, k], markers=True, noise=noise[k],
+                                        rng=np.random.default_rng([int(seed), k]))
     return out, "dtlib.tactile"
 
 
-def _box(camera, T_sensor: np.ndarray) -> np.ndarray:
-    box = sensor_box(camera, T_sensor)
+def _box(camera, T_sensor: np.ndarray, points: np.ndarray) -> np.ndarray:
+    box = sensor_box(camera, T_sensor, points)
     return np.zeros(5, dtype=np.float32) if box is None else box.as_array()
 
 
@@ -110,10 +132,19 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     tpv = tpv_camera(W, H)
     expert = Expert(backend, spec, preset.sim.control_hz)
     plan = expert.plan()
-    rec: dict[str, list] = {k: [] for k in (
-        "obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_depth", "obs/tactile_shear", "obs/joint_pos", "obs/ee_pose",
-        "obs/gripper", "obs/sensor_pose", "obs/box_wrist", "obs/box_tpv", "action", "privileged/object_pose",
-        "privileged/in_hand_offset", "privileged/contact_force")}
+    h, w = preset.sim.tactile_hw
+    shapes = {  # preallocated for max_steps, trimmed at the end (no per-step allocation)
+        "obs/joint_pos": (6,), "obs/ee_pose": (7,), "obs/gripper": (), "obs/sensor_pose": (2, 4, 4),
+        "action": (7,), "privileged/object_pose": (2, 7), "privileged/in_hand_offset": (3,),
+        "privileged/contact_force": (2,),
+    }
+    if render:
+        shapes.update({"obs/tpv_rgb": (H, W, 3), "obs/wrist_rgb": (H, W, 3), "obs/tactile_depth": (2, h, w),
+                       "obs/tactile_shear": (2, h, w, 2), "obs/box_wrist": (2, 5), "obs/box_tpv": (2, 5)})
+    n_max = preset.sim.max_steps
+    rec = {k: np.zeros((n_max,) + shape, dtype=np.uint8 if k.endswith("rgb") else np.float32)
+           for k, shape in shapes.items()}
+    points = sensor_surface_points()
     oks: list[bool] = []
     phases: list[str] = []
     held, fixture = spec.variant.held.name, spec.variant.fixture.name
@@ -128,22 +159,23 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         T_held, T_fix = backend.object_pose(held), backend.object_pose(fixture)
         sensors = backend.sensor_poses()
         if render:
-            rec["obs/tpv_rgb"].append(obs["tpv_rgb"])
-            rec["obs/wrist_rgb"].append(obs["wrist_rgb"])
-            rec["obs/tactile_depth"].append(obs["tactile_depth"])
-            rec["obs/tactile_shear"].append(obs["tactile_shear"])
-            wrist = wrist_camera(T_flange, W, H)
-            rec["obs/box_wrist"].append(np.stack([_box(wrist, S) for S in sensors]))
-            rec["obs/box_tpv"].append(np.stack([_box(tpv, S) for S in sensors]))
+            rec["obs/tpv_rgb"][t] = obs["tpv_rgb"]
+            rec["obs/wrist_rgb"][t] = obs["wrist_rgb"]
+            rec["obs/tactile_depth"][t] = obs["tactile_depth"]
+            rec["obs/tactile_shear"][t] = obs["tactile_shear"]
+            wrist = tpv.with_pose(T_flange @ WRIST_T_EE_CAM)
+            for k in range(2):
+                rec["obs/box_wrist"][t, k] = _box(wrist, sensors[k], points)
+                rec["obs/box_tpv"][t, k] = _box(tpv, sensors[k], points)
         q = backend.joint_pos()
-        rec["obs/joint_pos"].append(q.astype(np.float32))
-        rec["obs/ee_pose"].append(_pose7(T_flange))
-        rec["obs/gripper"].append(np.float32(max(backend.gripper_opening(), 0.0)))
-        rec["obs/sensor_pose"].append(sensors.astype(np.float32))
-        rec["action"].append(action_from(T_cmd, T_flange, opening))
-        rec["privileged/object_pose"].append(np.stack([_pose7(T_held), _pose7(T_fix)]))
-        rec["privileged/in_hand_offset"].append(in_hand_offset(spec.variant, inv(T_flange) @ T_held).astype(np.float32))
-        rec["privileged/contact_force"].append(obs["contact_force"])
+        rec["obs/joint_pos"][t] = q
+        rec["obs/ee_pose"][t] = _pose7(T_flange)
+        rec["obs/gripper"][t] = max(backend.gripper_opening(), 0.0)
+        rec["obs/sensor_pose"][t] = sensors
+        rec["action"][t] = action_from(T_cmd, T_flange, opening)
+        rec["privileged/object_pose"][t] = (_pose7(T_held), _pose7(T_fix))
+        rec["privileged/in_hand_offset"][t] = in_hand_offset(spec.variant, inv(T_flange) @ T_held)
+        rec["privileged/contact_force"][t] = obs["contact_force"]
         support = backend.support_force() if spec.variant.task == "tool_stabilization" else 0.0
         oks.append(step_ok(spec, T_held, T_fix, support))
         phases.append(expert.phase)
@@ -165,10 +197,9 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     meta["success"] = True
     if not render:
         return None, meta
-    arrays = {k: np.stack(v) for k, v in rec.items()}
-    arrays["obs/gripper"] = arrays["obs/gripper"].astype(np.float32)
+    arrays = {k: v[:steps].copy() for k, v in rec.items()}
     arrays["obs/tactile_rgb"], meta["tactile_optics"] = tactile_rgb(
-        arrays["obs/tactile_depth"], arrays["obs/tactile_shear"], seed)
+        arrays["obs/tactile_depth"], arrays["obs/tactile_shear"], getattr(backend, "tactile_noise", None), seed)
     for k, a in arrays.items():
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             meta["success"], meta["failure_reason"] = False, f"non-finite values in {k}"

@@ -23,7 +23,7 @@ Shear (mm, sensor x, y): the gel sticks to the object where they touch, so the g
 contact pixel has moved with the object's material point since contact began:
 ``shear(p) = p − T_s_o(t₀) · T_s_o(t)⁻¹ · p`` (tangential part), zero outside the contact.
 The reference ``t₀`` is the start of the episode (after the grasp settled) or the first step of a
-new contact.
+new contact. Values are rounded to 1 µm (far below the gel's resolution), which makes them compress.
 """
 
 from __future__ import annotations
@@ -271,7 +271,8 @@ class MujocoBackend:
         for cam in e["cams"][2:]:
             r.update_scene(d, cam, e["opts"][2])
             depth = r.render()
-            maps.append(np.clip(mjcf.TACTILE_CAM_BACK - depth, 0.0, kin.GEL_THICKNESS) * 1000.0)
+            ind = np.minimum(np.maximum(mjcf.TACTILE_CAM_BACK - depth, 0.0), kin.GEL_THICKNESS)
+            maps.append(ind * 1000.0)
         return np.stack(maps).astype(np.float32)
 
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
@@ -288,9 +289,8 @@ class MujocoBackend:
             if self._shear_ref[k] is None or self._init_shear:
                 self._shear_ref[k] = T_s_o
             M = self._shear_ref[k] @ np.linalg.inv(T_s_o)
-            p0 = self._grid @ M.T
-            disp = (self._grid[..., :2] - p0[..., :2]) * 1000.0
-            out[k][contact] = disp[contact]
+            p = self._grid[contact]
+            out[k][contact] = np.round((p[:, :2] - p @ M[:2].T) * 1000.0, 3)  # mm, kept to 1 µm
         self._init_shear = False
         return out
 

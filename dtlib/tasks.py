@@ -183,7 +183,7 @@ def _usb() -> TaskVariant:
     walls = slot_shapes(0.006 + c / 2, 0.00225 + c / 2, 0.008, -0.014, 0.0, rgba=METAL)
     base = Shape("box", (0.03, 0.03, 0.004), (0, 0, -0.014 - 0.004), rgba=(0.2, 0.35, 0.2, 1.0))
     fixture = ObjectSpec("port", walls + (base,), free=False)
-    return TaskVariant("usb_insert", "usb_a", held, fixture, 0.009, 0.028, 0.0, c, 0.008,
+    return TaskVariant("usb_insert", "usb_a", held, fixture, 0.009, 0.032, 0.0, c, 0.008,
                        "plug the USB-A connector into the port", math.pi, 0.014 + 0.008)
 
 
