@@ -17,8 +17,11 @@ Everything here is derived from `dtlib.kinematics` and `dtlib.camera` — no han
   DESIGN §9; a depth render with groups avoids the issue altogether).
 - ``tpv`` and ``wrist`` cameras use the paper's K scaled to the preset resolution through MuJoCo's
   ``focalpixel``/``principal``/``sensorsize``/``resolution`` attributes (tested against
-  `Camera.project`). Rendering is made cheap with ``<quality offsamples="0" shadowsize="0" numslices="40" numstacks="2" numquads="1"/>``, no
-  reflections, no shadows (DESIGN §8).
+  `Camera.project`). Rendering is made cheap (DESIGN §8): no multisampling, no shadow map, no
+  reflections, and coarse tessellation where it is invisible (``numstacks="2" numquads="1"``; the
+  table plane drawn as one grid cell); curved sides keep ``numslices="40"`` so a 6 mm peg's facets
+  stay within 0.02 mm of the true surface in the indentation maps. On llvmpipe this takes a TPV render
+  from ≈ 5 ms to ≈ 0.35 ms.
 - Grasp creep (DESIGN §9): ``cone="elliptic"``, ``impratio`` and ``noslip_iterations`` from the
   options (`MjcfOptions`).
 
