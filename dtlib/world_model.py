@@ -25,7 +25,8 @@
 
 CLI: `python -m dtlib pretrain-world-model --preset P --data DIR --out DIR [--modality tactile|rgb]`.
 Frozen-encoder contract: `WorldModel.encode(tactile_images) -> patch tokens (B, n, D)` and
-`load_encoder(checkpoint)`.
+`load_encoder(checkpoint)`; a finished run also writes `encoder.pt`, the teacher ViT's state dict, which
+`dtlib.models` loads through `ModelConfig.tactile_weights` (same tokens as `encode` in "frame" scope).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from dtlib.vit import Block, ViT, sincos_1d, sincos_2d, to_input
 ENCODER_SCOPES = ("frame", "clip")
 LOSSES = ("l2", "l1")
 CHECKPOINT = "checkpoint.pt"
+ENCODER = "encoder.pt"  # the frozen W_φ: teacher ViT state dict, loadable by `dtlib.vit.ViT.load_state_dict`
 
 
 class CollapseError(RuntimeError):
@@ -311,6 +313,12 @@ def load_encoder(path: Path) -> WorldModel:
     return model
 
 
+def export_encoder(model: WorldModel, path: Path) -> Path:
+    """Write the teacher ViT's state dict (what `dtlib.models` loads as `tactile_weights`) atomically."""
+    save_atomic(model.teacher.state_dict(), Path(path))
+    return Path(path)
+
+
 # ----- training -------------------------------------------------------------------------------------
 def snapshot_steps(wm: WorldModelConfig) -> list[int]:
     """Steps (0 = initialisation … steps) at which snapshots for the heatmaps are written."""
@@ -322,8 +330,9 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
              checkpoint_every: int | None = None, extra_meta: dict | None = None) -> list[dict]:
     """Train `model` for `preset.world_model.steps` steps (or until `stop_at`); return the log history.
 
-    Writes `out/checkpoint.pt` (every `checkpoint_every` steps and at the end) and
-    `out/snapshot_SSSSSS.pt` at `snapshot_steps`. With `resume`, continues from `out/checkpoint.pt`.
+    Writes `out/checkpoint.pt` (every `checkpoint_every` steps and at the end),
+    `out/snapshot_SSSSSS.pt` at `snapshot_steps` and, when done, `out/encoder.pt` (the teacher ViT's
+    state dict: `ModelConfig.tactile_weights` of Stage 2). With `resume`, continues from `out/checkpoint.pt`.
     """
     from tqdm.auto import tqdm
 
@@ -393,6 +402,8 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
                 bar.close()
                 raise
     bar.close()
+    if step == wm.steps:
+        export_encoder(model, out / ENCODER)
     return history
 
 

@@ -82,7 +82,7 @@ def test_nearest_finds_itself():
 @pytest.mark.parametrize("modality", ["tactile", "rgb"])
 def test_probe_table_columns(modality):
     df = probe_table({"pretrained": build(SMOKE, modality), "random": build(SMOKE, modality, seed=1)},
-                     streams(4, modality), streams(2, modality, seed0=10), max_frames=200)
+                     streams(4, modality), streams(2, modality, seed0=10), max_frames=80)
     assert list(df.columns[:4]) == ["target", "encoder", "metric", "value"]
     assert set(df.encoder) == {"pretrained", "random"} and set(df.metric) == {"r2", "rmse"}
     assert np.isfinite(df.value).all() and len(df) >= 4

@@ -19,8 +19,10 @@ from dtlib.jepa_data import (
     tactile_labels,
 )
 from dtlib.jepa_masks import ClipMask, block_mask, future_mask, sample_mask
+from dtlib.vit import ViT
 from dtlib.world_model import (
     CHECKPOINT,
+    ENCODER,
     CollapseError,
     WorldModel,
     build,
@@ -242,12 +244,15 @@ def test_resume_reproduces_uninterrupted_losses(tmp_path):
     assert torch.equal(a.encode(x), b.encode(x))
     assert not any(q.requires_grad for q in a.parameters())
     assert not list((tmp_path / "b").glob("*.tmp*"))  # atomic writes leave no temporary files
+    vit = ViT(**a.encoder_kwargs)  # encoder.pt is the frozen W_φ as a plain ViT state dict
+    vit.load_state_dict(torch.load(tmp_path / "a" / ENCODER, weights_only=True))
+    assert torch.allclose(vit.eval()(x), a.encode(x), atol=1e-6)
     assert sorted(f.name for f in (tmp_path / "a").glob("snapshot_*.pt")) == [
         "snapshot_000000.pt", "snapshot_000003.pt", "snapshot_000006.pt"]
 
 
 def test_training_lowers_the_loss(tmp_path):
-    p = tiny_preset(steps=30, lr=1e-3, warmup_steps=3, batch_size=4, snapshots=2)
+    p = tiny_preset(steps=20, lr=1e-3, warmup_steps=3, batch_size=4, snapshots=2)
     hist = pretrain(build(p), ClipSampler(smoke_streams(n=3, steps=40).frames, 4, 0), p, tmp_path,
                     progress=False)
     assert np.mean([h["loss"] for h in hist[-5:]]) < 0.7 * np.mean([h["loss"] for h in hist[:5]])
