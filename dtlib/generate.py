@@ -47,6 +47,7 @@ from dtlib.episode import (
 DATASET_SEED = 0  # base seed of the datasets `ensure_dataset` builds
 ATTEMPTS_CSV = "attempts.csv"
 LOCK_NAME = ".generate.lock"
+RUN_META = ("failure_reason", "steps", "wall_s")  # meta keys that are not file attributes (timing would break bytes)
 RolloutFn = Callable[..., tuple[dict | None, dict]]
 
 
@@ -155,7 +156,7 @@ def run_attempt(engine: str, task: str, preset: Preset, base_seed: int, attempt:
     rel = ""
     success = bool(meta.get("success")) and arrays is not None
     if success:
-        attrs = {k: v for k, v in meta.items() if k not in ("failure_reason", "steps")}
+        attrs = {k: v for k, v in meta.items() if k not in RUN_META}
         rel = f"{engine}/{task}/{episode_name(task, base_seed, attempt)}"
         try:
             data, clean, _ = validate_episode(arrays, attrs)

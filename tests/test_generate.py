@@ -10,6 +10,7 @@ import hashlib
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ def fake_rollout(task, seed, preset, engine="mujoco"):
     arrays, attrs = fake_episode(T=steps, seed=seed, task=task, engine=engine, preset=preset.name)
     if seed % 4 == 1 and seed % 3 == 0:
         arrays["action"][0, 0] = np.nan  # a modality blew up: the episode must be dropped
-    return arrays, {**attrs, "failure_reason": "", "steps": steps}
+    # wall_s differs between runs: it must not reach the file (same seed -> same bytes)
+    return arrays, {**attrs, "failure_reason": "", "steps": steps, "wall_s": time.perf_counter()}
 
 
 def _tree(out: Path) -> dict[str, str]:
@@ -244,3 +246,30 @@ def test_ensure_dataset_builds_once(tmp_path, monkeypatch):
     assert all(G.count_episodes(tmp_path / "smoke", "mujoco", t) == 2 for t in G.task_names())
     n = len(calls)
     assert G.ensure_dataset("smoke", rollout=counting, progress=False) == folder and len(calls) == n
+
+
+def test_real_simulator_smoke_end_to_end(tmp_path):
+    """One smoke-preset episode per task with the real MuJoCo expert, read back through the Dataset."""
+    from dtlib.data import EpisodeDataset
+
+    smoke = G.get_preset("smoke")
+    counts = G.generate("mujoco", "all", 1, 0, smoke, tmp_path / "a", progress=False)
+    assert all(c["episodes"] == 1 for c in counts.values()) and list(counts) == list(G.task_names())
+    files = list_episodes(tmp_path / "a")
+    assert len(files) == len(G.task_names())
+    for path in files:
+        ep = read_episode(path)
+        assert ep.attrs["engine"] == "mujoco" and ep.attrs["preset"] == "smoke" and ep.attrs["success"]
+        assert (ep.dims["H"], ep.dims["W"]) == smoke.sim.image_hw
+        assert (ep.dims["h"], ep.dims["w"]) == smoke.sim.tactile_hw
+        assert 1 <= ep.steps <= smoke.sim.max_steps
+    rows = G.read_attempts(tmp_path / "a" / G.ATTEMPTS_CSV)
+    assert sorted(r.file for r in rows if r.success) == sorted(str(p.relative_to(tmp_path / "a")) for p in files)
+    ds = EpisodeDataset(tmp_path / "a", smoke, split="all")
+    s = ds[len(ds) - 1]
+    assert s["obs/tpv_rgb"].shape == (*smoke.sim.image_hw, 3)
+    assert s["action"].shape == (smoke.model.chunk, 7) and s["action_is_pad"][1:].all()
+    # the same seed gives the same bytes (the shortest task, rerun in a fresh folder)
+    task = min(rows, key=lambda r: r.steps).task
+    G.generate("mujoco", [task], 1, 0, smoke, tmp_path / "b", progress=False)
+    assert _tree(tmp_path / "b") == {k: v for k, v in _tree(tmp_path / "a").items() if f"/{task}/" in k}
