@@ -29,6 +29,7 @@ PRESET = "cpu"
 
 # %%
 import matplotlib.pyplot as plt
+import numpy as np
 
 from dtlib.config import get_preset
 from dtlib.paths import figures_dir
@@ -38,7 +39,7 @@ from dtlib.viewer import (
     find_chromium,
     free_port,
     load_episode,
-    screenshots,
+    screenshot,
     start_viewer,
     synthetic_tda,
 )
@@ -81,17 +82,18 @@ print(f"episode: {what}; {episode.steps} steps, task {attrs['task']}, variant {a
 H = preset.model.chunk
 tda = synthetic_tda(arrays["action"], H, seed=0)
 viewer = start_viewer(episode, port=free_port(), tda=tda, chunk=H)
-mid = episode.steps // 2
-viewer.set_step(mid)
+ee = arrays["obs/ee_pose"].astype(float)
+step = int(np.argmax(np.linalg.norm(ee[H:, :3] - ee[:-H, :3], axis=1)))  # where the chunk moves most
+viewer.set_step(step)
 print(viewer.gui["readout"].content)
 
 # %% [markdown]
 # ## Screenshots through headless Chromium
 #
 # viser's client is WebGL; without a GPU Chromium renders it in software (SwiftShader). The first
-# shot is the whole scene with the GUI (task, instruction, success, timeline, layers); the second
-# looks at the gripper from close by, GUI hidden, so the action paths and the wrist frustum with its
-# sensor boxes are readable.
+# shot is the whole scene with the GUI (task, instruction, success, timeline, layers); for the
+# second the camera layer is switched off (its frustum would hide the fingers) and the browser looks
+# at the fingertips from close by, GUI hidden, so the paths are readable.
 
 # %%
 shots = {}
@@ -100,11 +102,12 @@ try:
     if find_chromium() is None:
         print("no Chromium on this machine: no screenshots (install Debian's `chromium`)")
     else:
-        p = arrays["obs/ee_pose"][mid, :3].astype(float)
-        close = camera_url(viewer.url, position=p + (0.32, 0.30, 0.12), look_at=p - (0.0, 0.0, 0.08))
-        taken = screenshots([(viewer.url, FIG / "09_scene.png", False), (close, FIG / "09_action_paths.png", True)],
-                            wait_s=1.0, size=size, wait_text=attrs["task"], timeout_s=60)
-        shots = dict(zip(("scene", "paths"), taken, strict=True))
+        kw = dict(wait_s=1.0, size=size, wait_text=attrs["task"], timeout_s=60)
+        shots["scene"] = screenshot(viewer.url, FIG / "09_scene.png", **kw)
+        viewer.layers["cameras"].value = False
+        p = ee[step, :3]
+        close = camera_url(viewer.url, position=p + (0.16, -0.16, 0.0), look_at=p - (0.0, 0.0, 0.12))
+        shots["paths"] = screenshot(close, FIG / "09_action_paths.png", hide_gui=True, **kw)
 finally:
     viewer.stop()
 for name, s in shots.items():
@@ -115,7 +118,7 @@ if shots:
     fig, axes = plt.subplots(1, len(shots), figsize=(7 * len(shots), 4.6))
     for ax, (name, s) in zip(list(fig.axes), shots.items(), strict=True):
         ax.imshow(s.image)
-        ax.set_title({"scene": "the scene with its GUI", "paths": f"step {mid}: action chunk (green), "
+        ax.set_title({"scene": "the scene with its GUI", "paths": f"step {step}: action chunk (green), "
                       "recorded path (grey), TDA draft (amber) / final (blue)"}[name], fontsize=9)
         ax.axis("off")
     fig.tight_layout()
@@ -125,11 +128,8 @@ if shots:
 # How far does chaining a chunk's actions land from where the flange really was $H$ steps later?
 
 # %%
-import numpy as np  # noqa: E402
-
 from dtlib.viewer.chunks import integrate_chunk, pose_to_matrix  # noqa: E402
 
-ee = arrays["obs/ee_pose"].astype(float)
 gap_mm = np.array([1000 * np.linalg.norm(integrate_chunk(pose_to_matrix(ee[t]), arrays["action"][t:t + H])[-1, :3, 3]
                                          - ee[t + H, :3]) for t in range(episode.steps - H)])
 print(f"chunk end vs recorded flange at t+H (H = {H}): median {np.median(gap_mm):.1f} mm, "

@@ -23,6 +23,7 @@ from dtlib.viewer import (
     screenshot,
     start_viewer,
 )
+from dtlib.viewer.app import TOOL_TIP, tool_points
 from dtlib.viewer.chunks import pose_to_matrix, rotvec_to_matrix
 from dtlib.viewer.mjscene import MujocoLayer, geom_mesh, mat_to_wxyz, primitive_mesh
 from dtlib.viewer.standin import synthetic_episode
@@ -185,11 +186,14 @@ def test_viewer_layers_follow_the_episode(episode):
         T_ee = pose_to_matrix(arrays["obs/ee_pose"][t])
         n = handle.nodes
         # the synthetic actions are the recorded Δ-poses: integrating the chunk retraces the flange path
+        # (paths are drawn at the fingertips, TOOL_TIP along the flange z)
+        tips = np.stack([pose_to_matrix(e) for e in arrays["obs/ee_pose"]])
+        tips = tips[:, :3, 3] + TOOL_TIP * tips[:, :3, 2]
         action_pts = n["path_action"].points
-        assert np.allclose(action_pts[-1, 1], arrays["obs/ee_pose"][t + H, :3], atol=1e-5)
-        assert np.allclose(n["path_recorded"].points[:, 0], arrays["obs/ee_pose"][t : t + H, :3], atol=1e-6)
+        assert np.allclose(action_pts[-1, 1], tips[t + H], atol=1e-5)
+        assert np.allclose(n["path_recorded"].points[:, 0], tips[t : t + H], atol=1e-6)
         for name, chunks in (("draft", draft), ("final", final)):
-            ref = integrate_chunk(T_ee, chunks[t])[:, :3, 3]
+            ref = tool_points(integrate_chunk(T_ee, chunks[t]))
             assert np.allclose(n[f"path_{name}"].points[:, 0], ref[:-1], atol=1e-6)
             assert np.allclose(n[f"path_{name}"].points[-1, 1], ref[-1], atol=1e-6)
         assert np.allclose(n["path_final"].points[-1, 1] - n["path_draft"].points[-1, 1], [0, 0.003 * H, 0], atol=1e-6)

@@ -11,10 +11,11 @@ Layers (each a checkbox in the GUI):
   (columns along sensor +x, rows along +y), set back behind each finger and magnified.
 - **frames** — the flange and the two sensor frames (`obs/sensor_pose`, App. C.1), x/y/z = r/g/b.
 - **action path** — the chunk ``action[t : t + H]`` integrated from the flange pose at t
-  (`chunks.integrate_chunk`, green) beside the recorded flange path over the same steps (grey).
+  (`chunks.integrate_chunk`, green) beside the recorded flange path over the same steps (grey);
+  both are drawn at the fingertips (`TOOL_TIP` along the flange z), since the flange is inside the palm.
 - **TDA draft / final** — Think–Dream–Act's two chunks at step t (`chunks.TDAChunks`, §3.2): draft
-  in amber, final in blue, both from the same flange pose; the GUI prints how far their end points
-  are apart.
+  in amber, final in blue, both from the same flange pose (drawn at the fingertips); the GUI prints
+  how far their end points are apart.
 
 A timeline slider and play/pause walk the steps at `control_hz` × speed. The server binds to
 127.0.0.1 unless told otherwise; `ViewerHandle.url` is the address to open, `.stop()` ends it.
@@ -45,6 +46,14 @@ LAYERS = ("scene", "cameras", "sensor boxes", "tactile", "frames", "action path"
 IMAGE_UPSCALE_TO = 256  # px, camera frames are enlarged (nearest) to at least this width before drawing boxes
 TACTILE_MAGNIFY = 2.5  # tactile images are drawn this many times the gel field's size
 TACTILE_SETBACK = 0.03  # m, tactile image placed this far behind the gel surface (outside the finger)
+TOOL_TIP = kin.GRIPPER_PALM_LENGTH + kin.GRIPPER_FINGER_LENGTH  # m along the flange z: paths are drawn here
+
+
+def tool_points(poses: np.ndarray) -> np.ndarray:
+    """Fingertip point ``p + TOOL_TIP · z`` of flange poses ``(N, 4, 4)`` → ``(N, 3)`` (the flange itself
+    sits inside the palm, where a path would be hidden)."""
+    poses = np.asarray(poses, dtype=float)
+    return poses[:, :3, 3] + TOOL_TIP * poses[:, :3, 2]
 
 
 @dataclass
@@ -206,8 +215,8 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
     scale = max(1, math.ceil(IMAGE_UPSCALE_TO / W))
     scene = server.scene
     scene.set_up_direction("+z")
-    server.initial_camera.position = (1.45, 0.75, 0.95)
-    server.initial_camera.look_at = (0.35, -0.3, 0.12)
+    server.initial_camera.position = (1.1, 0.25, 0.8)
+    server.initial_camera.look_at = (0.22, -0.24, 0.14)
     nodes = handle.nodes
 
     mj = MujocoLayer(server, scene_model.model, root="/scene", groups=scene_model.groups)
@@ -225,9 +234,13 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
         nodes[f"tactile_{side}"] = scene.add_image(
             f"/tactile/{side}", a["obs/tactile_rgb"][0, 0], render_width=gw * TACTILE_MAGNIFY,
             render_height=gh * TACTILE_MAGNIFY, format="jpeg", cast_shadow=False, receive_shadow=False)
-    empty = np.zeros((1, 2, 3))
-    for name in ("action", "recorded") + (("draft", "final") if tda is not None else ()):
-        nodes[f"path_{name}"] = scene.add_line_segments(f"/paths/{name}", empty, PATH_RGB[name], thickness=0.004)
+    def draw_path(name: str, points: np.ndarray, visible: bool) -> None:
+        # re-added each step: the client keeps a line node's first buffer size, so updating `points`
+        # in place with another segment count is not drawn (seen with viser 1.1.1)
+        nodes[f"path_{name}"] = scene.add_line_segments(
+            f"/paths/{name}", polyline_segments(points).astype(np.float32), PATH_RGB[name], thickness=0.003,
+            visible=visible)
+
     nodes["path_action_end"] = scene.add_frame("/paths/action_end", axes_length=0.025, axes_radius=0.0012)
 
     gui = handle.gui
@@ -300,21 +313,20 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
                 nodes[name].visible = on("frames")
             H_ = int(gui["chunk"].value)
             path = integrate_chunk(T_ee, a["action"][t : t + H_])
-            nodes["path_action"].points = polyline_segments(path[:, :3, 3]).astype(np.float32)
-            nodes["path_action_end"].position = path[-1, :3, 3]
+            draw_path("action", tool_points(path), on("action path"))
+            recorded = np.stack([pose_to_matrix(e) for e in ee[t : t + H_ + 1]])
+            draw_path("recorded", tool_points(recorded), on("action path"))
+            nodes["path_action_end"].position = tool_points(path[-1:])[0]
             nodes["path_action_end"].wxyz = mat_to_wxyz(path[-1, :3, :3])
-            nodes["path_recorded"].points = polyline_segments(ee[t : t + H_ + 1, :3]).astype(np.float32)
-            for name in ("path_action", "path_action_end", "path_recorded"):
-                nodes[name].visible = on("action path")
+            nodes["path_action_end"].visible = on("action path")
             readout = [f"step {t} / {T - 1} · t = {t / float(ep.attrs.get('control_hz', 30.0)):.2f} s · "
                        f"gripper {1000 * opening:.1f} mm"]
             if tda is not None:
                 ends = []
                 for name, chunks in (("draft", tda.draft), ("final", tda.final)):
                     p = integrate_chunk(T_ee, chunks[t])
-                    nodes[f"path_{name}"].points = polyline_segments(p[:, :3, 3]).astype(np.float32)
-                    nodes[f"path_{name}"].visible = on("TDA draft / final")
-                    ends.append(p[-1, :3, 3])
+                    draw_path(name, tool_points(p), on("TDA draft / final"))
+                    ends.append(tool_points(p[-1:])[0])
                 readout.append(f"TDA: final − draft end point {1000 * np.linalg.norm(ends[1] - ends[0]):.1f} mm")
             gui["readout"].content = "  \n".join(readout)
 

@@ -97,7 +97,7 @@ class TDAChunks:
         return int(self.draft.shape[0])
 
 
-def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float = 0.004) -> TDAChunks:
+def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float = 0.008) -> TDAChunks:
     """Two stand-in chunks per step, for showing the layer before a policy is trained.
 
     final = the recorded actions ``action[t : t + chunk]`` (zero-padded at the end); draft = final
