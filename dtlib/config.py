@@ -27,6 +27,7 @@ class SimConfig:
     physics_dt: float = 1 / 60  # s, the paper's physics timestep (App. A table)
     substeps: int = 2  # solver substeps per physics step (App. A table)
     mujoco_dt: float = 1 / 240  # s, MuJoCo timestep actually used (finer than physics_dt/substeps: tight fits)
+    pybullet_dt: float = 1 / 240  # s, PyBullet timestep of the "real" twin (dtlib.sim_pybullet)
     control_hz: float = 30.0  # policy / expert control frequency (App. A table)
     max_steps: int = 300  # maximum control steps per episode (App. A table)
     image_hw: tuple[int, int] = (72, 128)  # (H, W) of the TPV and wrist RGB renders (16:9 like K)
