@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "dtlib.generate",
     "dtlib.viewer",
     "dtlib.world_model",
+    "dtlib.models.token_cache",
 ]
 
 

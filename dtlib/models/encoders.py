@@ -25,6 +25,7 @@ ViT's patch tokens are what the cache stores; the trainable projection, adapter 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -44,6 +45,22 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET18_CHANNELS = (64, 128, 256, 512)  # output channels after layer1..layer4
 MINILM_DIM = 384  # all-MiniLM-L6-v2 sentence-embedding width
 FROZEN_SEED_TACTILE = 1000  # seed of the tactile ViT when no weights file is given (RGB trunks: 0, 1)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run a block with `n` torch CPU threads (None: unchanged), restoring the previous count.
+
+    Small models run fastest on one thread — and many times faster than on two when other jobs share
+    the cores (measured: an HSA probe step 0.03 s vs 0.5 s on a loaded 2-core machine).
+    """
+    saved = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
 
 
 def rgb_grid_hw(image_hw: tuple[int, int], layers: int) -> tuple[int, int]:

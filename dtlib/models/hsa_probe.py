@@ -22,7 +22,7 @@ from dtlib import kinematics as kin
 from dtlib import losses
 from dtlib.camera import Box, box_to_patch_mask, sensor_box, tpv_camera, wrist_camera
 from dtlib.models.act import ACTPolicy
-from dtlib.models.encoders import box_token_masks
+from dtlib.models.encoders import box_token_masks, torch_threads
 
 SIDE_COLOURS = ("tab:orange", "tab:purple")
 
@@ -164,16 +164,10 @@ def train_hsa(policy: ACTPolicy, feat: Features, steps: int, batch_size: int = 1
               seed: int = 0, progress: bool = True, threads: int | None = 1) -> list[float]:
     """Optimise L_HSA alone (AdamW) on the frozen features; returns the loss of every step.
 
-    `threads`: torch CPU threads during the run (restored after); small models run fastest on one,
-    and far faster than on two when the cores are shared.
+    `threads`: torch CPU threads during the run (restored after; see `torch_threads`).
     """
-    saved = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return _train_hsa(policy, feat, steps, batch_size, lr, seed, progress)
-    finally:
-        torch.set_num_threads(saved)
 
 
 def _train_hsa(policy, feat, steps, batch_size, lr, seed, progress) -> list[float]:

@@ -29,6 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dtlib.models.batch import CAMERAS
+from dtlib.models.encoders import torch_threads
 
 STREAMS = (*CAMERAS, "tactile_rgb")
 
@@ -93,8 +94,11 @@ def episode_tokens(policy, path: str | os.PathLike, batch_size: int = 32) -> dic
 
 
 def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | None = None,
-                      batch_size: int = 32, progress: bool = True) -> Path:
-    """Compute (or resume) the token cache of `files` for `policy`'s frozen encoders; returns its folder."""
+                      batch_size: int = 32, progress: bool = True, threads: int | None = 1) -> Path:
+    """Compute (or resume) the token cache of `files` for `policy`'s frozen encoders; returns its folder.
+
+    `threads`: torch CPU threads while encoding (see `dtlib.models.encoders.torch_threads`).
+    """
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("files must list at least one episode file")
@@ -108,11 +112,12 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
     was_training = policy.training
     policy.eval()
     try:
-        for f in tqdm(files, desc="token cache", disable=not progress):
-            if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in STREAMS):
-                continue
-            for stream, arr in episode_tokens(policy, f, batch_size).items():
-                _save_atomic(folder / f"{_stem(f)}.{stream}.npy", arr)
+        with torch_threads(threads):
+            for f in tqdm(files, desc="token cache", disable=not progress):
+                if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in STREAMS):
+                    continue
+                for stream, arr in episode_tokens(policy, f, batch_size).items():
+                    _save_atomic(folder / f"{_stem(f)}.{stream}.npy", arr)
     finally:
         policy.train(was_training)
     manifest = {"files": [str(f) for f in files], "streams": list(STREAMS), "encoders": encoder_fingerprint(policy)}
@@ -156,3 +161,28 @@ class TokenCache:
                 fut = [a[min(t + dream_horizon, len(a) - 1)] for a, t in zip(arrs, ts, strict=True)]
                 out["tokens/future_tactile_rgb"] = torch.from_numpy(np.stack(fut).astype(np.float32))
         return out
+
+
+def _cmd_token_cache(args) -> int:
+    from dtlib.config import get_preset
+    from dtlib.episode import list_episodes
+    from dtlib.models.act import ACTPolicy
+    from dtlib.paths import data_dir
+
+    preset = get_preset(args.preset)
+    folder = Path(args.data) if args.data else data_dir(preset.name) / "mujoco"
+    files = list_episodes(folder)
+    policy = ACTPolicy(preset.model)  # frozen encoders are seeded: every policy of a preset shares them
+    out = build_token_cache(files, policy, Path(args.out) if args.out else None, args.batch_size)
+    print(out)
+    return 0
+
+
+def add_cli(sub) -> None:
+    """`python -m dtlib token-cache --preset cpu [--data FOLDER] [--out ROOT]`."""
+    p = sub.add_parser("token-cache", help="cache the frozen encoders' tokens of every frame of a dataset")
+    p.add_argument("--preset", default="cpu", help="preset whose encoders to run (smoke / cpu / paper)")
+    p.add_argument("--data", default="", help="folder of episode files (default data/<preset>/mujoco)")
+    p.add_argument("--out", default="", help="cache root (default data/cache/tokens)")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder call")
+    p.set_defaults(func=_cmd_token_cache)
