@@ -101,6 +101,7 @@ counts = pd.DataFrame({
                           sum(p.numel() for p in policy.tactile.heads[0].pool.parameters())],
 }, index=["paper (D = 1024)", f"{PRESET} (D = {preset.model.tactile_dim})"])
 counts["adapter + pooling, per sensor"] = counts.sum(axis=1)
+print(f"paper preset: {counts.iloc[0, 2] / 1e6:.3f} M trainable adapter + pooling parameters per sensor")
 counts
 
 # %% [markdown]

@@ -375,3 +375,31 @@ def test_hit_rate_and_chance():
     sim = torch.tensor([[[0.9, 0.1, 0.0, 0.0]], [[0.0, 1.0, 0.0, 0.0]]])
     assert hit_rate(sim, mask) == 1.0 and chance_rate(mask) == 0.25
     assert hit_rate(-sim, mask) == 0.0
+
+
+def test_same_seed_same_model_and_losses():
+    from dataclasses import replace
+
+    preset = get_preset("smoke")
+    cfg = replace(preset.model, dropout=0.1)
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(7)
+        model = ThinkDreamAct(cfg)
+        terms = model.losses(make_batch(preset), preset.train, 2, preset.sim.image_hw)
+        outs.append((model.state_dict(), {k: v.item() for k, v in terms.items()}))
+    assert outs[0][1] == outs[1][1]
+    assert all(torch.equal(v, outs[1][0][k]) for k, v in outs[0][0].items())
+
+
+def test_learned_null_dream_trains_in_stage_1():
+    from dataclasses import replace
+
+    preset = get_preset("smoke")
+    torch.manual_seed(0)
+    model = ThinkDreamAct(replace(preset.model, learned_null=True))
+    model.losses(make_batch(preset), preset.train, 1, preset.sim.image_hw)["total"].backward()
+    assert model.policy.null_dream.grad is not None and model.policy.null_dream.grad.abs().sum() > 0
+    torch.manual_seed(0)
+    zeros = ThinkDreamAct(preset.model)
+    assert not zeros.policy.null_dream.requires_grad and not zeros.policy.null_dream.any()
