@@ -1,0 +1,363 @@
+"""dtlib.tactile and dtlib.shapes: against a plain re-implementation of Taxim, the taxim package's own JAX
+backend (optional extra), and properties that hold whatever the calibration (background exactness, depth
+monotonicity, marker motion along the shear, seeds, input shapes, bad input)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dtlib.shapes import PRIMITIVES, TASK_OBJECTS, indentation_map
+from dtlib.tactile import (
+    MarkerConfig,
+    SensorNoise,
+    TactileRenderer,
+    contact_shear,
+    get_renderer,
+    load_calibration,
+    reference_renderer,
+    render_rgb,
+)
+from dtlib.tactile.calibration import kernel_size, resize, resize_matrix
+
+HW = (120, 160)
+QUIET = SensorNoise(read_std=0.0, drift_std=0.0, blur_sigma_px=0.0, marker_loss=0.0, wear_strength=0.0)
+
+
+def plain_taxim(ind: np.ndarray, calib: str = "gelsight_mini") -> np.ndarray:
+    """The Taxim pipeline written out full-frame in float64 numpy from the calibration files (no crop, no
+    downsampled blur, no compiled loop): our independent reference when jax is not installed."""
+    cal = load_calibration(calib)
+    h, w = ind.shape
+    gel = resize(cal.gel_map, (h, w))
+    joined = gel - ind
+
+    def blur(img, rel):
+        sx, sy = rel[0] * w, rel[1] * h
+        return cv2.GaussianBlur(img, (kernel_size(sx), kernel_size(sy)), sx, sigmaY=sy,
+                                borderType=cv2.BORDER_REFLECT_101)
+
+    mask = ind > cal.contact_scale * ind.max()
+    z = joined.copy()
+    for rel in cal.pyramid_sigma_rel:
+        z = blur(z, rel)
+        z[mask] = joined[mask]
+    z = blur(z, cal.final_sigma_rel) / cal.pixmm
+    hm = -z
+    dzdx = (hm[2:, 1:-1] - hm[:-2, 1:-1]) / 2 * h / cal.height
+    dzdy = (hm[1:-1, 2:] - hm[1:-1, :-2]) / 2 * w / cal.width
+    mag = np.pad(np.arctan(np.hypot(dzdx, dzdy)), 1, mode="edge")
+    ang = np.pad(np.where(np.hypot(dzdx, dzdy) > 0, np.arctan2(dzdx, dzdy), 0.0), 1, mode="edge")
+    nb = cal.bins
+    im = np.floor(mag / (0.5 * np.pi / (nb - 1))).astype(int)
+    idr = np.floor((ang + np.pi) / (2 * np.pi / (nb - 1))).astype(int)
+    yy, xx = np.meshgrid(np.linspace(0, cal.height, h, endpoint=False),
+                         np.linspace(0, cal.width, w, endpoint=False), indexing="ij")
+    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
+    img = np.einsum("hwk,hwkc->hwc", feats, cal.poly[im, idr]) + resize(cal.background, (h, w))
+    return np.clip(np.clip(img, 0, 1) * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+def sphere(hw=HW, depth=1.0, radius=4.0, center=(0.0, 0.0)):
+    return indentation_map("sphere", hw, depth, center_mm=center, radius=radius)
+
+
+# ------------------------------------------------------------------------------------------ calibration
+def test_resize_matrix_rows_sum_to_one_and_halving_is_the_1331_filter():
+    m = resize_matrix(8, 4)
+    assert np.allclose(m.sum(1), 1)
+    assert np.allclose(m[1, 1:5], np.array([1, 3, 3, 1]) / 8)
+    assert np.allclose(resize(np.full((480, 640, 3), 0.3), (60, 80)), 0.3)
+
+
+def test_calibration_channel_quirks_are_undone():
+    cal = load_calibration("gelsight_mini")
+    from dtlib.tactile.calibration import taxim_calib_root
+
+    root = taxim_calib_root() / "gelsight_mini"
+    with np.load(root / "polycalib.npz") as d:
+        assert np.allclose(cal.poly[..., 0], d["grad_b"] / 255) and np.allclose(cal.poly[..., 2], d["grad_r"] / 255)
+    with np.load(root / "dataPack.npz") as d:
+        f0 = d["f0"].astype(float) / 255
+    # the processed background is f0 (stored BGR) reversed to RGB, lightly smoothed
+    assert np.abs(cal.background - f0[..., ::-1]).mean() < 0.02
+    assert np.abs(cal.background - f0).mean() > 2 * np.abs(cal.background - f0[..., ::-1]).mean()
+    assert cal.gel_map.max() == 0 and cal.gel_map.min() >= -1e-9  # the Mini's gel is flat
+
+
+def test_unknown_calibration_is_refused():
+    with pytest.raises(ValueError, match="calib"):
+        render_rgb(np.zeros(HW), calib="digit")
+    with pytest.raises(ValueError, match="calib"):
+        TactileRenderer(HW, calib="nope")
+
+
+# ------------------------------------------------------------------------------------------ optics
+@pytest.mark.parametrize("markers", [False, True])
+def test_zero_indentation_returns_the_background_exactly(markers):
+    r = get_renderer(HW)
+    out = render_rgb(np.zeros(HW), markers=markers)
+    assert out.dtype == np.uint8 and out.shape == HW + (3,)
+    assert np.array_equal(out, r.background(markers=markers))
+    # shear without contact moves nothing
+    assert np.array_equal(render_rgb(np.zeros(HW), shear=np.ones(HW + (2,)), markers=markers), out)
+
+
+def test_background_is_f0_plus_the_flat_slope_polynomial():
+    cal = load_calibration("gelsight_mini")
+    h, w = HW
+    yy, xx = np.meshgrid(np.arange(h) * cal.height / h, np.arange(w) * cal.width / w, indexing="ij")
+    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
+    flat_bin = int(np.floor(np.pi / (2 * np.pi / (cal.bins - 1))))
+    expect = np.clip(resize(cal.background, HW) + feats @ cal.poly[0, flat_bin], 0, 1) * 255
+    assert np.abs(get_renderer(HW).background(markers=False) - expect).max() <= 0.51
+
+
+@pytest.mark.parametrize("name", ["sphere", "box", "usb_plug", "gear_teeth"])
+def test_agrees_with_plain_full_frame_taxim(name):
+    ind = indentation_map(name, HW, 0.8, center_mm=(3.0, -2.0))
+    ref = plain_taxim(ind).astype(int)
+    err = np.abs(TactileRenderer(HW, fast_blur=False).render(ind, markers=False).astype(int) - ref)
+    # float32 vs float64: a slope on a bin edge may land in the neighbouring bin, nothing more
+    assert err.mean() < 0.05 and (err > 2).mean() < 0.002, (err.mean(), (err > 2).mean())
+    fast = np.abs(render_rgb(ind, markers=False).astype(int) - ref)
+    assert fast.mean() < 0.5, fast.mean()
+
+
+def test_contact_at_the_image_corner_matches_full_frame():
+    ind = sphere(depth=0.8, center=(-9.0, -6.8))  # lowest point near the top-left corner
+    ref = plain_taxim(ind).astype(int)
+    err = np.abs(TactileRenderer(HW, fast_blur=False).render(ind, markers=False).astype(int) - ref)
+    assert err.mean() < 0.05 and (err > 2).mean() < 0.002, (err.mean(), (err > 2).mean())
+
+
+def test_curved_gel_calibration_renders():
+    out0 = render_rgb(np.zeros(HW), calib="gelsight", markers=False)
+    out = render_rgb(sphere(), calib="gelsight", markers=False)
+    assert out.shape == HW + (3,) and np.abs(out.astype(int) - out0).mean() > 1
+    assert np.abs(out.astype(int) - plain_taxim(sphere(), "gelsight")).mean() < 1.0
+
+
+def test_response_grows_with_depth():
+    bg = get_renderer(HW).background(markers=False).astype(int)
+    changes, areas = [], []
+    for d in (0.1, 0.3, 0.6, 1.0, 1.5):
+        diff = np.abs(render_rgb(sphere(depth=d), markers=False).astype(int) - bg).sum(-1)
+        changes.append(diff.sum())
+        areas.append((diff > 6).sum())
+    assert np.all(np.diff(changes) > 0), changes
+    assert np.all(np.diff(areas) > 0), areas
+
+
+def test_batch_is_the_stack_of_frames():
+    maps = np.stack([sphere(depth=d) for d in (0.0, 0.5, 1.0)])
+    shear = np.stack([contact_shear(m, (0.2, 0.0)) for m in maps])
+    batch = render_rgb(maps, shear=shear)
+    assert batch.shape == (3,) + HW + (3,)
+    for i in range(3):
+        assert np.array_equal(batch[i], render_rgb(maps[i], shear=shear[i]))
+
+
+def test_any_resolution_and_field():
+    for hw in ((60, 80), (97, 131), (240, 320)):
+        out = render_rgb(indentation_map("hex_prism", hw, 0.6))
+        assert out.shape == hw + (3,)
+    r = TactileRenderer((96, 128), field_mm=(18.0, 24.0))
+    assert r.render(indentation_map("sphere", (96, 128), 0.8, field_mm=(18.0, 24.0))).shape == (96, 128, 3)
+
+
+# ------------------------------------------------------------------------------------------ markers
+def marker_shift(img: np.ndarray, still: np.ndarray, plain: np.ndarray, ind: np.ndarray) -> np.ndarray:
+    """Mean (dx, dy) px of the dark-dot centroids of the markers resting well inside the contact."""
+    from dtlib.tactile.markers import marker_centers
+
+    cfg = MarkerConfig()
+    half = int(min(ind.shape[1] / cfg.cols, ind.shape[0] / cfg.rows) / 2)
+    inner = cv2.erode((ind > 0).astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+    yy, xx = np.mgrid[-half:half, -half:half]
+    shifts = []
+    for x, y in marker_centers(cfg, ind.shape).astype(int):
+        if not inner[y, x]:
+            continue
+        win = (slice(y - half, y + half), slice(x - half, x + half))
+        c = []
+        for im in (still, img):
+            dark = np.clip(1 - (im[win].astype(float) + 1) / (plain[win].astype(float) + 1), 0, 1).mean(-1)
+            c.append(np.array([(dark * xx).sum(), (dark * yy).sum()]) / dark.sum())
+        shifts.append(c[1] - c[0])
+    assert len(shifts) >= 4
+    return np.mean(shifts, axis=0)
+
+
+@pytest.mark.parametrize("t", [(0.3, 0.0), (-0.3, 0.0), (0.0, 0.3), (0.0, -0.3), (0.2, -0.2)])
+def test_markers_move_along_the_shear(t):
+    hw = (240, 320)
+    ind = indentation_map("box", hw, 0.6, size=(9.0, 7.0))
+    shift = marker_shift(render_rgb(ind, shear=contact_shear(ind, t)), render_rgb(ind),
+                         render_rgb(ind, markers=False), ind)
+    px = np.array(t) / get_renderer(hw).px_mm[::-1]
+    assert np.dot(shift, px) > 0.8 * np.dot(px, px), (shift, px)  # inside the contact markers follow it
+    assert abs(np.cross(shift, px)) < 0.2 * np.dot(px, px), (shift, px)  # and not sideways
+
+
+def test_twist_rotates_markers_and_pressing_dilates_them():
+    hw = (240, 320)
+    ind = indentation_map("box", hw, 0.6, size=(9.0, 9.0))
+    cfg = MarkerConfig(dilation=0.0)
+    r = TactileRenderer(hw, marker_config=cfg)
+    s = contact_shear(ind, twist_rad=0.15)
+    from dtlib.tactile.markers import marker_displacement
+
+    dx, dy = marker_displacement(ind, s / 0.059, cfg, (17.0, 17.0), r.px_mm)
+    yy, xx = np.mgrid[0:hw[0], 0:hw[1]] - np.array([hw[0] / 2, hw[1] / 2])[:, None, None]
+    inside = ind > 0
+    assert ((xx * dy - yy * dx)[inside]).mean() > 0  # counter-clockwise in (x right, y down) = positive twist
+    dx, dy = marker_displacement(ind, None, MarkerConfig(dilation=0.5), (17.0, 17.0), r.px_mm)
+    ring = (np.hypot(xx, yy) > 90) & (np.hypot(xx, yy) < 110)
+    assert ((xx * dx + yy * dy)[ring]).mean() > 0  # outward
+
+
+# ------------------------------------------------------------------------------------------ noise, wear
+def test_noise_is_seeded_and_only_when_asked():
+    ind = sphere()
+    a = render_rgb(ind, noise=SensorNoise(), rng=np.random.default_rng(7))
+    b = render_rgb(ind, noise=SensorNoise(), rng=np.random.default_rng(7))
+    c = render_rgb(ind, noise=SensorNoise(), rng=np.random.default_rng(8))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert np.array_equal(render_rgb(ind, noise=SensorNoise(), rng=3), render_rgb(ind, noise=SensorNoise(), rng=3))
+    clean = render_rgb(ind)
+    assert 0.5 < np.abs(a.astype(int) - clean).mean() < 10
+
+
+def test_quiet_noise_is_the_clean_image_and_full_marker_loss_removes_markers():
+    ind = sphere()
+    assert np.array_equal(render_rgb(ind, noise=QUIET), render_rgb(ind))
+    gone = render_rgb(np.zeros(HW), noise=QUIET.__class__(**{**QUIET.__dict__, "marker_loss": 1.0}))
+    assert np.array_equal(gone, get_renderer(HW).background(markers=False))
+
+
+def test_worn_patch_lowers_contrast_where_it_is():
+    n = SensorNoise(read_std=0, drift_std=0, blur_sigma_px=0, marker_loss=0, wear_strength=1.0, wear_seed=1)
+    r = get_renderer(HW)
+    _, wear = r._wear(n)[1:]
+    worn = render_rgb(np.zeros(HW), markers=False, noise=n).astype(float)
+    clean = r.background(markers=False).astype(float)
+    spot, far = wear > 0.8, wear < 0.05
+    assert worn[spot].std(0).mean() < clean[spot].std(0).mean()
+    assert np.abs(worn[far] - clean[far]).max() <= 3
+
+
+def test_drift_is_slow_and_resettable():
+    n = SensorNoise(read_std=0, drift_std=4.0, drift_rho=0.99, blur_sigma_px=0, marker_loss=0, wear_strength=0)
+    r = TactileRenderer(HW)
+    rng = np.random.default_rng(0)
+    means = np.array([r.render(np.zeros(HW), noise=n, rng=rng).mean() for _ in range(200)])
+    steps = np.abs(np.diff(means)).mean()
+    assert steps < 0.4 * means.std() and 0.3 < means.std() < 12, (steps, means.std())
+    r.reset()
+    assert r.drift_state is None
+
+
+# ------------------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("bad, match", [
+    (-np.ones(HW), "indentation_mm"),
+    (np.full(HW, np.nan), "indentation_mm"),
+    (np.full(HW, np.inf), "indentation_mm"),
+    (np.zeros(160), "indentation_mm"),
+    (np.zeros((1, 2) + HW), "indentation_mm"),
+    (np.zeros((4, 4)), "indentation_mm"),
+])
+def test_bad_indentation_is_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        render_rgb(bad)
+
+
+def test_bad_shear_noise_rng_are_refused():
+    with pytest.raises(ValueError, match="shear"):
+        render_rgb(np.zeros(HW), shear=np.zeros(HW))
+    with pytest.raises(ValueError, match="shear"):
+        render_rgb(sphere(), shear=np.full(HW + (2,), np.nan))
+    with pytest.raises(ValueError, match="noise"):
+        render_rgb(np.zeros(HW), noise="loud")
+    with pytest.raises(ValueError, match="noise.read_std"):
+        render_rgb(np.zeros(HW), noise=SensorNoise(read_std=-1))
+    with pytest.raises(ValueError, match="rng"):
+        render_rgb(np.zeros(HW), noise=SensorNoise(), rng="seed")
+    with pytest.raises(ValueError, match="indentation_mm"):
+        get_renderer(HW).render(np.zeros((60, 80)))
+    with pytest.raises(ValueError, match="hw"):
+        TactileRenderer((4, 4))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(h=st.integers(8, 48), w=st.integers(8, 48), n=st.integers(0, 3), depth=st.floats(0.0, 2.0),
+       cx=st.floats(-8, 8), cy=st.floats(-6, 6), seed=st.integers(0, 2**16))
+def test_property_any_shape_gives_uint8_rgb_of_that_shape(h, w, n, depth, cx, cy, seed):
+    ind = indentation_map("sphere", (h, w), depth, center_mm=(cx, cy), radius=3.0)
+    maps = np.stack([ind] * n) if n else ind
+    out = render_rgb(maps, noise=SensorNoise() if seed % 2 else None, rng=seed)
+    assert out.dtype == np.uint8 and out.shape == maps.shape + (3,)
+    if depth == 0 and seed % 2 == 0:
+        assert np.array_equal(out if n == 0 else out[0], get_renderer((h, w)).background())
+
+
+# ------------------------------------------------------------------------------------------ shapes
+@pytest.mark.parametrize("name", sorted(TASK_OBJECTS) + sorted(PRIMITIVES))
+def test_shapes_are_valid_indentation_maps(name):
+    ind = indentation_map(name, HW, 0.7)
+    assert ind.dtype == np.float32 and ind.shape == HW
+    assert np.all(np.isfinite(ind)) and ind.min() >= 0
+    assert 0.6 < ind.max() <= 0.7 + 1e-6 and 0 < (ind > 0).mean() < 1
+
+
+def test_nine_task_objects_over_four_tasks():
+    assert len(TASK_OBJECTS) == 9
+    assert {o.task for o in TASK_OBJECTS.values()} == {"peg_in_hole", "usb_insert", "gear_assembly",
+                                                       "tool_stabilization"}
+    with pytest.raises(ValueError, match="shape"):
+        indentation_map("teapot", HW)
+    with pytest.raises(ValueError, match="depth_mm"):
+        indentation_map("sphere", HW, -1.0)
+
+
+# ------------------------------------------------------------------------------------------ the reference
+REFERENCE_SHAPES = {
+    "sphere": dict(radius=4.0),
+    "cylinder": dict(radius=5.0),
+    "box": dict(size=(8.0, 6.0)),
+    "hex_prism": dict(across_flats=8.0),
+    "usb_plug": dict(),
+    "gear_teeth": dict(module=0.5, teeth=20),
+}
+
+
+def agreement(ours: np.ndarray, ref: np.ndarray, ours0: np.ndarray, ref0: np.ndarray,
+              ind: np.ndarray) -> tuple[float, float]:
+    """(mean |ours − ref| over the image, correlation of the change from each one's no-contact frame over the
+    contact region grown by 5 px)."""
+    region = cv2.dilate((ind > 0).astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
+    a = (ours.astype(float) - ours0)[region].ravel()
+    b = (ref.astype(float) - ref0)[region].ravel()
+    return float(np.abs(ours.astype(float) - ref).mean()), float(np.corrcoef(a, b)[0, 1])
+
+
+@pytest.fixture(scope="module")
+def reference():
+    try:
+        return reference_renderer("gelsight_mini")
+    except ImportError as err:
+        pytest.skip(f"the taxim JAX reference is not installed (optional extra, requirements-extra.txt): {err}")
+
+
+@pytest.mark.parametrize("name", list(REFERENCE_SHAPES))
+def test_agrees_with_the_taxim_reference(reference, name):
+    hw = (240, 320)
+    ind = indentation_map(name, hw, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4, **REFERENCE_SHAPES[name])
+    ours = render_rgb(ind, markers=False)
+    ref = reference(ind)
+    mad, corr = agreement(ours, ref, get_renderer(hw).background(markers=False), reference(np.zeros(hw)), ind)
+    print(f"{name}: MAD {mad:.3f}, correlation {corr:.4f}")
+    assert mad <= 4.0 and corr >= 0.95
