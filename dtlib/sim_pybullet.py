@@ -85,15 +85,17 @@ def _T(pos, quat_xyzw) -> np.ndarray:
 
 
 def projection_matrix(K: np.ndarray, width: int, height: int, near: float = ZNEAR, far: float = ZFAR) -> list[float]:
-    """OpenGL projection (column-major 16 floats) of a pinhole `K` with OpenCV pixel centres.
+    """OpenGL projection (column-major 16 floats) of a pinhole `K` for PyBullet's TinyRenderer.
 
-    Pixel ``u`` (centre of column ``u`` at coordinate ``u``, the image spans ``[−½, W−½]``) maps to NDC
-    ``x = 2(u + ½)/W − 1``; rows grow downwards while NDC y grows upwards.
+    TinyRenderer samples column ``j`` at screen x = j, i.e. NDC ``x = 2j/W − 1``, and row ``i`` (from
+    the top) at NDC ``y = 1 − 2(i + 1)/H`` (measured: a half-pixel shift against the OpenGL centre
+    convention). With this matrix the centre of pixel ``(u, v)`` is OpenCV's ``u = fx X/Z + cx``,
+    ``v = fy Y/Z + cy``, as `dtlib.camera.Camera.project` (tested).
     """
     fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     P = np.array([
-        [2 * fx / width, -2 * s / width, 1 - 2 * (cx + 0.5) / width, 0.0],
-        [0.0, 2 * fy / height, 2 * (cy + 0.5) / height - 1, 0.0],
+        [2 * fx / width, -2 * s / width, 1 - 2 * cx / width, 0.0],
+        [0.0, 2 * fy / height, 2 * (cy + 1) / height - 1, 0.0],
         [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
         [0.0, 0.0, -1.0, 0.0],
     ])
