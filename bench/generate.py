@@ -48,18 +48,18 @@ def measure(engine: str, episodes: int, attempts: int) -> dict[str, float]:
     original = rollout.tactile_rgb
     timer = {"t": 0.0}
 
-    def timed_tactile(depth, shear):
+    def timed_tactile(*args):
         t0 = time.process_time()
-        result = original(depth, shear)
+        result = original(*args)
         timer["t"] += time.process_time() - t0
         return result
 
     rollout.tactile_rgb = timed_tactile
-    rollout.run_expert_episode(TASKS[0], 10_000, preset)  # warm-up: compile models, build renderers
+    rollout.run_expert_episode(TASKS[0], 10_000, preset, engine=engine)  # warm-up: compile models, build renderers
     timer["t"] = 0.0
     try:
         for task in TASKS:
-            rollout.run_expert_episode(task, 10_001, preset)  # warm this task's model
+            rollout.run_expert_episode(task, 10_001, preset, engine=engine)  # warm this task's model
             timer["t"] = 0.0
             for seed in range(episodes):
                 t0 = time.process_time()
