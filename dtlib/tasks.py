@@ -13,7 +13,8 @@ Everything a simulator twin needs to build and judge a task, and nothing engine-
 - `SimBackend`, the small interface an engine implements for `dtlib.expert` and `dtlib.rollout`.
 
 Task objects (nine variants): peg-in-hole with a round, square and rectangular peg (diametral
-clearance 0.8 mm); USB-A plug into a port (0.4 mm); gear onto a shaft, small and large (0.8 mm);
+clearance 0.8 mm); a USB-A or USB-C plug into its port (0.4 mm); gear onto a shaft, small and large
+(0.8 mm);
 tool stabilization with a gripped cube supporting a thin pen of two sizes, pressed on the pen's top
 with one cube vertex while random pushes act on the pen. Every episode starts with the held object
 already grasped at a random in-hand pose (as in insertion benchmarks), so the in-hand state is
@@ -172,19 +173,22 @@ def _peg(name: str, section: str, clearance: float) -> TaskVariant:
                        f"insert the {section} peg into the hole", sym, depth + 0.008)
 
 
-def _usb() -> TaskVariant:
+def _usb(kind: str) -> TaskVariant:
+    """USB-A (12 × 4.5 mm tip) or USB-C (8.3 × 2.5 mm tip) plug and its port, 0.4 mm clearance."""
     tip_h, handle_h = 0.012, 0.024
-    tip = Shape("box", (0.006, 0.00225, tip_h / 2), (0, 0, tip_h / 2), rgba=METAL)
-    handle = Shape("box", (0.008, 0.0045, handle_h / 2), (0, 0, tip_h + handle_h / 2), rgba=(0.1, 0.1, 0.12, 1.0))
+    tx, ty, hx, hy = (0.006, 0.00225, 0.008, 0.0045) if kind == "usb_a" else (0.00415, 0.00125, 0.006, 0.0035)
+    tip = Shape("box", (tx, ty, tip_h / 2), (0, 0, tip_h / 2), rgba=METAL)
+    handle = Shape("box", (hx, hy, handle_h / 2), (0, 0, tip_h + handle_h / 2), rgba=(0.1, 0.1, 0.12, 1.0))
     mass = 0.012
     held = ObjectSpec("plug", (tip, handle), mass=mass, com=(0, 0, tip_h + handle_h / 2),
-                      inertia=box_inertia(mass, (0.008, 0.0045, (tip_h + handle_h) / 2)))
+                      inertia=box_inertia(mass, (hx, hy, (tip_h + handle_h) / 2)))
     c = 0.0004
-    walls = slot_shapes(0.006 + c / 2, 0.00225 + c / 2, 0.008, -0.014, 0.0, rgba=METAL)
+    walls = slot_shapes(tx + c / 2, ty + c / 2, 0.008, -0.014, 0.0, rgba=METAL)
     base = Shape("box", (0.03, 0.03, 0.004), (0, 0, -0.014 - 0.004), rgba=(0.2, 0.35, 0.2, 1.0))
     fixture = ObjectSpec("port", walls + (base,), free=False)
-    return TaskVariant("usb_insert", "usb_a", held, fixture, 0.009, 0.032, 0.0, c, 0.008,
-                       "plug the USB-A connector into the port", math.pi, 0.014 + 0.008)
+    label = "USB-A" if kind == "usb_a" else "USB-C"
+    return TaskVariant("usb_insert", kind, held, fixture, 2 * hy, 0.032, 0.0, c, 0.008,
+                       f"plug the {label} connector into the port", math.pi, 0.014 + 0.008)
 
 
 def _gear(name: str, bore: float, outer: float) -> TaskVariant:
@@ -223,7 +227,7 @@ def variants(task: str) -> tuple[TaskVariant, ...]:
     if task == "peg_in_hole":
         return tuple(_peg(s, s, 0.0008) for s in ("round", "square", "rect"))
     if task == "usb_insert":
-        return (_usb(),)
+        return (_usb("usb_a"), _usb("usb_c"))
     if task == "gear_assembly":
         return (_gear("small", 0.005, 0.020), _gear("large", 0.007, 0.027))
     return (_stab("pen_thin", 0.004, 0.10), _stab("pen_long", 0.005, 0.13))

@@ -1,0 +1,128 @@
+"""The expert: minimum-jerk segments, rotation maps, DLS IK against the DH model, whole episodes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dtlib import kinematics as kin
+from dtlib.config import get_preset
+from dtlib.expert import (
+    N_WAYPOINTS,
+    action_from,
+    exp_rot,
+    min_jerk,
+    min_jerk_waypoints,
+    resample,
+    rotvec,
+    solve_ik,
+    target_from_action,
+)
+from dtlib.rollout import get_backend, run_expert_episode
+from dtlib.tasks import TASKS, sample_episode, tilt_of, transform
+
+vectors = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
+
+
+def test_min_jerk_profile():
+    tau = np.linspace(0, 1, 1001)
+    s = min_jerk(tau)
+    ds = np.gradient(s, tau)
+    assert s[0] == 0 and s[-1] == 1 and s[500] == pytest.approx(0.5)
+    assert abs(ds[0]) < 1e-2 and abs(ds[-1]) < 1e-2 and (np.diff(s) >= 0).all()
+    assert ds.max() == pytest.approx(1.875, abs=1e-3)  # peak speed of the quintic
+
+
+@settings(max_examples=60, deadline=None)
+@given(v=vectors)
+def test_rotvec_inverts_exp(v):
+    if np.linalg.norm(v) >= math.pi - 1e-3:
+        v = v / np.linalg.norm(v) * (math.pi - 1e-3)
+    R = exp_rot(v)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotvec(R), v, atol=1e-7)
+
+
+def test_waypoints_and_resampling():
+    A = transform(np.eye(3), (0.4, -0.3, 0.3))
+    B = transform(exp_rot(np.array([0.0, 0.3, 0.5])), (0.5, -0.2, 0.1))
+    wps = min_jerk_waypoints(A, B)
+    assert len(wps) == N_WAYPOINTS
+    np.testing.assert_allclose(wps[0], A, atol=1e-12)
+    np.testing.assert_allclose(wps[-1], B, atol=1e-12)
+    steps = resample(wps, 30)
+    assert len(steps) == 30
+    np.testing.assert_allclose(steps[-1], B, atol=1e-12)
+    gaps = [np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in zip([A] + steps[:-1], steps, strict=True)]
+    assert gaps[0] < gaps[15] and gaps[-1] < gaps[15]  # slow start, fast middle, slow end
+
+
+@settings(max_examples=40, deadline=None)
+@given(dp=vectors, dr=vectors, opening=st.floats(0, 0.08))
+def test_actions_round_trip(dp, dr, opening):
+    T = transform(exp_rot(np.array([0.1, -0.2, 0.3])), (0.4, -0.3, 0.3))
+    target = transform(exp_rot(dr * 0.3) @ T[:3, :3], T[:3, 3] + dp * 0.01)
+    a = action_from(target, T, opening)
+    back, g = target_from_action(a, T)
+    np.testing.assert_allclose(back, target, atol=1e-5)
+    assert g == pytest.approx(opening, abs=1e-6)
+    with pytest.raises(ValueError, match="action"):
+        target_from_action(np.zeros(6), T)
+
+
+@pytest.fixture(scope="module")
+def backend():
+    be = get_backend("mujoco", get_preset("smoke"))
+    be.reset(sample_episode("peg_in_hole", 0))
+    return be
+
+
+def test_ik_reaches_poses_of_the_dh_model(backend):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q_true = kin.NOVA2_HOME + rng.uniform(-0.3, 0.3, 6)
+        target = kin.forward_kinematics(q_true)
+        q, ok, (pe, re) = solve_ik(backend, target, kin.NOVA2_HOME)
+        assert ok and pe < 1e-5 and re < 1e-5
+        np.testing.assert_allclose(kin.forward_kinematics(q), target, atol=1e-5)  # independent FK
+
+
+def test_ik_reports_an_unreachable_target(backend):
+    far = transform(np.diag([1.0, -1.0, -1.0]), (2.0, 0.0, 0.3))
+    _, ok, (pe, _) = solve_ik(backend, far, kin.NOVA2_HOME)
+    assert not ok and pe > 0.002
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds(task):
+    _, meta = run_expert_episode(task, 3, "smoke", render=False)
+    assert meta["success"], meta["failure_reason"]
+    assert 60 <= meta["steps"] <= 160
+
+
+def test_pushes_topple_an_unsupported_pen():
+    """Without the cube on its top the pen does not survive the episode's pushes: the task is real."""
+    be = get_backend("mujoco", get_preset("smoke"))
+    be.render_enabled = False
+    spec = sample_episode("tool_stabilization", 2)
+    be.reset(spec)
+    q = be.joint_pos()
+    for t in range(130):
+        be.step(q, 0.0, t)
+    be.render_enabled = True
+    assert tilt_of(be.object_pose("pen")) > spec.variant.insert_depth
+
+
+def test_same_seed_gives_identical_arrays():
+    a, meta_a = run_expert_episode("usb_insert", 4, "smoke")
+    b, meta_b = run_expert_episode("usb_insert", 4, "smoke")
+    assert meta_a["success"] and a is not None
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].tobytes() == b[k].tobytes(), k
+    assert a["obs/tactile_depth"].max() > 0.3  # the plug is pressed into both gels
+    assert (a["obs/box_wrist"][:, :, 4] > 0).all()  # both sensors are in the wrist view throughout
