@@ -12,6 +12,7 @@ Extrapolates to the cpu dataset (preset.sim.episodes_per_task per task) and to t
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -73,6 +74,7 @@ def main() -> None:
     tac_b = sum(per_field[k] for k in ("obs/tactile_rgb", "obs/tactile_depth", "obs/tactile_shear"))
     rest = total_bytes - img_b - tac_b
     paper_per_ep = (img_b * pix[0](paper) / pix[0](cpu.sim) + tac_b * pix[1](paper) / pix[1](cpu.sim) + rest) / n
+    print(f"load_average_1min: {os.getloadavg()[0]:.1f} (timings are inflated when the machine is shared)")
     print(f"episodes: {n}")
     print(f"mean_steps: {steps / n:.1f}")
     print(f"compression_ratio: {raw / total_bytes:.2f}")

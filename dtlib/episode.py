@@ -44,6 +44,7 @@ SIDES = ("left", "right")
 SYMBOLS = ("T", "H", "W", "h", "w", "K")
 COMPRESSION = "gzip"  # gzip-1: 15 % smaller than lzf on rendered episodes; float16 maps keep it cheap
 COMPRESSION_LEVEL = 1
+DELTA_ENCODING = "delta_frame0_mod256"  # dataset attribute `encoding` of delta-coded fields
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class FieldSpec:
     last_min: float | None = None  # smallest allowed value of the last axis' final entry only
     last_max: float | None = None  # largest allowed value of the last axis' final entry only
     storage: str | None = None  # on-disk dtype when it differs from `dtype` (read back as `dtype`)
+    delta: bool = False  # frames t ≥ 1 stored as (x[t] − x[0]) mod 256 (lossless; uint8 fields only)
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,7 @@ SCHEMA: dict[str, FieldSpec] = {
                                "wrist-camera RGB render (camera on the flange)", image=True),
     "obs/tactile_rgb": FieldSpec(("T", 2, "h", "w", 3), "uint8", "", "sensor image per side",
                                  "GelSight-style tactile image per finger (dtlib.tactile.render_rgb)",
-                                 image=True),
+                                 image=True, delta=True),
     "obs/tactile_depth": FieldSpec(("T", 2, "h", "w"), "float32", "mm", "sensor image per side",
                                    "indentation of the object into the gel (0 = no contact)",
                                    image=True, min_value=0.0, storage="float16"),
@@ -295,12 +297,40 @@ def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[s
                                   shuffle=value.dtype.kind == "f")
                 if spec.storage is not None:
                     value = value.astype(spec.storage)
-                f.create_dataset(key, data=value, **kwargs)
+                if spec.delta:
+                    value = encode_delta(value)
+                dset = f.create_dataset(key, data=value, **kwargs)
+                if spec.delta:
+                    dset.attrs["encoding"] = DELTA_ENCODING
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def encode_delta(x: np.ndarray) -> np.ndarray:
+    """Frame 0 as is, frames t ≥ 1 as (x[t] − x[0]) mod 256: a static gel background becomes zeros."""
+    out = x.copy()
+    out[1:] -= x[0]  # uint8 arithmetic wraps modulo 256, so this is lossless
+    return out
+
+
+def decode_delta(stored: np.ndarray, frame0: np.ndarray, index: Any, steps: int) -> np.ndarray:
+    """Invert `encode_delta` for `stored = dataset[index]` (index: int, slice, int array or a tuple of them)."""
+    first, rest = (index[0], index[1:]) if isinstance(index, tuple) else (index, ())
+    if first is Ellipsis:
+        first, rest = slice(None), ()
+        if stored.ndim != frame0.ndim + 1:
+            raise ValueError("decode_delta supports Ellipsis only as the whole index")
+    ref = frame0[rest] if rest else frame0
+    if np.ndim(first) == 0 and not isinstance(first, slice):
+        t = int(first) % steps
+        return stored if t == 0 else stored + ref
+    times = np.arange(steps)[first]
+    out = np.array(stored, copy=True)
+    out[times != 0] += ref
+    return out
 
 
 def _open_h5(path: Path):
@@ -356,6 +386,7 @@ class EpisodeFile:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         self._f = _open_h5(self.path)
+        self._frame0: dict[str, np.ndarray] = {}  # first frame of delta-coded fields, read once
         try:
             self.attrs = _read_attrs(self._f, self.path)
             self.dims = _check_layout(self._f, self.path)
@@ -373,9 +404,14 @@ class EpisodeFile:
         if key not in SCHEMA:
             raise ValueError(f"key must be one of {list(SCHEMA)}, got {key!r}")
         try:
-            value = self._f[key][index]
+            dset = self._f[key]
+            value = dset[index]
             if SCHEMA[key].storage is not None:
                 value = np.asarray(value).astype(SCHEMA[key].dtype)
+            if dset.attrs.get("encoding") == DELTA_ENCODING:
+                if key not in self._frame0:
+                    self._frame0[key] = dset[0]
+                value = decode_delta(value, self._frame0[key], index, self.dims["T"])
         except (OSError, RuntimeError, KeyError) as err:
             raise ValueError(f"episode file {self.path}: field {key} cannot be read "
                              f"(truncated or corrupted?): {err}") from err
@@ -436,6 +472,9 @@ def schema_markdown() -> str:
             extra.append(f"last entry in [{s.last_min:g}, {s.last_max:g}]")
         if s.storage is not None:
             extra.append(f"stored as {s.storage}, read back as {s.dtype}")
+        if s.delta:
+            extra.append("frames t ≥ 1 stored as (x[t] − x[0]) mod 256, attribute encoding = "
+                         f"\"{DELTA_ENCODING}\"")
         desc = s.description + (f" ({', '.join(extra)})" if extra else "")
         lines.append(f"| `{key}` | {_fmt_shape(s.shape)} | {s.dtype} | {s.unit} | {s.frame} | {desc} |")
     lines += ["", "| attribute | type | description |", "|---|---|---|"]

@@ -8,7 +8,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_episode import fake_episode
+from test_episode import fake_episode, h5_frame
 from torch.utils.data import DataLoader
 
 from dtlib import data as D
@@ -69,14 +69,14 @@ def test_every_sample_matches_h5py_reference(folder):
         with h5py.File(ds.files[e], "r") as f:
             T = f["action"].shape[0]
             np.testing.assert_array_equal(s["obs/tpv_rgb"].numpy(), f["obs/tpv_rgb"][t])
-            np.testing.assert_array_equal(s["obs/tactile_rgb"].numpy(), f["obs/tactile_rgb"][t])
+            np.testing.assert_array_equal(s["obs/tactile_rgb"].numpy(), h5_frame(f, "obs/tactile_rgb", t))
             np.testing.assert_array_equal(s["obs/joint_pos"].numpy(), f["obs/joint_pos"][t])
             np.testing.assert_array_equal(s["obs/box_tpv"].numpy(), f["obs/box_tpv"][t])
             n = min(CHUNK, T - t)
             np.testing.assert_array_equal(s["action"][:n].numpy(), f["action"][t:t + n])
             assert (s["action"][n:] == 0).all()
             assert s["action_is_pad"].tolist() == [False] * n + [True] * (CHUNK - n)
-            future = f["obs/tactile_rgb"][min(t + HORIZON, T - 1)]
+            future = h5_frame(f, "obs/tactile_rgb", min(t + HORIZON, T - 1))
             np.testing.assert_array_equal(s["future/tactile_rgb"].numpy(), future)
             assert bool(s["future/is_pad"]) == (t + HORIZON > T - 1)
             assert s["instruction"] == f.attrs["instruction"] and s["task"] == f.attrs["task"]
@@ -214,4 +214,5 @@ def test_padding_and_future_for_any_chunk(folder, chunk, horizon, t):
     assert int((~s["action_is_pad"]).sum()) == valid and not s["action_is_pad"][:valid].any()
     with h5py.File(ds.files[0], "r") as f:
         np.testing.assert_array_equal(s["action"][:valid].numpy(), f["action"][t:t + valid])
-        np.testing.assert_array_equal(s["future/tactile_rgb"].numpy(), f["obs/tactile_rgb"][min(t + horizon, T - 1)])
+        future = h5_frame(f, "obs/tactile_rgb", min(t + horizon, T - 1))
+        np.testing.assert_array_equal(s["future/tactile_rgb"].numpy(), future)

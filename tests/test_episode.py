@@ -55,6 +55,14 @@ def as_read(key: str, value: np.ndarray) -> np.ndarray:
     return value if storage is None else value.astype(storage).astype(value.dtype)
 
 
+def h5_frame(f: h5py.File, key: str, t: int) -> np.ndarray:
+    """Frame t of `key` read with plain h5py, undoing the documented delta coding by hand."""
+    raw = f[key]
+    if raw.attrs.get("encoding") == "delta_frame0_mod256":
+        return raw[0] if t == 0 else (raw[t].astype(np.int16) + raw[0]).astype(np.uint8)  # mod 256
+    return raw[t]
+
+
 def _md5(path: Path) -> str:
     return hashlib.md5(path.read_bytes()).hexdigest()
 
@@ -65,7 +73,9 @@ def test_round_trip_against_h5py(tmp_path):
     with h5py.File(path, "r") as f:  # independent reader
         for key, value in arrays.items():
             assert f[key].dtype == (E.SCHEMA[key].storage or value.dtype) and f[key].shape == value.shape
-            np.testing.assert_array_equal(f[key][()], as_read(key, value))
+            decoded = np.stack([h5_frame(f, key, t) for t in range(len(value))])
+            np.testing.assert_array_equal(decoded, as_read(key, value))
+            assert (f[key].attrs.get("encoding") == "delta_frame0_mod256") == E.SCHEMA[key].delta
         for name, value in attrs.items():
             assert f.attrs[name] == value
         assert f.attrs["schema_version"] == E.SCHEMA_VERSION
@@ -333,3 +343,16 @@ def test_float16_storage_is_close_idempotent_and_range_checked(tmp_path):
     shear[1, 0, 0, 0, 1] = 1e5
     with pytest.raises(ValueError, match="obs/tactile_shear must stay within"):
         E.write_episode(tmp_path / "c.h5", {**arrays, "obs/tactile_shear": shear}, attrs)
+
+
+def test_delta_coding_any_index(tmp_path):
+    arrays, attrs = fake_episode(T=9)
+    x = arrays["obs/tactile_rgb"]
+    x[3:6] = x[0]  # a static gel: stored as zeros
+    path = E.write_episode(tmp_path / "d.h5", arrays, attrs)
+    with h5py.File(path, "r") as f:
+        assert not f["obs/tactile_rgb"][3:6].any() and np.array_equal(f["obs/tactile_rgb"][0], x[0])
+    with E.open_episode(path) as ep:
+        for index in (0, 4, -1, slice(None), slice(1, 7, 2), np.array([0, 2, 8]),
+                      (5, 1), (slice(0, 3), 0, slice(2, 4)), (np.array([0, 3]), slice(None), 1)):
+            np.testing.assert_array_equal(ep.read("obs/tactile_rgb", index), x[index])
