@@ -18,13 +18,17 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
   float fields use the shuffle filter + gzip-1. The two tactile float maps (indentation, shear) are
   stored as float16 (relative error ≤ 2⁻¹¹, i.e. < 1 µm at the gel's 4 mm) and read back as float32:
   in float32 the shear field alone was 70 kB a step compressed and 4 ms a step to write at the cpu
-  preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). Every dataset
-  carries a Fletcher-32 checksum, so a flipped byte is reported on read instead of returned.
-  Timestamps are off, so the same arrays give the same bytes.
+  preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). The tactile
+  RGB is stored losslessly as frame 0 followed by ``(x[t] − x[0]) mod 256`` (dataset attribute
+  ``encoding = "delta_frame0_mod256"``): the gel's static background and markers become zeros, which
+  took it from 84 to 32 kB a step. Every dataset carries a Fletcher-32 checksum, so a flipped byte
+  is reported on read instead of returned. Timestamps are off, so the same arrays give the same
+  bytes.
 - `read_episode(path, keys=None) -> Episode` reads and validates (names the file and the field when
   something is missing, truncated, corrupted, non-finite or of another schema version).
 - `open_episode(path) -> EpisodeFile` opens lazily for random frame access (validates attributes,
-  keys, shapes and dtypes on open; values are checked by whoever reads them, e.g. `check_finite`).
+  keys, shapes and dtypes on open; `EpisodeFile.read(key, index)` decodes and checks the values it
+  reads).
 """
 
 from __future__ import annotations
