@@ -53,7 +53,7 @@ from dtlib.paths import figures_dir
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
 N_TRAIN, N_TEST, STEPS = {"smoke": (32, 16, 40)}.get(PRESET, (192, 64, 300))
-torch.manual_seed(0)
+_ = torch.manual_seed(0)
 
 # %% [markdown]
 # ## 1. Frames and the three views

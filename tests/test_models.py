@@ -403,3 +403,17 @@ def test_learned_null_dream_trains_in_stage_1():
     torch.manual_seed(0)
     zeros = ThinkDreamAct(preset.model)
     assert not zeros.policy.null_dream.requires_grad and not zeros.policy.null_dream.any()
+
+
+def test_trainable_rgb_trunk_gets_gradients_and_refuses_cached_features():
+    from dataclasses import replace
+
+    preset = get_preset("smoke")
+    torch.manual_seed(0)
+    model = ThinkDreamAct(replace(preset.model, rgb_frozen=False))
+    batch = make_batch(preset)
+    model.losses(batch, preset.train, 1, preset.sim.image_hw)["total"].backward()
+    assert model.policy.rgb["wrist_rgb"].trunk[0].weight.grad is not None
+    assert all(p.grad is None for p in model.world_model.parameters())
+    with pytest.raises(ValueError, match="tokens/tpv_rgb"):
+        model.policy.frozen_features({**batch, "tokens/tpv_rgb": torch.zeros(3, 40, 128)})
