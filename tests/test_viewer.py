@@ -16,12 +16,14 @@ from dtlib.config import get_preset
 from dtlib.viewer import (
     TDAChunks,
     coloured_fraction,
+    demo_episode,
     draw_boxes,
     find_chromium,
     integrate_chunk,
     load_episode,
     screenshot,
     start_viewer,
+    synthetic_tda,
 )
 from dtlib.viewer.app import TOOL_TIP, tool_points
 from dtlib.viewer.chunks import pose_to_matrix, rotvec_to_matrix
@@ -116,6 +118,16 @@ def test_integrate_chunk_rejects_bad_shapes():
         integrate_chunk(np.eye(3), np.zeros((3, 7)))
     with pytest.raises(ValueError, match="draft"):
         TDAChunks(np.zeros((4, 3)), np.zeros((4, 3, 7)))
+
+
+def test_synthetic_tda_keeps_final_as_recorded_and_bounds_the_draft():
+    actions = np.random.default_rng(0).normal(0, 0.01, (30, 7))
+    tda = synthetic_tda(actions, 6, seed=3, spread=0.02)
+    assert tda.steps == 30 and tda.final.shape == (30, 6, 7)
+    assert np.array_equal(tda.final[4], actions[4:10]) and np.array_equal(tda.final[27, 3:], np.zeros((3, 7)))
+    gap = np.linalg.norm((tda.draft - tda.final)[..., :3].sum(1), axis=1)
+    assert gap.max() <= 0.02 + 1e-12 and gap.max() > 0.01
+    assert np.array_equal(tda.draft[..., 3:], tda.final[..., 3:])
 
 
 def test_draw_boxes_outlines_visible_boxes_only():
@@ -244,10 +256,20 @@ def test_bad_episode_files_are_named(tmp_path):
         load_episode(junk)
     with pytest.raises(ValueError, match=r"ep\.npz"):
         load_episode(tmp_path / "ep.npz")
-    from dtlib.__main__ import main
+    # the `view` command alone (dtlib.__main__ would import every command module, torch included;
+    # importing triton after a MuJoCo EGL context exists segfaults on this machine)
+    import argparse
 
+    from dtlib.viewer import add_cli
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["view", "--episode", str(junk), "--port", str(free_port())])
     with pytest.raises(SystemExit, match="junk.h5"):
-        main(["view", "--episode", str(junk), "--port", str(free_port())])
+        args.func(args)
+    with pytest.raises(SystemExit, match="exactly one"):
+        args = parser.parse_args(["view", "--episode", str(junk), "--synthetic"])
+        args.func(args)
 
 
 def test_bad_arrays_are_rejected(episode):
@@ -258,12 +280,13 @@ def test_bad_arrays_are_rejected(episode):
         load_episode((broken, attrs))
 
 
-def test_browser_shows_the_scene_and_the_task(episode, tmp_path):
+def test_browser_shows_the_scene_and_the_task(tmp_path):
     if find_chromium() is None:
         pytest.skip("no Chromium on this machine (Debian package `chromium`; .ci installs it)")
+    episode, _ = demo_episode(SMOKE, "peg_in_hole", seed=0)  # the expert's smoke rollout where it exists
     handle = start_viewer(episode, port=free_port(), verbose=False)
     try:
-        shot = screenshot(handle.url, tmp_path / "scene.png", wait_s=1.5, size=(900, 600),
+        shot = screenshot(handle.url, tmp_path / "scene.png", wait_s=1.0, size=(800, 500),
                           wait_text="peg_in_hole", timeout_s=40)
     finally:
         handle.stop()

@@ -97,12 +97,12 @@ class TDAChunks:
         return int(self.draft.shape[0])
 
 
-def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float = 0.008) -> TDAChunks:
+def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float = 0.015) -> TDAChunks:
     """Two stand-in chunks per step, for showing the layer before a policy is trained.
 
     final = the recorded actions ``action[t : t + chunk]`` (zero-padded at the end); draft = final
-    plus a smooth seeded drift of up to `spread` m per step (what a first pass that has not yet
-    "felt the future" might propose). Neither is a policy's output.
+    plus a smooth seeded horizontal drift whose end point lies up to `spread` m from final's (what
+    a first pass that has not yet "felt the future" might propose). Neither is a policy's output.
     """
     actions = np.asarray(actions, dtype=float)
     if actions.ndim != 2 or actions.shape[1] < 6:
@@ -112,11 +112,11 @@ def synthetic_tda(actions: np.ndarray, chunk: int, seed: int = 0, spread: float 
     T, D = actions.shape
     padded = np.concatenate([actions, np.zeros((chunk, D))])
     final = np.stack([padded[t : t + chunk] for t in range(T)])
-    rng = np.random.default_rng(seed)
-    direction = rng.normal(size=3)
-    direction /= np.linalg.norm(direction)
-    ramp = np.sin(np.linspace(0, np.pi, chunk))[None, :, None]
-    wobble = (0.5 + 0.5 * np.sin(np.arange(T) / 7.0))[:, None, None]
+    angle = np.random.default_rng(seed).uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(angle), np.sin(angle), 0.0])
+    ramp = np.sin(np.linspace(0, np.pi, chunk + 2)[1:-1])
+    ramp = ramp / ramp.sum()  # per-step increments summing to 1: the end-point offset is `spread`
+    wobble = 0.5 + 0.5 * np.sin(np.arange(T) / 7.0)  # how far off the draft is varies over the episode
     draft = final.copy()
-    draft[..., :3] += spread * ramp * wobble * direction
+    draft[..., :3] += spread * wobble[:, None, None] * ramp[None, :, None] * direction
     return TDAChunks(draft, final)
