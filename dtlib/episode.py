@@ -391,6 +391,7 @@ class EpisodeFile:
         self.path = Path(path)
         self._f = _open_h5(self.path)
         self._frame0: dict[str, np.ndarray] = {}  # first frame of delta-coded fields, read once
+        self._dsets: dict[str, Any] = {}  # h5py datasets already looked up
         try:
             self.attrs = _read_attrs(self._f, self.path)
             self.dims = _check_layout(self._f, self.path)
@@ -408,7 +409,9 @@ class EpisodeFile:
         if key not in SCHEMA:
             raise ValueError(f"key must be one of {list(SCHEMA)}, got {key!r}")
         try:
-            dset = self._f[key]
+            dset = self._dsets.get(key)
+            if dset is None:
+                dset = self._dsets[key] = self._f[key]
             value = dset[index]
             if SCHEMA[key].storage is not None:
                 value = np.asarray(value).astype(SCHEMA[key].dtype)
