@@ -356,3 +356,16 @@ def test_delta_coding_any_index(tmp_path):
         for index in (0, 4, -1, slice(None), slice(1, 7, 2), np.array([0, 2, 8]),
                       (5, 1), (slice(0, 3), 0, slice(2, 4)), (np.array([0, 3]), slice(None), 1)):
             np.testing.assert_array_equal(ep.read("obs/tactile_rgb", index), x[index])
+
+
+def test_files_of_the_first_layout_still_read(tmp_path):
+    """Files written before float16 maps and delta coding (float32, raw frames) read the same."""
+    arrays, attrs = fake_episode()
+    path = E.write_episode(tmp_path / "old.h5", arrays, attrs)
+    with h5py.File(path, "a") as f:
+        for key in ("obs/tactile_depth", "obs/tactile_shear", "obs/tactile_rgb"):
+            del f[key]
+            f.create_dataset(key, data=arrays[key], chunks=(1, *arrays[key].shape[1:]), compression="gzip")
+    ep = E.read_episode(path)
+    for key in ("obs/tactile_depth", "obs/tactile_shear", "obs/tactile_rgb"):
+        np.testing.assert_array_equal(ep[key], arrays[key])
