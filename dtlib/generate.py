@@ -28,6 +28,7 @@ import csv
 import hashlib
 import io
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -439,8 +440,12 @@ def ensure_dataset(preset: Preset | str, engine: str = "mujoco", workers: int | 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     preset = get_preset(args.preset)
-    counts = generate(args.engine, args.task, args.episodes, args.seed, preset, args.out,
-                      workers=args.workers or preset.sim.workers)
+    try:
+        counts = generate(args.engine, args.task, args.episodes, args.seed, preset, args.out,
+                          workers=args.workers or preset.sim.workers)
+    except ValueError as err:  # bad arguments or a bad file: say so without a traceback
+        print(f"python -m dtlib generate: error: {err}", file=sys.stderr)
+        return 2
     print(f"{'task':<20} {'episodes':>8} {'new attempts':>12} {'new failures':>12}")
     for task, c in counts.items():
         print(f"{task:<20} {c['episodes']:>8} {c['attempts']:>12} {c['failures']:>12}")
