@@ -231,6 +231,25 @@ def test_viewer_layers_follow_the_episode(episode):
     handle.stop()  # idempotent
 
 
+def test_play_advances_the_timeline_and_pause_holds_it(episode):
+    import time
+
+    handle = start_viewer(episode, port=free_port(), verbose=False)
+    try:
+        handle.gui["play"].value = True  # a click
+        deadline = time.monotonic() + 5
+        while handle.step < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert handle.step >= 3 and handle.gui["play"].label == "Pause"
+        handle.gui["play"].value = True
+        time.sleep(0.1)
+        held = handle.step
+        time.sleep(0.3)  # 9 control periods at 30 Hz
+        assert handle.step == held and handle.gui["play"].label == "Play"
+    finally:
+        handle.stop()
+
+
 def test_gel_geoms_sit_at_the_recorded_sensor_poses(episode):
     arrays, attrs = episode
     from dtlib.viewer.scenes import scene_model_for
