@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "dtlib.viewer",
     "dtlib.world_model",
     "dtlib.models.token_cache",
+    "dtlib.hybrid",
 ]
 
 
