@@ -30,7 +30,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from dtlib import kinematics as kin
-from dtlib.tasks import EpisodeSpec, SimBackend, TaskVariant, inv, rot_z, transform
+from dtlib.tasks import EpisodeSpec, SimBackend, TaskVariant, grasp_transform, inv, rot_z, transform
 
 N_WAYPOINTS = 32  # minimum-jerk waypoints per segment (App. A table)
 IK_POS_TOL = 0.002  # m (App. A table)
@@ -141,9 +141,13 @@ def fixture_top_margin(variant: TaskVariant) -> float:
 class Expert:
     """Privileged scripted expert for one episode (see module docstring)."""
 
-    def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0):
+    def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
+                 in_hand_aware: bool = True):
+        """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
+        offset): what a policy without touch would do if it only knew where the object should be."""
         self.b, self.spec, self.v = backend, spec, spec.variant
         self.hz = control_hz
+        self.in_hand_aware = in_hand_aware
         self.T_cmd = backend.flange_pose()
         self.opening = 0.0
         self.failure: str | None = None
@@ -154,6 +158,9 @@ class Expert:
         return max(1, int(round(seconds * self.hz)))
 
     def T_flange_obj(self) -> np.ndarray:
+        """The held object in the flange frame: measured (privileged) or, blind, the nominal grasp."""
+        if not self.in_hand_aware:
+            return grasp_transform(self.v, (0.0, 0.0, 0.0))
         return inv(self.b.flange_pose()) @ self.b.object_pose(self.v.held.name)
 
     def _segment(self, T_goal: np.ndarray, seconds: float, phase: str) -> Iterator[tuple[np.ndarray, float]]:

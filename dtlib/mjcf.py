@@ -243,7 +243,7 @@ def build_mjcf(
   </visual>
   <default><geom solref="0.004 1" solimp="0.95 0.99 0.0005" condim="4"/></default>
   <worldbody>
-    <geom name="table" type="plane" size="1.2 1.2 0.6" pos="0 0 0" rgba="0.62 0.55 0.45 1" group="{GROUP_SCENE}"
+    <geom name="table" type="plane" size="3 3 1.5" pos="0 0 0" rgba="0.62 0.55 0.45 1" group="{GROUP_SCENE}"
           friction="1 0.005 0.0001"/>
     {tpv}
     {arm}

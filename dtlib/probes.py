@@ -14,7 +14,9 @@ an episode).
 
 Ridge is solved in its dual form ``α = (XXᵀ + λI)⁻¹ y`` from one eigendecomposition of the Gram
 matrix per training set, so the λ grid costs nothing extra; λ is picked per fold by an inner grouped
-split of the training episodes. Errors are root-mean-square, in mm (along, across) and degrees (tilt),
+split of the training episodes. The task's instruction names the object variant (e.g. the peg's
+cross-section), so each variant gets its own linear map (a block-diagonal Gram matrix). Errors are
+root-mean-square, in mm (along, across) and degrees (tilt),
 next to the error of predicting the training mean (what a sensor that sees nothing achieves).
 """
 
@@ -38,6 +40,7 @@ class ProbeData:
     targets: np.ndarray  # (N, 3): along mm, across mm, tilt deg
     groups: np.ndarray  # (N,) episode index
     task: str  # task of the episodes
+    variants: np.ndarray  # (N,) object variant of each frame (the instruction names it)
 
 
 def _pool(x: np.ndarray, factor: int) -> np.ndarray:
@@ -85,7 +88,7 @@ def probe_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], s
     if stride < 1 or tactile_pool < 1:
         raise ValueError(f"stride and tactile_pool must be ≥ 1, got {stride}, {tactile_pool}")
     feats: dict[str, list[np.ndarray]] = {s: [] for s in SOURCES}
-    ys, gs, tasks = [], [], set()
+    ys, gs, vs, tasks = [], [], [], set()
     for g, (arrays, attrs) in enumerate(episodes):
         tasks.add(str(attrs["task"]))
         force = np.asarray(arrays["privileged/contact_force"])
@@ -101,12 +104,13 @@ def probe_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], s
         off = np.asarray(arrays["privileged/in_hand_offset"][idx], dtype=np.float64)
         ys.append(np.c_[off[:, 0] * 1000, off[:, 1] * 1000, np.degrees(off[:, 2])])
         gs.append(np.full(len(idx), g))
+        vs.append(np.full(len(idx), str(attrs.get("variant", ""))))
     if len(tasks) != 1:
         raise ValueError(f"episodes must all be of one task, got {sorted(tasks)}")
     if not ys:
         raise ValueError("no probe frames: no episode holds its object with both gels")
     return ProbeData({s: np.concatenate(v) for s, v in feats.items()}, np.concatenate(ys), np.concatenate(gs),
-                     tasks.pop())
+                     tasks.pop(), np.concatenate(vs))
 
 
 def _standardize(Xtr: np.ndarray, Xte: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -116,15 +120,23 @@ def _standardize(Xtr: np.ndarray, Xte: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return (Xtr - mu) / sd, (Xte - mu) / sd
 
 
-def ridge_predict(Xtr: np.ndarray, ytr: np.ndarray, Xte: np.ndarray, lambdas: Sequence[float]) -> np.ndarray:
-    """Ridge predictions for every λ: ``(len(lambdas), N_test, targets)`` (dual form, standardized X)."""
+def ridge_predict(Xtr: np.ndarray, ytr: np.ndarray, Xte: np.ndarray, lambdas: Sequence[float],
+                  vtr: np.ndarray | None = None, vte: np.ndarray | None = None) -> np.ndarray:
+    """Ridge predictions for every λ: ``(len(lambdas), N_test, targets)`` (dual form, standardized X).
+
+    With variant labels `vtr`/`vte` the model is one linear map (and intercept) per variant, sharing λ:
+    the Gram matrix is ``(XXᵀ + 1) ∘ [v_i = v_j]``.
+    """
     Xtr, Xte = _standardize(np.asarray(Xtr, np.float64), np.asarray(Xte, np.float64))
     ymu = ytr.mean(0)
     K = Xtr @ Xtr.T
+    Kte = Xte @ Xtr.T
+    if vtr is not None and vte is not None:
+        K = (K + 1.0) * (vtr[:, None] == vtr[None, :])
+        Kte = (Kte + 1.0) * (vte[:, None] == vtr[None, :])
     s, V = np.linalg.eigh(K)
     s = np.maximum(s, 0.0)
     Vy = V.T @ (ytr - ymu)
-    Kte = Xte @ Xtr.T
     scale = K.shape[0]  # λ per sample, so the grid means the same at any dataset size
     return np.stack([Kte @ (V @ (Vy / (s + lam * scale)[:, None])) + ymu for lam in lambdas])
 
@@ -137,13 +149,14 @@ def _folds(groups: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
 
 
 def grouped_cv(X: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5, seed: int = 0,
-               lambdas: Sequence[float] = LAMBDAS) -> tuple[np.ndarray, np.ndarray]:
+               lambdas: Sequence[float] = LAMBDAS, variants: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Held-out-episode predictions of ridge (λ chosen by an inner grouped split) and of the mean.
 
-    Returns ``(pred, mean_pred)``, each ``(N, targets)``.
+    Returns ``(pred, mean_pred)``, each ``(N, targets)``; `variants` makes the probe per variant.
     """
     if len(np.unique(groups)) < 2:
         raise ValueError("grouped_cv needs frames from at least 2 episodes")
+    v = np.zeros(len(y), dtype=int) if variants is None else np.unique(variants, return_inverse=True)[1]
     pred, base = np.zeros_like(y), np.zeros_like(y)
     for test in _folds(groups, folds, seed):
         tr = ~test
@@ -151,12 +164,12 @@ def grouped_cv(X: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5,
         if len(inner) >= 2:
             errs = np.zeros(len(lambdas))
             for val in inner:
-                p = ridge_predict(X[tr][~val], y[tr][~val], X[tr][val], lambdas)
+                p = ridge_predict(X[tr][~val], y[tr][~val], X[tr][val], lambdas, v[tr][~val], v[tr][val])
                 errs += ((p - y[tr][val]) ** 2).mean(axis=(1, 2))
             lam = [lambdas[int(np.argmin(errs))]]
         else:
             lam = [1.0]
-        pred[test] = ridge_predict(X[tr], y[tr], X[test], lam)[0]
+        pred[test] = ridge_predict(X[tr], y[tr], X[test], lam, v[tr], v[test])[0]
         base[test] = y[tr].mean(0)
     return pred, base
 
@@ -167,7 +180,8 @@ def touch_probe(data: ProbeData, folds: int = 5, seed: int = 0, sources: Sequenc
     for source in sources:
         if source not in data.features:
             raise ValueError(f"source must be one of {tuple(data.features)}, got {source!r}")
-        pred, base = grouped_cv(data.features[source], data.targets, data.groups, folds, seed)
+        pred, base = grouped_cv(data.features[source], data.targets, data.groups, folds, seed,
+                                variants=data.variants)
         for j, target in enumerate(TARGETS):
             rows.append({
                 "task": data.task, "source": source, "target": target,
@@ -175,4 +189,69 @@ def touch_probe(data: ProbeData, folds: int = 5, seed: int = 0, sources: Sequenc
                 "rmse_mean_baseline": float(np.sqrt(((base[:, j] - data.targets[:, j]) ** 2).mean())),
                 "frames": int(len(data.targets)), "episodes": int(len(np.unique(data.groups))),
             })
+    return rows
+
+
+PROBE_KEYS = ("obs/tactile_depth", "obs/wrist_rgb", "obs/tpv_rgb", "privileged/in_hand_offset",
+              "privileged/contact_force")
+
+
+def probe_dataset(folder, tasks: Sequence[str], max_episodes: int = 40, stride: int = 8, folds: int = 5) -> list[dict]:
+    """The probe on the episodes of `folder/<task>/*.h5` (at most `max_episodes` per task).
+
+    Adds the task's diametral ``clearance_mm`` and ``tactile_within_third`` (RMSE ≤ clearance / 3,
+    the target of the issue) to each row of the offset targets (mm).
+    """
+    from pathlib import Path
+
+    from dtlib.episode import list_episodes, read_episode
+    from dtlib.tasks import variants
+
+    rows = []
+    for task in tasks:
+        paths = list_episodes(Path(folder) / task)[:max_episodes]
+        if len(paths) < 2:
+            continue
+
+        def gen(paths=paths):
+            for p in paths:
+                ep = read_episode(p, keys=PROBE_KEYS)
+                yield ep.arrays, ep.attrs
+
+        data = probe_frames(gen(), stride=stride)
+        clearance = 1000 * max(v.clearance for v in variants(task))
+        for r in touch_probe(data, folds=folds):
+            r["clearance_mm"] = clearance
+            r["tactile_within_third"] = bool(r["target"] != "tilt_deg" and clearance > 0
+                                             and r["rmse"] <= clearance / 3)
+            rows.append(r)
+    return rows
+
+
+def dataset_statistics(folder, tasks: Sequence[str]) -> list[dict]:
+    """Per task: episodes, mean steps, in-hand offset spread, largest indentation, MB on disk."""
+    from pathlib import Path
+
+    from dtlib.episode import list_episodes, read_episode
+
+    rows = []
+    for task in tasks:
+        paths = list_episodes(Path(folder) / task)
+        steps, offs, depth, size = [], [], [], 0
+        variants = set()
+        for p in paths:
+            ep = read_episode(p, keys=("privileged/in_hand_offset", "obs/tactile_depth"))
+            steps.append(len(ep.arrays["privileged/in_hand_offset"]))
+            offs.append(ep.arrays["privileged/in_hand_offset"][0])
+            depth.append(float(ep.arrays["obs/tactile_depth"].max()))
+            size += p.stat().st_size
+            variants.add(ep.attrs["variant"])
+        if not paths:
+            continue
+        o = np.array(offs)
+        rows.append({"task": task, "episodes": len(paths), "variants": len(variants),
+                     "mean_steps": float(np.mean(steps)), "max_steps": int(np.max(steps)),
+                     "along_std_mm": float(o[:, 0].std() * 1000), "across_std_mm": float(o[:, 1].std() * 1000),
+                     "tilt_std_deg": float(np.degrees(o[:, 2].std())), "max_indentation_mm": float(np.max(depth)),
+                     "mb": size / 1e6})
     return rows

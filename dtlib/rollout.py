@@ -6,8 +6,9 @@
 
 Per control step ``t`` (30 Hz): observe (TPV + wrist RGB, both indentation maps and shear fields,
 pad forces), compute the sensor boxes in both images (`dtlib.camera.sensor_box` on the measured
-sensor poses), ask the expert for the next flange target and gripper opening, record the action
-(`dtlib.expert.action_from`), solve IK and step the physics. The episode ends when the expert's plan
+sensor poses, margin 8 px at 640 px width, scaled with the image), ask the expert for the next flange
+target and gripper opening, record the action (`dtlib.expert.action_from`), solve IK and step the
+physics. The episode ends when the expert's plan
 ends or at ``preset.sim.max_steps``. Only successful episodes return arrays: the task's geometric
 test (`dtlib.tasks.step_ok`) must hold over its final window (`dtlib.tasks.success_window`); an
 IK failure, a non-finite value or a missing modality at any step discards the episode (App. A.4).
@@ -93,8 +94,11 @@ def tactile_rgb(depth_mm: np.ndarray, shear_mm: np.ndarray, noise: tuple | None 
     return out, "dtlib.tactile"
 
 
+BOX_MARGIN_640 = 8.0  # px of box margin at 640 px image width (App. C.2: 5–15 px), scaled with the width
+
+
 def _box(camera, T_sensor: np.ndarray, points: np.ndarray) -> np.ndarray:
-    box = sensor_box(camera, T_sensor, points)
+    box = sensor_box(camera, T_sensor, points, margin=BOX_MARGIN_640 * camera.width / 640)
     return np.zeros(5, dtype=np.float32) if box is None else box.as_array()
 
 
@@ -103,11 +107,13 @@ def _pose7(T: np.ndarray) -> np.ndarray:
 
 
 def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str = "mujoco",
-                       render: bool = True) -> tuple[dict[str, np.ndarray] | None, dict[str, Any]]:
+                       render: bool = True, in_hand_aware: bool = True,
+                       keep_failed: bool = False) -> tuple[dict[str, np.ndarray] | None, dict[str, Any]]:
     """Roll the privileged expert out for one seed; arrays only when the episode succeeded.
 
     `render=False` skips images and maps (physics + expert only, for quick success-rate checks):
-    arrays are then always None.
+    arrays are then always None. `in_hand_aware=False` runs the blind expert (`dtlib.expert.Expert`);
+    `keep_failed=True` returns the arrays of a failed episode too (for figures; never for datasets).
     """
     check_task(task)
     preset = get_preset(preset) if isinstance(preset, str) else preset
@@ -130,7 +136,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         return None, meta
     H, W = preset.sim.image_hw
     tpv = tpv_camera(W, H)
-    expert = Expert(backend, spec, preset.sim.control_hz)
+    expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware)
     plan = expert.plan()
     h, w = preset.sim.tactile_hw
     shapes = {  # preallocated for max_steps, trimmed at the end (no per-step allocation)
@@ -193,8 +199,9 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
             failure = ("max_steps" if steps >= preset.sim.max_steps else
                        f"success test failed (last phase {phases[-1] if phases else 'none'})")
         meta["failure_reason"] = failure
-        return None, meta
-    meta["success"] = True
+        if not (keep_failed and render and steps):
+            return None, meta
+    meta["success"] = success
     if not render:
         return None, meta
     arrays = {k: v[:steps].copy() for k, v in rec.items()}
@@ -203,5 +210,5 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     for k, a in arrays.items():
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             meta["success"], meta["failure_reason"] = False, f"non-finite values in {k}"
-            return None, meta
+            return (arrays if keep_failed else None), meta
     return arrays, meta

@@ -313,6 +313,29 @@ class MujocoBackend:
         self._cache.clear()
 
 
+def twin_vs_dh(n: int = 200, seed: int = 0) -> dict[str, float]:
+    """Worst disagreement of MuJoCo's flange and gel-site poses with `dtlib.kinematics` over `n` random
+    joint vectors and openings (m for positions, rotation-matrix entries for orientations)."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(mjcf.build_mjcf())
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(seed)
+    fingers = [model.joint(f"finger_{s}").qposadr[0] for s in kin.SENSOR_SIDES]
+    sites = [model.site(n).id for n in ("flange", "gel_left", "gel_right")]
+    worst_p = worst_r = 0.0
+    for _ in range(n):
+        q, opening = rng.uniform(-np.pi, np.pi, 6), rng.uniform(0, kin.GRIPPER_MAX_OPENING)
+        data.qpos[:6] = q
+        data.qpos[fingers] = opening / 2
+        mujoco.mj_kinematics(model, data)
+        refs = [kin.forward_kinematics(q)] + [kin.sensor_pose(q, s, opening) for s in kin.SENSOR_SIDES]
+        for sid, ref in zip(sites, refs, strict=True):
+            worst_p = max(worst_p, float(np.abs(data.site_xpos[sid] - ref[:3, 3]).max()))
+            worst_r = max(worst_r, float(np.abs(data.site_xmat[sid].reshape(3, 3) - ref[:3, :3]).max()))
+    return {"max_position_error_m": worst_p, "max_rotation_error": worst_r}
+
+
 def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
     """Rotation angle (rad) of ``R1ᵀ R2``."""
     c = (np.trace(R1.T @ R2) - 1) / 2
