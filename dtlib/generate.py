@@ -349,7 +349,7 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
 
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init)
-    pending: dict[Future, str] = {}
+    pending: dict[Future, tuple[str, int]] = {}
     reasons: dict[str, dict[str, int]] = {t: {} for t in tasks}
 
     def next_job(state: _TaskState) -> int | None:
@@ -387,9 +387,13 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
                     state.in_flight += 1
                     args = (engine, state.task, preset, seed, attempt, str(out), rollout)
                     if pool is None:
-                        record(run_attempt(*args))
+                        try:
+                            result = run_attempt(*args)
+                        except Exception as err:
+                            raise _attempt_error(state.task, seed, attempt, err) from err
+                        record(result)
                     else:
-                        pending[pool.submit(run_attempt, *args)] = state.task
+                        pending[pool.submit(run_attempt, *args)] = (state.task, attempt)
             if pool is None:
                 if all(s.have >= episodes or s.next_attempt >= max_attempts for s in states.values()):
                     break
@@ -398,11 +402,12 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
                 break
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                task = pending.pop(fut)
+                task, attempt = pending.pop(fut)
                 try:
-                    record(fut.result())
+                    result = fut.result()
                 except Exception as err:
-                    raise RuntimeError(f"an attempt of task {task!r} raised: {err!r}") from err
+                    raise _attempt_error(task, seed, attempt, err) from err
+                record(result)
     finally:
         bar.close()
         if pool is not None:
@@ -412,6 +417,12 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
         raise RuntimeError(f"the expert did not reach {episodes} successes within {max_attempts} attempts: "
                            f"episodes {short}, failure reasons {({t: reasons[t] for t in short})}")
     return counts
+
+
+def _attempt_error(task: str, base_seed: int, attempt: int, err: Exception) -> RuntimeError:
+    seed = attempt_seed(base_seed, task, attempt)
+    return RuntimeError(f"attempt {attempt} of task {task!r} (expert seed {seed}) raised {err!r}; "
+                        f"reproduce with dtlib.rollout.run_expert_episode({task!r}, {seed}, preset)")
 
 
 def count_episodes(folder: str | os.PathLike, engine: str, task: str, seed: int = DATASET_SEED) -> int:

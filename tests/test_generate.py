@@ -273,3 +273,18 @@ def test_real_simulator_smoke_end_to_end(tmp_path):
     task = min(rows, key=lambda r: r.steps).task
     G.generate("mujoco", [task], 1, 0, smoke, tmp_path / "b", progress=False)
     assert _tree(tmp_path / "b") == {k: v for k, v in _tree(tmp_path / "a").items() if f"/{task}/" in k}
+
+
+def _raising(task, seed, preset, engine="mujoco"):
+    if task == "usb_insert":
+        raise ZeroDivisionError("expert bug")
+    return fake_rollout(task, seed, preset, engine)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_rollout_exception_names_the_attempt(tmp_path, workers):
+    match = r"attempt 0 of task 'usb_insert' \(expert seed \d+\) raised ZeroDivisionError"
+    with pytest.raises(RuntimeError, match=match):
+        G.generate("mujoco", ["usb_insert"], 1, 0, "smoke", tmp_path, workers=workers, rollout=_raising,
+                   progress=False)
+    assert not (tmp_path / G.LOCK_NAME).exists() and G.read_attempts(tmp_path / G.ATTEMPTS_CSV) == []
