@@ -1,8 +1,10 @@
 """Per-pixel loops of the optical model, compiled with numba (steps 2–4 of `optics.py`, fused in one pass).
 
 numpy would need (n, 6, 3) temporaries for the per-pixel polynomial and is ~10× slower on them; the loop
-below reads each pixel's surface neighbours, bins its slope exactly as the reference does, gathers the
-bin's 18 coefficients and evaluates the polynomial, with no temporaries.
+below reads each pixel's surface neighbours, bins its slope as the reference does (floor of atan|∇z| and
+of atan2 + π over the bin width), gathers the bin's 18 coefficients and evaluates the polynomial, with no
+temporaries. The bins come from a cheap arctangent (error < 0.005 rad) corrected against the exact bin
+edges (tan of the magnitude edges, unit vectors of the direction edges), so no libm call is needed.
 """
 
 from __future__ import annotations
@@ -13,15 +15,30 @@ import numpy as np
 from numba import njit
 
 
+def bin_edges(nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(tan of the magnitude-bin edges, cos and sin of the direction-bin edges), each (nb + 1,)."""
+    k = np.arange(nb + 1, dtype=np.float64)
+    theta = np.minimum(k * (0.5 * np.pi / (nb - 1)), 0.5 * np.pi)
+    tan = np.where(theta < 0.5 * np.pi, np.tan(theta), np.inf)
+    beta = k * (2 * np.pi / (nb - 1)) - np.pi
+    return tan, np.cos(beta), np.sin(beta)
+
+
+@njit(cache=True, inline="always")
+def _atan01(r: float) -> float:  # pragma: no cover - compiled
+    return r * (0.7853981633974483 + 0.273 * (1.0 - r))
+
+
 @njit(cache=True, nogil=True)
 def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: int, h: int, w: int,
-              k_row: float, k_col: float, table: np.ndarray, nb: int, bg: np.ndarray,
+              k_row: float, k_col: float, table: np.ndarray, nb: int, tan_edge: np.ndarray,
+              cos_edge: np.ndarray, sin_edge: np.ndarray, bg: np.ndarray,
               out: np.ndarray) -> None:  # pragma: no cover - compiled
     """Write clip(f0 + P_bin(x, y), 0, 1) for image pixels [r0:r1, c0:c1] into `out` (r1-r0, c1-c0, 3).
 
     `ext` holds the deformed surface (mm) over rows [e0, …) and columns [f0, …), one pixel beyond the box
     where the image allows; slopes at the image border repeat their inner neighbour's (the reference pads
-    its gradient maps by edge values). `table` is (nb·nb, 18): 6 monomials × 3 channels per bin, positions
+    its gradient maps by edge values). `table` is (nb·nb·18,): 6 monomials × 3 channels per bin, positions
     normalised to [0, 1).
     """
     s_mag = (nb - 1) / (0.5 * math.pi)
@@ -36,11 +53,31 @@ def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: 
             t_row = (ext[ci - 1 - e0, cj - f0] - ext[ci + 1 - e0, cj - f0]) * k_row
             t_col = (ext[ci - e0, cj - 1 - f0] - ext[ci - e0, cj + 1 - f0]) * k_col
             m = math.sqrt(t_row * t_row + t_col * t_col)
-            if m == 0.0:  # flat gel: bin (0, φ = 0), no trigonometry
+            if m == 0.0:  # flat gel: bin (0, φ = 0)
                 k = k_flat
             else:
-                im = min(int(math.atan(m) * s_mag), nb - 1)
-                idr = min(int((math.atan2(t_row, t_col) + math.pi) * s_dir), nb - 1)
+                a = _atan01(m) if m <= 1.0 else 0.5 * math.pi - _atan01(1.0 / m)
+                im = min(int(a * s_mag), nb - 1)
+                while im > 0 and m < tan_edge[im]:
+                    im -= 1
+                while im < nb - 1 and m >= tan_edge[im + 1]:
+                    im += 1
+                ax, ay = abs(t_col), abs(t_row)
+                if ax == 0.0 or ay == 0.0 or ax == ay:  # on a bin edge: round as the reference does
+                    idr = min(int((math.atan2(t_row, t_col) + math.pi) * s_dir), nb - 1)
+                else:
+                    a = _atan01(min(ax, ay) / max(ax, ay))
+                    if ay > ax:
+                        a = 0.5 * math.pi - a
+                    if t_col < 0.0:
+                        a = math.pi - a
+                    if t_row < 0.0:
+                        a = -a
+                    idr = min(max(int((a + math.pi) * s_dir), 0), nb - 1)
+                    while idr > 0 and cos_edge[idr] * t_row - sin_edge[idr] * t_col < 0.0:
+                        idr -= 1
+                    while idr < nb - 1 and cos_edge[idr + 1] * t_row - sin_edge[idr + 1] * t_col >= 0.0:
+                        idr += 1
                 k = (im * nb + idr) * 18
             xx = x * x
             yy = y * y

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from dtlib.tactile.calibration import smooth
+from dtlib.tactile.calibration import gaussian_blur
 
 
 @dataclass(frozen=True)
@@ -71,19 +72,32 @@ def marker_texture(cfg: MarkerConfig, hw: tuple[int, int], px_mm: tuple[float, f
 def marker_displacement(indentation: np.ndarray, shear_px: np.ndarray | None, cfg: MarkerConfig,
                         sigma_px: tuple[float, float], px_mm: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """(dx, dy) in pixels of the gel surface over a crop, from its indentation (mm) and shear (px, (h, w, 2))."""
+    h, w = indentation.shape
+    f = 1  # the field is smooth on the scale σ: compute it on a crop downsampled f× and upsample the result
+    while f < 4 and min(sigma_px) / (2 * f) >= 3.0 and min(h, w) >= 16 * f:
+        f *= 2
     contact = (indentation > 0).astype(np.float32)
-    dx = np.zeros(indentation.shape, np.float32)
-    dy = np.zeros(indentation.shape, np.float32)
+    stack = np.empty((h, w, 4), np.float32)  # one smoothing pass for all four fields
+    stack[..., 0] = contact
+    stack[..., 3] = indentation
     if shear_px is not None:
-        denom = np.maximum(smooth(contact, sigma_px), np.float32(0.5))
-        num = smooth(np.ascontiguousarray(shear_px * contact[..., None]), sigma_px)
-        dx += num[..., 0] / denom
-        dy += num[..., 1] / denom
+        stack[..., 1:3] = shear_px * contact[..., None]
+    else:
+        stack[..., 1:3] = 0.0
+    if f > 1:
+        stack = cv2.resize(stack, (round(w / f), round(h / f)), interpolation=cv2.INTER_AREA)
+    sm = gaussian_blur(stack, (sigma_px[0] / f, sigma_px[1] / f))
+    denom = np.maximum(sm[..., 0], np.float32(0.5))
+    d = np.empty(sm.shape[:2] + (2,), np.float32)
+    d[..., 0] = sm[..., 1] / denom
+    d[..., 1] = sm[..., 2] / denom
     if cfg.dilation > 0:
-        depth_px = smooth(indentation.astype(np.float32), sigma_px) / np.float32(min(px_mm))
-        gy, gx = np.gradient(depth_px)
-        k = np.float32(cfg.dilation * np.sqrt(sigma_px[0] * sigma_px[1]))
-        dx -= k * gx
-        dy -= k * gy
+        gy, gx = np.gradient(sm[..., 3])
+        k = np.float32(cfg.dilation * np.sqrt(sigma_px[0] * sigma_px[1]) / min(px_mm) / f)
+        d[..., 0] -= k * gx
+        d[..., 1] -= k * gy
+    if f > 1:
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_LINEAR)
+    dx, dy = d[..., 0], d[..., 1]
     return dx, dy
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dtlib.tactile._kernels import shade_box
+from dtlib.tactile._kernels import bin_edges, shade_box
 from dtlib.tactile.calibration import Calibration, gaussian_blur, kernel_size, load_calibration, resize, smooth
 from dtlib.tactile.markers import MarkerConfig, marker_displacement, marker_texture
 from dtlib.tactile.noise import SensorNoise, drift_field, drift_step, wear_pattern
@@ -86,7 +86,8 @@ class TactileRenderer:
         # lookup table with positions normalised to [0, 1): coefficient of x²·W², y²·H², xy·WH, x·W, y·H, 1
         scale = np.array([cal.width**2, cal.height**2, cal.width * cal.height, cal.width, cal.height, 1.0])
         # (pixel (i, j) sits at x = j·W/w, y = i·H/h calibration pixels, as linspace(0, W, w, endpoint=False))
-        self._table = np.ascontiguousarray((cal.poly * scale[None, None, :, None]).reshape(-1), np.float64)
+        self._table = np.ascontiguousarray((cal.poly * scale[None, None, :, None]).reshape(-1), np.float32)
+        self._edges = bin_edges(cal.bins)
         self._bg = resize(cal.background, self.hw).astype(np.float32)
         self._grid_x, self._grid_y = (g.astype(np.float32) for g in np.meshgrid(np.arange(w), np.arange(h)))
 
@@ -127,10 +128,11 @@ class TactileRenderer:
         r0, r1, c0, c1 = box
         sub = indentation[r0:r1, c0:c1].astype(np.float32)
         mask = sub > self.contact_scale * float(sub.max())
-        d = -sub  # deviation from the no-contact pyramid, which is exactly zero away from the contact
+        neg = -sub
+        d = neg  # deviation from the no-contact pyramid, which is exactly zero away from the contact
         for lv, pin in zip(self.levels, self._pins, strict=True):
             d = self._blur(d, lv)
-            np.copyto(d, -sub if pin is None else pin[r0:r1, c0:c1] - sub, where=mask)
+            np.copyto(d, neg if pin is None else pin[r0:r1, c0:c1] - sub, where=mask)
         d = gaussian_blur(d, self.final_sigma)
         return self._base[r0:r1, c0:c1] + d
 
@@ -154,7 +156,7 @@ class TactileRenderer:
         ext[r0 - e0:r0 - e0 + (r1 - r0), c0 - f0:c0 - f0 + (c1 - c0)] = surface
         out = np.empty((r1 - r0, c1 - c0, 3), np.float32)
         shade_box(ext, e0, f0, r0, r1, c0, c1, h, w, 0.5 / self.px_mm[0], 0.5 / self.px_mm[1],
-                  self._table, self.calib.bins, self._bg, out)
+                  self._table, self.calib.bins, *self._edges, self._bg, out)
         return out
 
     def _markers(self, img: np.ndarray, indentation: np.ndarray, shear: np.ndarray | None,
