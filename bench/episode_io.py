@@ -45,15 +45,18 @@ def main() -> None:
     per_field: dict[str, int] = {k: 0 for k in SCHEMA}
     steps = total_bytes = 0
     write_s: list[float] = []
+    cpu_s: list[float] = []
     raw = 0
     for path in files:
         ep = read_episode(path)
-        times = []
+        times, cpu_t = [], []
         for _ in range(3):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = write_episode(tmp / "rewrite.h5", ep.arrays, ep.attrs)
             times.append(time.perf_counter() - t0)
+            cpu_t.append(time.process_time() - c0)
         write_s.append(statistics.median(times))
+        cpu_s.append(statistics.median(cpu_t))
         with h5py.File(out, "r") as f:
             for key in SCHEMA:
                 per_field[key] += f[key].id.get_storage_size()
@@ -80,6 +83,7 @@ def main() -> None:
     print(f"compression_ratio: {raw / total_bytes:.2f}")
     print(f"write_ms_per_episode: {1e3 * statistics.mean(write_s):.1f}")
     print(f"write_ms_per_step: {1e3 * sum(write_s) / steps:.3f}")
+    print(f"write_cpu_ms_per_step: {1e3 * sum(cpu_s) / steps:.3f}")
     print(f"mb_per_episode: {per_ep / 1e6:.2f}")
     print(f"kb_per_step: {per_step / 1e3:.1f}")
     print(f"cpu_dataset_gb ({cpu_eps} episodes): {cpu_eps * per_ep / 1e9:.2f}")
