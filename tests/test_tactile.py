@@ -22,6 +22,7 @@ from dtlib.tactile import (
     render_rgb,
 )
 from dtlib.tactile.calibration import kernel_size, resize, resize_matrix
+from dtlib.tactile.diagnostics import agreement, pipeline_stages
 
 HW = (120, 160)
 QUIET = SensorNoise(read_std=0.0, drift_std=0.0, blur_sigma_px=0.0, marker_loss=0.0, wear_strength=0.0)
@@ -159,6 +160,14 @@ def test_batch_is_the_stack_of_frames():
     assert batch.shape == (3,) + HW + (3,)
     for i in range(3):
         assert np.array_equal(batch[i], render_rgb(maps[i], shear=shear[i]))
+
+
+def test_pipeline_stages_end_in_the_rendered_image():
+    ind, r = sphere(), get_renderer(HW)
+    st_ = pipeline_stages(r, ind, contact_shear(ind, (0.2, 0.0)))
+    assert np.array_equal(st_["shading"], render_rgb(ind, markers=False))
+    assert np.array_equal(st_["image"], render_rgb(ind, shear=contact_shear(ind, (0.2, 0.0))))
+    assert st_["deformed"].min() < -0.9 and st_["theta"].max() > 0.1 and st_["displacement"][..., 0].max() > 1
 
 
 def test_any_resolution_and_field():
@@ -332,16 +341,6 @@ REFERENCE_SHAPES = {
     "usb_plug": dict(),
     "gear_teeth": dict(module=0.5, teeth=20),
 }
-
-
-def agreement(ours: np.ndarray, ref: np.ndarray, ours0: np.ndarray, ref0: np.ndarray,
-              ind: np.ndarray) -> tuple[float, float]:
-    """(mean |ours − ref| over the image, correlation of the change from each one's no-contact frame over the
-    contact region grown by 5 px)."""
-    region = cv2.dilate((ind > 0).astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
-    a = (ours.astype(float) - ours0)[region].ravel()
-    b = (ref.astype(float) - ref0)[region].ravel()
-    return float(np.abs(ours.astype(float) - ref).mean()), float(np.corrcoef(a, b)[0, 1])
 
 
 @pytest.fixture(scope="module")
