@@ -33,6 +33,7 @@ class SimConfig:
     image_hw: tuple[int, int] = (72, 128)  # (H, W) of the TPV and wrist RGB renders (16:9 like K)
     tactile_hw: tuple[int, int] = (120, 160)  # (H, W) of each tactile image / indentation map
     episodes_per_task: int = 100  # successful demonstrations per task for this preset's dataset
+    pybullet_episodes_per_task: int = 25  # "real" (PyBullet) demonstrations per task: 80 % / 20 % with the above
     workers: int = 2  # parallel generator processes
 
 
@@ -152,7 +153,8 @@ class Preset:
 def _smoke() -> Preset:
     return Preset(
         name="smoke",
-        sim=SimConfig(image_hw=(36, 64), tactile_hw=(60, 80), episodes_per_task=2, workers=1),
+        sim=SimConfig(image_hw=(36, 64), tactile_hw=(60, 80), episodes_per_task=2, pybullet_episodes_per_task=2,
+                      workers=1),
         model=ModelConfig(
             hidden_dim=32, ff_dim=64, enc_layers=2, dec_layers=2, heads=2, chunk=8,
             rgb_image_hw=(36, 64), tactile_image_hw=(48, 64), tactile_dim=32, tactile_depth=2,
@@ -175,7 +177,8 @@ def _cpu() -> Preset:
 def _paper() -> Preset:
     return Preset(
         name="paper",
-        sim=SimConfig(image_hw=(480, 640), tactile_hw=(240, 320), episodes_per_task=1000, workers=8),
+        sim=SimConfig(image_hw=(480, 640), tactile_hw=(240, 320), episodes_per_task=1000,
+                      pybullet_episodes_per_task=250, workers=8),
         model=ModelConfig(
             hidden_dim=512, ff_dim=3200, enc_layers=4, dec_layers=7, heads=8, latent_dim=32,
             chunk=45, kl_weight=10.0, rgb_image_hw=(480, 640), rgb_frozen=True, rgb_layers=4,

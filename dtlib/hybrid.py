@@ -205,6 +205,39 @@ def plot_composition(manifest: Mapping[str, Any], path: str | os.PathLike | None
     return ax
 
 
+def ensure_real_dataset(preset, workers: int | None = None, progress: bool = True) -> Path:
+    """Generate `preset.sim.pybullet_episodes_per_task` PyBullet episodes per task under ``data/<preset>/``.
+
+    Same base seed as the MuJoCo dataset (`dtlib.generate.DATASET_SEED`), so both hold the same seeds.
+    Returns ``data/<preset>/pybullet/``.
+    """
+    from dtlib.config import get_preset
+    from dtlib.generate import DATASET_SEED, count_episodes, generate, task_names
+    from dtlib.paths import data_dir
+
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    out = data_dir(preset.name)
+    n = preset.sim.pybullet_episodes_per_task
+    if any(count_episodes(out, REAL_ENGINE, t) < n for t in task_names()):
+        generate(REAL_ENGINE, "all", n, DATASET_SEED, preset, out, workers=workers or preset.sim.workers,
+                 progress=progress)
+    return out / REAL_ENGINE
+
+
+def ensure_hybrid(preset, workers: int | None = None, sim_fraction: float = DEFAULT_SIM_FRACTION) -> Path:
+    """Both engines' datasets of `preset` (generated when missing) and their manifest ``data/<preset>/hybrid.json``."""
+    from dtlib.config import get_preset
+    from dtlib.generate import ensure_dataset
+    from dtlib.paths import data_dir
+
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    sim = ensure_dataset(preset, SIM_ENGINE, workers=workers)
+    real = ensure_real_dataset(preset, workers=workers)
+    out = data_dir(preset.name) / "hybrid.json"
+    build_manifest(sim, real, out, sim_fraction)
+    return out
+
+
 def _cmd_hybrid(args: argparse.Namespace) -> int:
     tasks = None if args.task == ["all"] else tuple(args.task)
     m = build_manifest(args.sim, args.real, args.out, args.sim_fraction, args.per_task, tasks)
