@@ -175,7 +175,7 @@ class PybulletBackend:
         p.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt, numSolverIterations=SOLVER_ITERATIONS,
                                     deterministicOverlappingPairs=1, numSubSteps=0, physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
-        table = urdf.box_urdf("table", (1.2, 1.2, 0.01), (0.62, 0.55, 0.45, 1.0), pos=(0, 0, -0.01))
+        table = urdf.box_urdf("table", (3.0, 3.0, 0.01), (0.62, 0.55, 0.45, 1.0), pos=(0, 0, -0.01))
         self.robot = self._load(c, "robot", urdf.robot_urdf(), np.eye(4), True)
         self.table = self._load(c, "table", table, np.eye(4), True)
         self.occluder = self._load(c, "occluder", urdf.box_urdf("occluder", (0.01, 0.05, 0.004),
