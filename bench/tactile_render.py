@@ -45,16 +45,18 @@ def frames(hw: tuple[int, int]) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def time_per_frame(fn, items, rounds: int) -> float:
+def time_per_frame(fn, items, rounds: int) -> tuple[float, float]:
+    """(median over frames of each frame's fastest round, median over all calls), ms. The first is robust to
+    other processes sharing the core (timeit's rule: the minimum is the machine's speed, the rest is noise)."""
     for it in items[:3]:
         fn(it)
-    times = []
-    for _ in range(rounds):
-        for it in items:
+    times = np.empty((rounds, len(items)))
+    for r in range(rounds):
+        for i, it in enumerate(items):
             t0 = time.perf_counter()
             fn(it)
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+            times[r, i] = time.perf_counter() - t0
+    return float(np.median(times.min(axis=0)) * 1e3), float(np.median(times) * 1e3)
 
 
 def main() -> None:
@@ -70,13 +72,15 @@ def main() -> None:
         nomark = time_per_frame(lambda it, r=r: r.render(it[0], markers=False), items, rounds=3)
         full = np.full(hw, 0.3, np.float32)  # worst case: contact over the whole field
         worst = time_per_frame(lambda it, r=r: r.render(it), [full] * 5, rounds=4)
-        print(f"ours {hw[0]}x{hw[1]}: {ours:.2f} ms/frame markers+shear, {nomark:.2f} without markers, "
-              f"{worst:.2f} full-field contact ({len(items)} frames)")
-        theirs = None
+        print(f"ours {hw[0]}x{hw[1]} (best-of-rounds / all-calls median): markers+shear {ours[0]:.2f} / "
+              f"{ours[1]:.2f} ms, no markers {nomark[0]:.2f} / {nomark[1]:.2f} ms, full-field contact "
+              f"{worst[0]:.2f} / {worst[1]:.2f} ms ({len(items)} frames)")
+        theirs = (float("nan"), float("nan"))
         if ref is not None:
-            theirs = time_per_frame(lambda it: ref(it[0]), items, rounds=2)
-            print(f"reference {hw[0]}x{hw[1]}: {theirs:.2f} ms/frame (taxim JAX CPU, no shadow)")
-        results[hw] = (ours, theirs)
+            theirs = time_per_frame(lambda it: ref(it[0]), items, rounds=3)
+            print(f"reference {hw[0]}x{hw[1]} (taxim JAX CPU, no shadow): {theirs[0]:.2f} / {theirs[1]:.2f} ms")
+        results[hw] = (ours[0], theirs[0])
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if ref is not None:
         print(f"speedup_120x160: {results[(120, 160)][1] / results[(120, 160)][0]:.1f}")
     print(f"ms_240x320: {results[(240, 320)][0]:.3f}")

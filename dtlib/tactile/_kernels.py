@@ -32,9 +32,10 @@ def _atan01(r: float) -> float:  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: int, h: int, w: int,
               k_row: float, k_col: float, table: np.ndarray, nb: int, tan_edge: np.ndarray,
-              cos_edge: np.ndarray, sin_edge: np.ndarray, bg: np.ndarray,
+              cos_edge: np.ndarray, sin_edge: np.ndarray, bg: np.ndarray, alpha: np.ndarray, dark: float,
               out: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Write clip(f0 + P_bin(x, y), 0, 1) for image pixels [r0:r1, c0:c1] into `out` (r1-r0, c1-c0, 3).
+    """Write clip(f0 + P_bin(x, y), 0, 1) · (1 − dark · alpha) for image pixels [r0:r1, c0:c1] into `out`
+    (r1-r0, c1-c0, 3); `alpha` is the crop's marker coverage (read only when dark > 0).
 
     `ext` holds the deformed surface (mm) over rows [e0, …) and columns [f0, …), one pixel beyond the box
     where the image allows; slopes at the image border repeat their inner neighbour's (the reference pads
@@ -82,7 +83,8 @@ def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: 
             xx = x * x
             yy = y * y
             xy = x * y
+            shade = 1.0 - dark * alpha[i - r0, j - c0] if dark > 0.0 else 1.0
             for c in range(3):
                 v = (table[k + c] * xx + table[k + 3 + c] * yy + table[k + 6 + c] * xy
                      + table[k + 9 + c] * x + table[k + 12 + c] * y + table[k + 15 + c] + bg[i, j, c])
-                out[i - r0, j - c0, c] = min(max(v, 0.0), 1.0)
+                out[i - r0, j - c0, c] = min(max(v, 0.0), 1.0) * shade

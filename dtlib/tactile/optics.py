@@ -88,6 +88,7 @@ class TactileRenderer:
         # (pixel (i, j) sits at x = j·W/w, y = i·H/h calibration pixels, as linspace(0, W, w, endpoint=False))
         self._table = np.ascontiguousarray((cal.poly * scale[None, None, :, None]).reshape(-1), np.float32)
         self._edges = bin_edges(cal.bins)
+        self._no_alpha = np.zeros((1, 1), np.float32)
         self._bg = resize(cal.background, self.hw).astype(np.float32)
         self._grid_x, self._grid_y = (g.astype(np.float32) for g in np.meshgrid(np.arange(w), np.arange(h)))
 
@@ -147,32 +148,38 @@ class TactileRenderer:
         theta = np.pad(np.arctan(np.hypot(t_row, t_col)), 1, mode="edge")
         return theta, np.pad(np.arctan2(t_row, t_col), 1, mode="edge")
 
-    def shade(self, surface: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-        """Steps 2–4 over `box`: slope bins → calibrated polynomial → + f0, clipped; float32 (h', w', 3) in [0, 1]."""
+    def shade(self, surface: np.ndarray, box: tuple[int, int, int, int], alpha: np.ndarray | None = None) -> np.ndarray:
+        """Steps 2–4 (+5) over `box`: slope bins → calibrated polynomial → + f0, clipped to [0, 1], darkened by
+        the marker coverage `alpha` (h', w') when given; float32 (h', w', 3)."""
         r0, r1, c0, c1 = box
         h, w = self.hw
         e0, e1, f0, f1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
         ext = self._base[e0:e1, f0:f1].copy()
         ext[r0 - e0:r0 - e0 + (r1 - r0), c0 - f0:c0 - f0 + (c1 - c0)] = surface
         out = np.empty((r1 - r0, c1 - c0, 3), np.float32)
+        dark = 0.0 if alpha is None else float(self.marker_config.darkness)
         shade_box(ext, e0, f0, r0, r1, c0, c1, h, w, 0.5 / self.px_mm[0], 0.5 / self.px_mm[1],
-                  self._table, self.calib.bins, *self._edges, self._bg, out)
+                  self._table, self.calib.bins, *self._edges, self._bg,
+                  self._no_alpha if alpha is None else alpha, dark, out)
         return out
 
-    def _markers(self, img: np.ndarray, indentation: np.ndarray, shear: np.ndarray | None,
-                 box: tuple[int, int, int, int], alpha_rest: np.ndarray) -> None:
+    def marker_alpha(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
+                     alpha_rest: np.ndarray) -> np.ndarray:
+        """Marker coverage (h', w') over `box` after the gel moved: the rest texture sampled at p − d(p)."""
         r0, r1, c0, c1 = box
         cfg = self.marker_config
-        sub = indentation[r0:r1, c0:c1]
         shear_px = None
         if shear is not None:
-            shear_px = shear[r0:r1, c0:c1].astype(np.float32) / np.array(
-                [self.px_mm[1], self.px_mm[0]], np.float32)
+            shear_px = shear[r0:r1, c0:c1] * np.array([1 / self.px_mm[1], 1 / self.px_mm[0]], np.float32)
         sigma_px = (cfg.sigma_mm / self.px_mm[1], cfg.sigma_mm / self.px_mm[0])
-        dx, dy = marker_displacement(sub, shear_px, cfg, sigma_px, self.px_mm)
-        alpha = cv2.remap(alpha_rest, self._grid_x[r0:r1, c0:c1] - dx, self._grid_y[r0:r1, c0:c1] - dy,
-                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        img *= (1.0 - cfg.darkness * alpha)[..., None]
+        dx, dy = marker_displacement(indentation[r0:r1, c0:c1], shear_px, cfg, sigma_px, self.px_mm)
+        return cv2.remap(alpha_rest, self._grid_x[r0:r1, c0:c1] - dx, self._grid_y[r0:r1, c0:c1] - dy,
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def _crop_image(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
+                    alpha_rest: np.ndarray | None) -> np.ndarray:
+        alpha = None if alpha_rest is None else self.marker_alpha(indentation, shear, box, alpha_rest)
+        return self.shade(self.deform(indentation, box), box, alpha)
 
     # ---------------------------------------------------------------- frames
     def _frame(self, indentation: np.ndarray, shear: np.ndarray | None, markers: bool,
@@ -183,19 +190,13 @@ class TactileRenderer:
             out = self._bg_u8[markers].copy()
             if box is not None:
                 r0, r1, c0, c1 = box
-                img = self.shade(self.deform(indentation, box), box)
-                if markers:
-                    self._markers(img, indentation, shear, box, self._alpha)
-                out[r0:r1, c0:c1] = _to_u8(img)
+                out[r0:r1, c0:c1] = _to_u8(self._crop_image(indentation, shear, box, self._alpha if markers else None))
             return out, drift
         alpha_rest, flat_marked, wear = self._wear(noise)
         img = (flat_marked if markers else self._flat).copy()
         if box is not None:
             r0, r1, c0, c1 = box
-            crop = self.shade(self.deform(indentation, box), box)
-            if markers:
-                self._markers(crop, indentation, shear, box, alpha_rest)
-            img[r0:r1, c0:c1] = crop
+            img[r0:r1, c0:c1] = self._crop_image(indentation, shear, box, alpha_rest if markers else None)
         if noise.wear_strength > 0:
             half = 0.5 * wear[..., None]
             img = img * (1.0 - half) + half * self._flat.mean(axis=(0, 1))
