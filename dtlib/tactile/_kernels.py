@@ -29,7 +29,7 @@ def _atan01(r: float) -> float:  # pragma: no cover - compiled
     return r * (0.7853981633974483 + 0.273 * (1.0 - r))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp", "nsz", "reassoc"})
 def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: int, h: int, w: int,
               k_row: float, k_col: float, table: np.ndarray, nb: int, tan_edge: np.ndarray,
               cos_edge: np.ndarray, sin_edge: np.ndarray, bg: np.ndarray, alpha: np.ndarray, dark: float,
@@ -45,44 +45,45 @@ def shade_box(ext: np.ndarray, e0: int, f0: int, r0: int, r1: int, c0: int, c1: 
     s_mag = (nb - 1) / (0.5 * math.pi)
     s_dir = (nb - 1) / (2.0 * math.pi)
     k_flat = min(int(math.pi * s_dir), nb - 1) * 18
+    kbuf = np.empty((r1 - r0, c1 - c0), np.int32)  # pass 1: each pixel's table offset
     for i in range(r0, r1):
         ci = min(max(i, 1), h - 2)
-        y = i / h
         for j in range(c0, c1):
             cj = min(max(j, 1), w - 2)
-            x = j / w
             t_row = (ext[ci - 1 - e0, cj - f0] - ext[ci + 1 - e0, cj - f0]) * k_row
             t_col = (ext[ci - e0, cj - 1 - f0] - ext[ci - e0, cj + 1 - f0]) * k_col
             m = math.sqrt(t_row * t_row + t_col * t_col)
             if m == 0.0:  # flat gel: bin (0, φ = 0)
                 k = k_flat
             else:
-                a = _atan01(m) if m <= 1.0 else 0.5 * math.pi - _atan01(1.0 / m)
+                # branch-free: approximate arctangent, then one step against the exact bin edges
+                r = min(m, 1.0 / m)
+                a0 = _atan01(r)
+                a = a0 if m <= 1.0 else 0.5 * math.pi - a0
                 im = min(int(a * s_mag), nb - 1)
-                while im > 0 and m < tan_edge[im]:
-                    im -= 1
-                while im < nb - 1 and m >= tan_edge[im + 1]:
-                    im += 1
+                im -= int(im > 0 and m < tan_edge[im])
+                im += int(im < nb - 1 and m >= tan_edge[im + 1])
                 ax, ay = abs(t_col), abs(t_row)
-                if ax == 0.0 or ay == 0.0 or ax == ay:  # on a bin edge: round as the reference does
+                if ax == 0.0 or ay == 0.0 or ax == ay:  # exactly on a bin edge: round as the reference does
                     idr = min(int((math.atan2(t_row, t_col) + math.pi) * s_dir), nb - 1)
                 else:
-                    a = _atan01(min(ax, ay) / max(ax, ay))
-                    if ay > ax:
-                        a = 0.5 * math.pi - a
-                    if t_col < 0.0:
-                        a = math.pi - a
-                    if t_row < 0.0:
-                        a = -a
+                    a0 = _atan01(min(ax, ay) / max(ax, ay))
+                    a = 0.5 * math.pi - a0 if ay > ax else a0
+                    a = math.pi - a if t_col < 0.0 else a
+                    a = -a if t_row < 0.0 else a
                     idr = min(max(int((a + math.pi) * s_dir), 0), nb - 1)
-                    while idr > 0 and cos_edge[idr] * t_row - sin_edge[idr] * t_col < 0.0:
-                        idr -= 1
-                    while idr < nb - 1 and cos_edge[idr + 1] * t_row - sin_edge[idr + 1] * t_col >= 0.0:
-                        idr += 1
+                    idr -= int(idr > 0 and cos_edge[idr] * t_row - sin_edge[idr] * t_col < 0.0)
+                    idr += int(idr < nb - 1 and cos_edge[idr + 1] * t_row - sin_edge[idr + 1] * t_col >= 0.0)
                 k = (im * nb + idr) * 18
+            kbuf[i - r0, j - c0] = k
+    for i in range(r0, r1):  # pass 2: gather and evaluate (no branches, so the loads overlap)
+        y = i / h
+        yy = y * y
+        for j in range(c0, c1):
+            x = j / w
             xx = x * x
-            yy = y * y
             xy = x * y
+            k = kbuf[i - r0, j - c0]
             shade = 1.0 - dark * alpha[i - r0, j - c0] if dark > 0.0 else 1.0
             for c in range(3):
                 v = (table[k + c] * xx + table[k + 3 + c] * yy + table[k + 6 + c] * xy
