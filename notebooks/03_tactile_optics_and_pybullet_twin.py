@@ -188,12 +188,16 @@ fig.savefig(FIG / "03_noise.png", dpi=110)
 # arbitrary bins, a ±1–2 level texture we do not reproduce; it accounts for most of the MAD.
 
 # %%
-REF_HW = (240, 320) if PRESET != "smoke" else HW
-try:
-    reference = reference_renderer("gelsight_mini")
-except ImportError as err:
-    reference = None
-    print(f"The Taxim reference is not available here, so no side-by-side comparison: {err}")
+REF_HW = (240, 320)  # the size the agreement targets are set at
+reference = None
+if PRESET == "smoke":
+    print("smoke preset: the side-by-side with the reference is skipped to stay fast (JAX start-up and compilation "
+          "take ~10 s); tests/test_tactile.py and the cpu preset run it")
+else:
+    try:
+        reference = reference_renderer("gelsight_mini")
+    except ImportError as err:
+        print(f"The Taxim reference is not available here, so no side-by-side comparison: {err}")
 if reference is not None:
     shapes = {"sphere": dict(radius=4.0), "cylinder": dict(radius=5.0), "box": dict(size=(8.0, 6.0)),
               "hex_prism": dict(across_flats=8.0), "usb_plug": dict(), "gear_teeth": dict(module=0.5, teeth=20)}
