@@ -80,8 +80,9 @@ def marker_displacement(indentation: np.ndarray, shear_px: np.ndarray | None, cf
     stack = np.empty((h, w, 4), np.float32)  # one smoothing pass for all four fields
     stack[..., 0] = contact
     stack[..., 3] = indentation
-    if shear_px is not None:
-        stack[..., 1:3] = shear_px * contact[..., None]
+    if shear_px is not None:  # channel by channel: numpy is slow broadcasting over a last axis of 2
+        np.multiply(shear_px[..., 0], contact, out=stack[..., 1])
+        np.multiply(shear_px[..., 1], contact, out=stack[..., 2])
     else:
         stack[..., 1:3] = 0.0
     if f > 1:

@@ -12,11 +12,17 @@ Steps, for an indentation map δ (mm, ≥ 0 into the gel) sampled over the senso
 4. image: that intensity added to the sensor's processed no-contact frame, clipped to [0, 1];
 5. markers (`markers.py`) and sensor imperfections (`noise.py`) on top.
 
-Everything that depends only on the resolution (resampled background and gel map, kernel sizes, pixel
-features, the marker texture, the no-contact frame) is computed once in `TactileRenderer`. Per frame, work is
-confined to the contact's bounding box grown by the blur pyramid's reach (outside it the image is exactly the
-no-contact frame), and the two widest blurs run on 4×/2× downsampled crops (they are smooth; the exact
-path is `fast_blur=False`). Shadows (Taxim's optional shadow table) are not modelled.
+Everything that depends only on the resolution (resampled background and gel map, kernel sizes, the
+coefficient table in normalised positions, the marker texture, the no-contact frame) is computed once in
+`TactileRenderer`. Per frame, work is confined to the contact's bounding box grown by the blur pyramid's reach
+(outside it the image is exactly the no-contact frame); the two widest blurs run on 4×/2× downsampled crops
+(they are smooth; the exact path is `fast_blur=False`), and steps 2–5 run in one compiled loop
+(`_kernels.py`, numba) that bins the slopes exactly as the reference does. Shadows (Taxim's optional shadow
+table) are not modelled.
+
+Conventions: indentation δ in mm over the sensed field (rows = sensor y, columns = sensor x); shear (x, y) in
+mm. Where the reference takes a height map "distance to the gel top, ≤ 0 in contact", ours is its negation
+relative to the undeformed gel: height = gel − δ.
 """
 
 from __future__ import annotations
@@ -170,7 +176,9 @@ class TactileRenderer:
         cfg = self.marker_config
         shear_px = None
         if shear is not None:
-            shear_px = shear[r0:r1, c0:c1] * np.array([1 / self.px_mm[1], 1 / self.px_mm[0]], np.float32)
+            shear_px = np.empty((r1 - r0, c1 - c0, 2), np.float32)
+            np.multiply(shear[r0:r1, c0:c1, 0], np.float32(1 / self.px_mm[1]), out=shear_px[..., 0])
+            np.multiply(shear[r0:r1, c0:c1, 1], np.float32(1 / self.px_mm[0]), out=shear_px[..., 1])
         sigma_px = (cfg.sigma_mm / self.px_mm[1], cfg.sigma_mm / self.px_mm[0])
         dx, dy = marker_displacement(indentation[r0:r1, c0:c1], shear_px, cfg, sigma_px, self.px_mm)
         return cv2.remap(alpha_rest, self._grid_x[r0:r1, c0:c1] - dx, self._grid_y[r0:r1, c0:c1] - dy,
