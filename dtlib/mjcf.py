@@ -236,7 +236,7 @@ def build_mjcf(
   <statistic extent="1.5" center="0.4 -0.3 0.2"/>
   <visual>
     <quality offsamples="0" shadowsize="0" numslices="40" numstacks="2" numquads="1"/>
-    <global offwidth="{max(image_hw[1], tactile_hw[1])}" offheight="{max(image_hw[0], tactile_hw[0])}"/>
+    <global offwidth="{2 * max(image_hw[1], tactile_hw[1], 320)}" offheight="{max(image_hw[0], tactile_hw[0], 240)}"/>
     <map znear="0.001" zfar="4"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.55 0.55 0.55" specular="0 0 0"/>
     <rgba haze="0.8 0.85 0.9 1"/>

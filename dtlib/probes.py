@@ -13,9 +13,9 @@ one episode are never split between training and test, since the offset is almos
 an episode).
 
 Ridge is solved in its dual form ``α = (XXᵀ + λI)⁻¹ y`` from one eigendecomposition of the Gram
-matrix per training set, so the λ grid costs nothing extra; λ is picked per fold by an inner grouped
-split of the training episodes. The task's instruction names the object variant (e.g. the peg's
-cross-section), so each variant gets its own linear map (a block-diagonal Gram matrix). Errors are
+matrix per training set, so the λ grid costs nothing extra; λ is picked per fold and per target by an
+inner grouped split of the training episodes. The task's instruction names the object variant (e.g. the peg's
+cross-section), so the probe is a shared linear map plus a per-variant one (a hierarchical kernel). Errors are
 root-mean-square, in mm (along, across) and degrees (tilt),
 next to the error of predicting the training mean (what a sensor that sees nothing achieves).
 """
@@ -124,16 +124,16 @@ def ridge_predict(Xtr: np.ndarray, ytr: np.ndarray, Xte: np.ndarray, lambdas: Se
                   vtr: np.ndarray | None = None, vte: np.ndarray | None = None) -> np.ndarray:
     """Ridge predictions for every λ: ``(len(lambdas), N_test, targets)`` (dual form, standardized X).
 
-    With variant labels `vtr`/`vte` the model is one linear map (and intercept) per variant, sharing λ:
-    the Gram matrix is ``(XXᵀ + 1) ∘ [v_i = v_j]``.
+    With variant labels `vtr`/`vte` the model is a shared linear map plus one per variant (each with
+    an intercept, all under the same penalty): the Gram matrix is ``(XXᵀ + 1) ∘ (1 + [v_i = v_j])``.
     """
     Xtr, Xte = _standardize(np.asarray(Xtr, np.float64), np.asarray(Xte, np.float64))
     ymu = ytr.mean(0)
     K = Xtr @ Xtr.T
     Kte = Xte @ Xtr.T
     if vtr is not None and vte is not None:
-        K = (K + 1.0) * (vtr[:, None] == vtr[None, :])
-        Kte = (Kte + 1.0) * (vte[:, None] == vtr[None, :])
+        K = (K + 1.0) * (1.0 + (vtr[:, None] == vtr[None, :]))
+        Kte = (Kte + 1.0) * (1.0 + (vte[:, None] == vtr[None, :]))
     s, V = np.linalg.eigh(K)
     s = np.maximum(s, 0.0)
     Vy = V.T @ (ytr - ymu)
@@ -161,15 +161,15 @@ def grouped_cv(X: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5,
     for test in _folds(groups, folds, seed):
         tr = ~test
         inner = _folds(groups[tr], 3, seed + 1)
-        if len(inner) >= 2:
-            errs = np.zeros(len(lambdas))
+        best = np.full(y.shape[1], list(lambdas).index(1.0) if 1.0 in lambdas else 0)
+        if len(inner) >= 2:  # λ per target, by the inner grouped split
+            errs = np.zeros((len(lambdas), y.shape[1]))
             for val in inner:
                 p = ridge_predict(X[tr][~val], y[tr][~val], X[tr][val], lambdas, v[tr][~val], v[tr][val])
-                errs += ((p - y[tr][val]) ** 2).mean(axis=(1, 2))
-            lam = [lambdas[int(np.argmin(errs))]]
-        else:
-            lam = [1.0]
-        pred[test] = ridge_predict(X[tr], y[tr], X[test], lam, v[tr], v[test])[0]
+                errs += ((p - y[tr][val]) ** 2).mean(axis=1)
+            best = errs.argmin(axis=0)
+        p = ridge_predict(X[tr], y[tr], X[test], lambdas, v[tr], v[test])
+        pred[test] = p[best, :, np.arange(y.shape[1])].T
         base[test] = y[tr].mean(0)
     return pred, base
 

@@ -53,6 +53,68 @@ def _pose7(T: np.ndarray) -> np.ndarray:
     return np.r_[T[:3, 3], mjcf.mat_to_quat(T[:3, :3])]
 
 
+class FrameRenderer:
+    """Offscreen renders of one model: both RGB views side by side, both pad depth views side by side.
+
+    One GL context, one scene; each pair of views is drawn into two viewports of the framebuffer and
+    read back with a single ``mjr_readPixels`` (cheaper than two `mujoco.Renderer` calls).
+    """
+
+    def __init__(self, model, rgb_hw: tuple[int, int], tac_hw: tuple[int, int], cams: tuple[int, int, int, int],
+                 opts: tuple) -> None:
+        import mujoco
+        from mujoco.rendering.classic import gl_context
+
+        self._mj, self.model = mujoco, model
+        (self.H, self.W), (self.h, self.w) = rgb_hw, tac_hw
+        width, height = 2 * max(self.W, self.w), max(self.H, self.h)
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(f"the model's offscreen buffer must be at least {width} × {height}")
+        self.gl = gl_context.GLContext(width, height)
+        self.gl.make_current()
+        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self.con)
+        self.con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self.scene = mujoco.MjvScene(model, maxgeom=2000)
+        self.cam = mujoco.MjvCamera()
+        self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self.cams, self.opts = cams, opts
+        self._rgb = np.empty((self.H, 2 * self.W, 3), dtype=np.uint8)
+        self._depth = np.empty((self.h, 2 * self.w), dtype=np.float32)
+        extent = model.stat.extent
+        self.znear, self.zfar = model.vis.map.znear * extent, model.vis.map.zfar * extent
+
+    def _draw(self, data, cam: int, opt, x0: int, w: int, h: int) -> None:
+        mj = self._mj
+        self.cam.fixedcamid = cam
+        mj.mjv_updateScene(self.model, data, opt, None, self.cam, mj.mjtCatBit.mjCAT_ALL.value, self.scene)
+        mj.mjr_render(mj.MjrRect(x0, 0, w, h), self.scene, self.con)
+
+    def rgb(self, data) -> tuple[np.ndarray, np.ndarray]:
+        """TPV and wrist images, (H, W, 3) uint8 each, top row first."""
+        self.gl.make_current()
+        self._draw(data, self.cams[0], self.opts[0], 0, self.W, self.H)
+        self._draw(data, self.cams[1], self.opts[1], self.W, self.W, self.H)
+        self._mj.mjr_readPixels(self._rgb, None, self._mj.MjrRect(0, 0, 2 * self.W, self.H), self.con)
+        img = self._rgb[::-1]
+        return img[:, : self.W].copy(), img[:, self.W:].copy()
+
+    def depth(self, data) -> np.ndarray:
+        """Distance along each pad camera's axis, (2, h, w) float32 metres (orthographic: linear)."""
+        self.gl.make_current()
+        self._draw(data, self.cams[2], self.opts[2], 0, self.w, self.h)
+        self._draw(data, self.cams[3], self.opts[2], self.w, self.w, self.h)
+        self._mj.mjr_readPixels(None, self._depth, self._mj.MjrRect(0, 0, 2 * self.w, self.h), self.con)
+        d = self._depth[::-1]
+        metres = np.float32(self.zfar) - d * np.float32(self.zfar - self.znear)
+        return np.stack([metres[:, : self.w], metres[:, self.w:]])
+
+    def close(self) -> None:
+        self.gl.make_current()
+        self.con.free()
+        self.gl.free()
+
+
 class MujocoBackend:
     """MuJoCo twin of the four tasks (see module docstring)."""
 
@@ -111,16 +173,12 @@ class MujocoBackend:
             bodies[obj.name] = entry_obj
         entry["bodies"] = bodies
         entry["occluder"] = model.body_mocapid[name(mj.mjtObj.mjOBJ_BODY, "occluder")]
-        if True:  # renderers are built once per model; `render_enabled` only switches observe()
-            entry["rgb"] = mj.Renderer(model, *self.image_hw)
-            entry["tac"] = mj.Renderer(model, *self.tactile_hw)
-            entry["tac"].enable_depth_rendering()
-            opt_tpv, opt_wrist, opt_tac = mj.MjvOption(), mj.MjvOption(), mj.MjvOption()
-            for opt, groups in ((opt_tpv, (0, 1, 2, 5)), (opt_wrist, (0, 1, 2)), (opt_tac, (0, 2))):
-                opt.geomgroup[:] = [1 if g in groups else 0 for g in range(6)]
-                opt.sitegroup[:] = 0
-            entry["opts"] = (opt_tpv, opt_wrist, opt_tac)
-            entry["cams"] = [name(mj.mjtObj.mjOBJ_CAMERA, c) for c in ("tpv", "wrist", "tac_left", "tac_right")]
+        opt_tpv, opt_wrist, opt_tac = mj.MjvOption(), mj.MjvOption(), mj.MjvOption()
+        for opt, groups in ((opt_tpv, (0, 1, 2, 5)), (opt_wrist, (0, 1, 2)), (opt_tac, (0, 2))):
+            opt.geomgroup[:] = [1 if g in groups else 0 for g in range(6)]
+            opt.sitegroup[:] = 0
+        cams = tuple(name(mj.mjtObj.mjOBJ_CAMERA, c) for c in ("tpv", "wrist", "tac_left", "tac_right"))
+        entry["renderer"] = FrameRenderer(model, self.image_hw, self.tactile_hw, cams, (opt_tpv, opt_wrist, opt_tac))
         self._cache[key] = entry
         return entry
 
@@ -255,42 +313,38 @@ class MujocoBackend:
     # -------------------------------------------------------------------------------- observations
     def render_rgb(self) -> tuple[np.ndarray, np.ndarray]:
         """TPV and wrist RGB, each (H, W, 3) uint8."""
-        e = self._e
-        r, d = e["rgb"], e["data"]
-        out = []
-        for cam, opt in zip(e["cams"][:2], e["opts"][:2], strict=True):
-            r.update_scene(d, cam, opt)
-            out.append(r.render().copy())
-        return out[0], out[1]
+        return self._e["renderer"].rgb(self._e["data"])
 
     def render_indentation(self) -> np.ndarray:
         """Indentation maps of both pads, (2, h, w) float32, mm."""
-        e = self._e
-        r, d = e["tac"], e["data"]
-        maps = []
-        for cam in e["cams"][2:]:
-            r.update_scene(d, cam, e["opts"][2])
-            depth = r.render()
-            ind = np.minimum(np.maximum(mjcf.TACTILE_CAM_BACK - depth, 0.0), kin.GEL_THICKNESS)
-            maps.append(ind * 1000.0)
-        return np.stack(maps).astype(np.float32)
+        depth = self._e["renderer"].depth(self._e["data"])
+        ind = np.minimum(np.maximum(np.float32(mjcf.TACTILE_CAM_BACK) - depth, 0.0), np.float32(kin.GEL_THICKNESS))
+        return ind * np.float32(1000.0)
 
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
-        """Shear of both gels, (2, h, w, 2) float32, mm (see module docstring)."""
+        """Shear of both gels, (2, h, w, 2) float32, mm (see module docstring).
+
+        On the gel plane (z = 0) the displacement ``p − M p`` with ``M = T_s_o(t₀) · T_s_o(t)⁻¹`` is an
+        affine function of the pixel's (x, y), evaluated on the grid directly.
+        """
         held = self.object_pose(self.spec.variant.held.name)
         sensors = self.sensor_poses()
         out = np.zeros(indentation.shape + (2,), dtype=np.float32)
+        gx, gy = self._grid[..., 0], self._grid[..., 1]
         for k in range(2):
             contact = indentation[k] > 0
-            T_s_o = np.linalg.inv(sensors[k]) @ held
             if not contact.any():
                 self._shear_ref[k] = None
                 continue
+            T_s_o = np.linalg.inv(sensors[k]) @ held
             if self._shear_ref[k] is None or self._init_shear:
                 self._shear_ref[k] = T_s_o
             M = self._shear_ref[k] @ np.linalg.inv(T_s_o)
-            p = self._grid[contact]
-            out[k][contact] = np.round((p[:, :2] - p @ M[:2].T) * 1000.0, 3)  # mm, kept to 1 µm
+            A = (np.eye(2) - M[:2, :2]) * 1000.0
+            b = -M[:2, 3] * 1000.0
+            for c in range(2):
+                field = A[c, 0] * gx + A[c, 1] * gy + b[c]
+                out[k, ..., c] = np.where(contact, np.round(field, 3), 0.0)
         self._init_shear = False
         return out
 
@@ -307,9 +361,7 @@ class MujocoBackend:
     def close(self) -> None:
         """Free the renderers (GL contexts)."""
         for e in self._cache.values():
-            for key in ("rgb", "tac"):
-                if key in e:
-                    e[key].close()
+            e["renderer"].close()
         self._cache.clear()
 
 
