@@ -204,7 +204,7 @@ def _gear(name: str, bore: float, outer: float) -> TaskVariant:
     plate = Shape("box", (0.045, 0.045, 0.004), (0, 0, -shaft_h - 0.004), rgba=WOOD)
     fixture = ObjectSpec("shaft", (shaft, collar, plate), free=False)
     width = 2 * outer  # across the flats facing the pads
-    return TaskVariant("gear_assembly", name, held, fixture, width, thick / 2, 0.009, c, 0.025,
+    return TaskVariant("gear_assembly", name, held, fixture, width, thick / 2, 0.004, c, 0.025,
                        f"put the {name} gear onto the shaft", 0.0, shaft_h + 0.008)
 
 
