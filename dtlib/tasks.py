@@ -413,6 +413,9 @@ class SimBackend(Protocol):
     def gripper_opening(self) -> float:
         """Opening between the gel surfaces, m."""
 
+    def sensor_poses(self) -> np.ndarray:
+        """Measured ``T_base_sensor`` of the (left, right) gels, (2, 4, 4)."""
+
     def object_pose(self, name: str) -> np.ndarray:
         """``T_base_obj`` (4, 4) of a task object."""
 
@@ -423,4 +426,5 @@ class SimBackend(Protocol):
         """Advance one control step (1 / control_hz) towards joint and gripper targets, applying pushes."""
 
     def observe(self) -> dict[str, np.ndarray]:
-        """Per-step observations: tpv_rgb, wrist_rgb, tactile_depth, tactile_shear, contact_force."""
+        """Per-step observations: tpv_rgb (H, W, 3) uint8, wrist_rgb, tactile_depth (2, h, w) mm,
+        tactile_shear (2, h, w, 2) mm, contact_force (2,) N; images only when rendering is on."""
