@@ -82,9 +82,11 @@ def imprint_moments(depth_mm: np.ndarray, field_mm: tuple[float, float] = (18.0,
 
 def probe_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], stride: int = 4,
                  tactile_pool: int = 4, min_force: float = 0.5,
-                 field_mm: tuple[float, float] = (18.0, 24.0)) -> ProbeData:
+                 field_mm: tuple[float, float] = (18.0, 24.0), first_steps: int | None = None) -> ProbeData:
     """Collect probe frames from ``(arrays, attrs)`` pairs of one task: every `stride`-th step at which
-    both gels press on the object with at least `min_force` N (the object is held)."""
+    both gels press on the object with at least `min_force` N (the object is held); with `first_steps`
+    only the episode's first steps (before the expert has turned the flange to compensate the grasp,
+    so the cameras cannot read the in-hand pose off the arm's posture)."""
     if stride < 1 or tactile_pool < 1:
         raise ValueError(f"stride and tactile_pool must be ≥ 1, got {stride}, {tactile_pool}")
     feats: dict[str, list[np.ndarray]] = {s: [] for s in SOURCES}
@@ -92,7 +94,10 @@ def probe_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], s
     for g, (arrays, attrs) in enumerate(episodes):
         tasks.add(str(attrs["task"]))
         force = np.asarray(arrays["privileged/contact_force"])
-        idx = np.nonzero((force >= min_force).all(axis=1))[0][::stride]
+        held = (force >= min_force).all(axis=1)
+        if first_steps is not None:
+            held[first_steps:] = False
+        idx = np.nonzero(held)[0][::stride]
         if len(idx) == 0:
             continue
         depth = np.asarray(arrays["obs/tactile_depth"][idx], dtype=np.float32)
@@ -196,7 +201,8 @@ PROBE_KEYS = ("obs/tactile_depth", "obs/wrist_rgb", "obs/tpv_rgb", "privileged/i
               "privileged/contact_force")
 
 
-def probe_dataset(folder, tasks: Sequence[str], max_episodes: int = 40, stride: int = 8, folds: int = 5) -> list[dict]:
+def probe_dataset(folder, tasks: Sequence[str], max_episodes: int = 40, stride: int = 8, folds: int = 5,
+                  first_steps: int | None = None) -> list[dict]:
     """The probe on the episodes of `folder/<task>/*.h5` (at most `max_episodes` per task).
 
     Adds the task's diametral ``clearance_mm`` and ``tactile_within_third`` (RMSE ≤ clearance / 3,
@@ -218,10 +224,11 @@ def probe_dataset(folder, tasks: Sequence[str], max_episodes: int = 40, stride: 
                 ep = read_episode(p, keys=PROBE_KEYS)
                 yield ep.arrays, ep.attrs
 
-        data = probe_frames(gen(), stride=stride)
+        data = probe_frames(gen(), stride=stride, first_steps=first_steps)
         clearance = 1000 * max(v.clearance for v in variants(task))
         for r in touch_probe(data, folds=folds):
             r["clearance_mm"] = clearance
+            r["frames_from"] = "all held steps" if first_steps is None else f"first {first_steps} steps"
             r["tactile_within_third"] = bool(r["target"] != "tilt_deg" and clearance > 0
                                              and r["rmse"] <= clearance / 3)
             rows.append(r)

@@ -161,16 +161,21 @@ fig.savefig(FIG / "02_three_scales.png", dpi=130)
 # resolution. The target of the issue: the tactile error at most a third of the task's clearance,
 # and clearly below the camera errors. The mean baseline is what a sensor that sees nothing achieves.
 #
-# Caveat on the wrist camera and the tilt: the expert tilts the flange to make a tilted object upright,
-# so the wrist camera's view of the table tilts with the in-hand tilt — the camera "sees" the tilt
-# through the arm's posture, not through the object.
+# Caveat on the cameras: the expert turns and shifts the flange to put a misgrasped object upright on
+# the fit's axis, so after the first steps the wrist camera's view of the table moves with the in-hand
+# offset — a camera can "see" the grasp through the arm's posture, not through the object. The second
+# table repeats the probe on the first 3 steps of each episode only, before the expert has moved.
 
 # %%
 probe = pd.DataFrame(probe_dataset(engine_dir, TASKS, max_episodes=40, stride=8))
-probe.to_csv(FIG / "02_touch_probe.csv", index=False)
+start = pd.DataFrame(probe_dataset(engine_dir, TASKS, max_episodes=40, stride=1, first_steps=3))
+pd.concat([probe, start]).to_csv(FIG / "02_touch_probe.csv", index=False)
 fig = sim_figures.probe_figure(probe)
 fig.savefig(FIG / "02_touch_probe.png", dpi=130)
 probe.pivot_table(index=["task", "target"], columns="source", values="rmse").round(3)
+
+# %%
+start.pivot_table(index=["task", "target"], columns="source", values="rmse").round(3)
 
 # %%
 probe[probe["source"] == "tactile"][["task", "target", "rmse", "rmse_mean_baseline", "clearance_mm",
