@@ -186,6 +186,8 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         oks.append(step_ok(spec, T_held, T_fix, support))
         phases.append(expert.phase)
         q_target, ok, (pe, re) = solve_ik(backend, T_cmd, q)
+        if not ok:  # rare: retry longer with less damping before declaring the step unreachable
+            q_target, ok, (pe, re) = solve_ik(backend, T_cmd, q, iters=300, damping=0.005)
         if not ok:
             failure = f"ik: {pe * 1000:.1f} mm / {np.degrees(re):.1f} deg at step {t} ({expert.phase})"
             break
