@@ -23,6 +23,7 @@ from dtlib import losses
 from dtlib.camera import Box, box_to_patch_mask, sensor_box, tpv_camera, wrist_camera
 from dtlib.models.act import ACTPolicy
 from dtlib.models.encoders import box_token_masks, torch_threads
+from dtlib.paths import ROOT
 
 SIDE_COLOURS = ("tab:orange", "tab:purple")
 
@@ -65,7 +66,9 @@ def dataset_frames(files, n: int, seed: int = 0) -> ProbeFrames:
                 for k in keys:
                     out[k].append(ep.read(k, int(t)))
     a = {k: np.stack(v)[:n] for k, v in out.items()}
-    return ProbeFrames(f"dataset: {len(files)} episode files under {files[0].parent.parent}", a["obs/tpv_rgb"],
+    where = files[0].parent.parent
+    where = where.relative_to(ROOT) if where.is_relative_to(ROOT) else where  # no machine paths in figures
+    return ProbeFrames(f"dataset: {len(files)} episode files under {where}", a["obs/tpv_rgb"],
                        a["obs/wrist_rgb"], a["obs/tactile_rgb"], a["obs/box_wrist"], a["obs/box_tpv"],
                        a["obs/joint_pos"], a["obs/gripper"].reshape(-1))
 
