@@ -10,10 +10,16 @@ cameras (`dtlib.camera` intrinsics and extrinsics) and the same expert (`dtlib.e
 
 Physics: DIRECT mode only; timestep `pybullet_dt` (default 1/240 s, 8 steps per 30 Hz control step,
 as the MuJoCo twin); arm joints position-controlled towards targets interpolated linearly over the
-substeps; fingers position-controlled with the MuJoCo twin's force limit (the grip force). Grasps
-follow DESIGN §9: high lateral friction (the episode's pad friction, ≥ 1) and ``frictionAnchor`` on
-the finger and pad links. The scene is rebuilt at every `reset` (``resetSimulation``) so an episode
-never depends on the previous one: the same seed gives the same bytes.
+substeps; fingers position-controlled with the MuJoCo twin's force limit (the grip force) and geared
+together (a ``JOINT_GEAR`` constraint: without it both force-limited fingers are neutral in the closing
+direction and the held object drifts sideways with the arm's accelerations). Grasps follow DESIGN §9:
+high lateral friction (the episode's pad friction, ≥ 1) and ``frictionAnchor`` on the finger and pad
+links, plus torsional (spinning) friction — a peg's line contact on a pad otherwise holds no torque
+and a 1 N push swings it about the closing axis. URDF cylinders are loaded as true cylinders
+(``URDF_USE_IMPLICIT_CYLINDER``): PyBullet's default convex-hull cylinders carry a collision margin
+that jams the 0.4 mm fits of the gear and round peg. The scene is rebuilt at every `reset`
+(``resetSimulation``) so an episode never depends on the previous one: the same seed gives the same
+bytes.
 
 Cameras: TinyRenderer RGB with the OpenGL projection matrix built from the pinhole K
 (`projection_matrix`) and the view matrix from ``T_base_cam`` (OpenCV axes → OpenGL axes), so a

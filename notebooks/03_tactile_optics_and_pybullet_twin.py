@@ -341,6 +341,18 @@ for task in TASKS:
           f"{r.tactile_rgb_mad:.1f}/255 per pixel, {r.tactile_rgb_mad_noise_only:.1f} of it from sensor noise alone")
 
 # %% [markdown]
+# How to read these numbers. Before the first contact both engines execute the same plan, and the flanges
+# differ only by the arms' position servos (Bullet's velocity motors vs MuJoCo's PD actuators). After contact
+# the engines' contacts decide when the expert's insertion phase ends; PyBullet tends to reach the depth sooner,
+# so release and retreat come earlier and the RMS over the whole episode measures that shift in time more than
+# a different path. The imprint itself (peak depth, contact area) differs by task: the two contact solvers let
+# the rigid pad stand-in sink into the object by different amounts. In the tactile images a large share of the
+# per-pixel difference is the "real" sensor's noise and wear alone — the part a policy must learn to ignore.
+# The probe table says whether what the imprint encodes about the in-hand pose survives the change of engine;
+# where the transfer error is far above the in-domain error, a policy trained on MuJoCo alone would misread the
+# PyBullet gels, which is what the 20 % "real" share of the hybrid dataset is for.
+
+# %% [markdown]
 # ## 2.4 The hybrid dataset
 #
 # `dtlib.hybrid.build_manifest` selects, per task, the largest set with 80 % MuJoCo and 20 % PyBullet episodes
