@@ -92,6 +92,7 @@ def measure(engine: str, episodes: int, attempts: int) -> dict[str, float]:
     out["tactile_rgb_ms_per_step"] = 1000 * cost["tactile_rgb"] / steps_total
     out["write_ms_per_step"] = 1000 * cost["write"] / steps_total
     out["steps_per_s_per_core_without_tactile_rgb"] = steps_total / (cost["sim"] + cost["write"])
+    out["steps_per_s_per_core_physics_rgb_maps"] = steps_total / cost["sim"]  # physics + 2 RGB + 2 maps + expert
     out["mean_steps_per_episode"] = steps_total / kept
     if bytes_total:
         out["mb_per_episode"] = bytes_total / kept / 1e6
