@@ -39,8 +39,9 @@ is the MuJoCo twin's kinematic stick model (`shear_field`).
 
 from __future__ import annotations
 
+import atexit
 import math
-import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -144,6 +145,7 @@ class PybulletBackend:
         self._sim = pybullet.connect(pybullet.DIRECT)
         self._tac = pybullet.connect(pybullet.DIRECT)  # tactile world: table + task objects only
         self._dir = Path(tempfile.mkdtemp(prefix="dtlib_urdf_"))
+        atexit.register(shutil.rmtree, self._dir, True)  # the generated URDF files live as long as the process
         self._files: dict[str, str] = {}
         H, W = self.image_hw
         self._tpv = tpv_camera(W, H)
@@ -410,10 +412,7 @@ class PybulletBackend:
                 self._p.disconnect(physicsClientId=client)
             except Exception:  # noqa: BLE001 — already disconnected
                 pass
-        for f in self._dir.glob("*.urdf"):
-            f.unlink(missing_ok=True)
-        if self._dir.exists():
-            os.rmdir(self._dir)
+        shutil.rmtree(self._dir, ignore_errors=True)
 
 
 def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
