@@ -25,7 +25,7 @@ def draw_mask(clip: np.ndarray, mask: ClipMask, title: str = ""):
             for c in range(gw):
                 if not vis[t, r, c]:
                     ax.add_patch(plt.Rectangle((c * w / gw, r * h / gh), w / gw, h / gh, facecolor="0.5",
-                                               alpha=0.75, edgecolor="red", linewidth=0.6))
+                                               alpha=0.55, edgecolor="red", linewidth=0.6))
         ax.set_title("context" if t < t_len - mask.horizon else "hidden (N)", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])

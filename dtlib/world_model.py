@@ -423,6 +423,14 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     out.mkdir(parents=True, exist_ok=True)
     split = {"files": [str(f) for f in files], "train": train, "holdout": held}
     (out / "split.json").write_text(json.dumps(split, indent=1))
+    ck = out / CHECKPOINT
+    if ck.is_file() and load_checkpoint(ck)["step"] >= wm.steps:  # finished: no need to read the data
+        model = model_from_checkpoint(ck)
+        if not (out / ENCODER).is_file():
+            export_encoder(model, out / ENCODER)
+        history = load_checkpoint(ck)["history"]
+        return {"history": history, "wall_s": 0.0, "steps_run": 0, "train_wall_s": history[-1]["wall_s"],
+                "clips_per_s": float("nan"), "checkpoint": str(ck), "model": model, "split": split}
     kw = encoder_kwargs(preset.model, wm, modality)
     streams = load_streams([files[i] for i in train], modality, kw["image_hw"], wm.clip_stride)
     summary = pretrain_streams(preset, streams, out, modality, progress=progress, stop_at=stop_at)

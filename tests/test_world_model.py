@@ -299,6 +299,10 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
                "--modality", modality, "--steps", "2"])
     assert rc == 0 and "final loss" in capsys.readouterr().out
     enc = load_encoder(out / CHECKPOINT)
-    assert enc.modality == modality and (out / "split.json").is_file()
+    assert enc.modality == modality and (out / "split.json").is_file() and (out / ENCODER).is_file()
+    before = (out / CHECKPOINT).stat().st_mtime_ns
+    assert main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "data"), "--out", str(out),
+                 "--modality", modality, "--steps", "2"]) == 0  # finished: returns without training
+    assert (out / CHECKPOINT).stat().st_mtime_ns == before
     with pytest.raises(ValueError, match="data"):
         main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "none"), "--out", str(out)])
