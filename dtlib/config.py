@@ -111,6 +111,7 @@ class WorldModelConfig:
     batch_size: int = 8  # clips per step
     steps: int = 300  # pretraining steps per modality
     predictor_heads: int = 4  # attention heads of the predictor
+    predictor_residual: bool = False  # predict last context frame's token + a learned change (not V-JEPA)
     encoder_scope: str = "frame"  # "frame": attention within a frame (z = W_φ(I_τ)); "clip": across the clip
     spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style
     spatial_mask_scale: float = 0.25  # fraction of the patch grid covered by that block

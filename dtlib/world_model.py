@@ -15,6 +15,9 @@
   predictor, whose tokens are spatio-temporal (patch + frame position). `encoder_scope="clip"` lets the
   encoder attend across frames too (with a temporal sin-cos embedding), as V-JEPA does.
 * Teacher: θ̄ ← m θ̄ + (1 − m) θ with m rising linearly from `ema_start` to `ema_end` (App. D.1).
+* `predictor_residual` (our option, not in V-JEPA): each target patch's prediction is the student's
+  token of the same patch in the last context frame plus the predictor's output, so the predictor
+  starts from the "nothing changes" forecast and learns the change.
 * Loss (App. D.2): squared L2 over masked indices only (averaged over them); V-JEPA's L1 and
   layer-normed targets are options (`loss`, `norm_targets`).
 * Collapse watch (vjepa2#56, #74): every `log_every` steps the teacher targets' mean per-dimension std
@@ -86,16 +89,20 @@ class Predictor(nn.Module):
         self.norm = nn.LayerNorm(pred_dim)
         self.out = nn.Linear(pred_dim, dim)
 
-    def forward(self, context: torch.Tensor, context_index: torch.Tensor,
-                target_index: torch.Tensor) -> torch.Tensor:
-        """context (B, |C|, D) at flat indices `context_index` → predictions (B, |M|, D) at `target_index`."""
+    def forward(self, context: torch.Tensor, context_index: torch.Tensor, target_index: torch.Tensor,
+                skip: torch.Tensor | None = None) -> torch.Tensor:
+        """context (B, |C|, D) at flat indices `context_index` → predictions (B, |M|, D) at `target_index`.
+
+        `skip` (B, |M|, D), when given, is added to the output (residual forecasting: see `WorldModel`).
+        """
         b = context.shape[0]
         x = self.embed(context) + self.pos[context_index]
         m = self.mask_token.expand(b, len(target_index), -1) + self.pos[target_index]
         x = torch.cat([x, m], dim=1)
         for block in self.blocks:
             x = block(x)
-        return self.out(self.norm(x[:, context.shape[1]:]))
+        out = self.out(self.norm(x[:, context.shape[1]:]))
+        return out if skip is None else out + skip
 
 
 class WorldModel(nn.Module):
@@ -115,6 +122,7 @@ class WorldModel(nn.Module):
         self.clip_len = wm.clip_len
         self.loss_kind = wm.loss
         self.norm_targets = wm.norm_targets
+        self.residual = wm.predictor_residual
         self.student = ViT(**encoder_kwargs)
         self.teacher = copy.deepcopy(self.student)
         for p in self.teacher.parameters():
@@ -176,7 +184,16 @@ class WorldModel(nn.Module):
         """Student + predictor: ẑ (B, |M|, D) at `mask.target_index()` from the visible tokens."""
         keep = mask.keep_patches
         ctx = self.encode_clip(self.student, clips, mask.context_frames, None if bool(keep.all()) else keep)
-        return self.predictor(ctx, mask.context_index(), mask.target_index())
+        tgt = mask.target_index()
+        skip = None
+        if self.residual:  # ẑ(t+k, p) = z_student(t, p) + predictor: starts from "nothing changes"
+            n_keep = int(keep.sum())
+            last = ctx[:, -n_keep:]  # the last context frame's visible patches, in patch order
+            slot = torch.full((mask.num_patches,), -1, dtype=torch.long)
+            slot[keep] = torch.arange(n_keep)
+            src = slot[tgt % mask.num_patches]
+            skip = torch.where((src >= 0)[None, :, None], last[:, src.clamp_min(0)], torch.zeros(()))
+        return self.predictor(ctx, mask.context_index(), tgt, skip)
 
     def loss(self, clips: torch.Tensor, mask: ClipMask) -> tuple[torch.Tensor, torch.Tensor]:
         """(loss over masked indices, the teacher latents computed) for float clips (B, T, 3, H, W)."""

@@ -134,7 +134,7 @@ print((r2["pretrained"] - r2["random"]).round(3).to_string())
 # the teacher's latent of that frame, and with the copy baseline z(t) of the last context frame.
 
 # %%
-curves = {m: forecast_curve(models[m], clips[m]) for m in out}
+curves = {m: forecast_curve(models[m], clips[m], range(1, wm.horizon_max + 1)) for m in out}  # trained N
 forecast = pd.concat([c.assign(modality=m, horizon_steps=c.horizon * wm.clip_stride) for m, c in curves.items()],
                      ignore_index=True)
 forecast.to_csv(FIG / "05_forecast.csv", index=False)

@@ -306,3 +306,23 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
     assert (out / CHECKPOINT).stat().st_mtime_ns == before
     with pytest.raises(ValueError, match="data"):
         main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "none"), "--out", str(out)])
+
+
+@pytest.mark.parametrize("spatial", [False, True])
+def test_residual_predictor_adds_the_last_context_token(spatial):
+    p = tiny_preset(predictor_residual=True)
+    model = build(p)
+    x = clips(preset=p)
+    mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(3), spatial)
+    plain = WorldModel(model.encoder_kwargs, replace(p.world_model, predictor_residual=False))
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        delta = model.predict(x, mask) - plain.predict(x, mask)
+        last_frame = x[:, mask.context_frames[-1]]  # reference: the student on that frame alone
+        tok = model.student.embed(last_frame)[:, mask.keep_patches]
+        last = torch.zeros(x.shape[0], mask.num_patches, model.dim)
+        last[:, mask.keep_patches] = model.student.run_blocks(tok)
+    n = mask.num_patches
+    for j, i in enumerate(mask.target_index().tolist()):
+        want = last[:, i % n]
+        assert torch.allclose(delta[:, j], want, atol=1e-5)
