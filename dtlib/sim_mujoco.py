@@ -319,7 +319,7 @@ class MujocoBackend:
         """Indentation maps of both pads, (2, h, w) float32, mm."""
         depth = self._e["renderer"].depth(self._e["data"])
         ind = np.minimum(np.maximum(np.float32(mjcf.TACTILE_CAM_BACK) - depth, 0.0), np.float32(kin.GEL_THICKNESS))
-        return ind * np.float32(1000.0)
+        return remove_spikes(ind * np.float32(1000.0))
 
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
         """Shear of both gels, (2, h, w, 2) float32, mm (see module docstring).
@@ -363,6 +363,23 @@ class MujocoBackend:
         for e in self._cache.values():
             e["renderer"].close()
         self._cache.clear()
+
+
+SPIKE_MM = 0.3  # a pixel deeper than all 8 neighbours by more than this is a rasterization spike
+
+
+def remove_spikes(maps: np.ndarray, threshold: float = SPIKE_MM) -> np.ndarray:
+    """Clamp single-pixel spikes of indentation maps ``(..., h, w)`` to their deepest neighbour.
+
+    At the silhouette of a contact the depth render occasionally puts one pixel at the full gel
+    depth (overlapping box corners, edge-on faces). Real imprints are smooth at 0.15 mm pixels, so a
+    pixel deeper than all of its 8 neighbours by more than `threshold` mm is clamped to their maximum.
+    """
+    p = np.pad(maps, [(0, 0)] * (maps.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+    h, w = maps.shape[-2:]
+    neigh = np.max(np.stack([p[..., 1 + di:1 + di + h, 1 + dj:1 + dj + w]
+                             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
+    return np.where(maps > neigh + threshold, neigh, maps).astype(maps.dtype, copy=False)
 
 
 def twin_vs_dh(n: int = 200, seed: int = 0) -> dict[str, float]:

@@ -173,3 +173,17 @@ def test_grasp_holds_through_an_insertion():
     be.render_enabled = True
     assert inserted
     assert drift < 0.0005  # < 0.5 mm of in-hand motion while the peg goes into the 0.4 mm-per-side hole
+
+
+def test_remove_spikes_keeps_smooth_imprints():
+    from dtlib.sim_mujoco import remove_spikes
+
+    y, x = np.mgrid[0:60, 0:80]
+    smooth = np.clip(1.0 - ((x - 40) ** 2 + (y - 30) ** 2) / 200.0, 0, None).astype(np.float32)
+    np.testing.assert_array_equal(remove_spikes(smooth), smooth)
+    spiky = smooth.copy()
+    spiky[30, 55] = 4.0  # outside the imprint
+    spiky[30, 40] = 4.0  # inside it
+    out = remove_spikes(np.stack([spiky, smooth]))
+    assert out[0, 30, 55] == 0.0 and out[0, 30, 40] == pytest.approx(1.0 - 1.0 / 200)  # deepest neighbour
+    np.testing.assert_array_equal(out[1], smooth)
