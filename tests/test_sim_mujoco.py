@@ -182,8 +182,8 @@ def test_remove_spikes_keeps_smooth_imprints():
     smooth = np.clip(1.0 - ((x - 40) ** 2 + (y - 30) ** 2) / 200.0, 0, None).astype(np.float32)
     np.testing.assert_array_equal(remove_spikes(smooth), smooth)
     spiky = smooth.copy()
-    spiky[30, 55] = 4.0  # outside the imprint
+    spiky[30, 70] = 4.0  # outside the imprint
     spiky[30, 40] = 4.0  # inside it
     out = remove_spikes(np.stack([spiky, smooth]))
-    assert out[0, 30, 55] == 0.0 and out[0, 30, 40] == pytest.approx(1.0 - 1.0 / 200)  # deepest neighbour
+    assert out[0, 30, 70] == 0.0 and out[0, 30, 40] == pytest.approx(1.0 - 1.0 / 200)  # deepest neighbour
     np.testing.assert_array_equal(out[1], smooth)
