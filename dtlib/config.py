@@ -111,7 +111,7 @@ class WorldModelConfig:
     batch_size: int = 8  # clips per step
     steps: int = 300  # pretraining steps per modality
     predictor_heads: int = 4  # attention heads of the predictor
-    predictor_residual: bool = False  # predict last context frame's token + a learned change (not V-JEPA)
+    predictor_residual: bool = True  # predict last context frame's token + a learned change (not V-JEPA)
     encoder_scope: str = "frame"  # "frame": attention within a frame (z = W_φ(I_τ)); "clip": across the clip
     spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style
     spatial_mask_scale: float = 0.25  # fraction of the patch grid covered by that block
@@ -191,7 +191,8 @@ def _paper() -> Preset:
         train=TrainConfig(lr=1e-5, lr_encoder=1e-5, weight_decay=1e-4, batch_size=16,
                           stage1_steps=100_000, stage2_steps=50_000, lambda_hsa=1.0),
         world_model=WorldModelConfig(clip_len=16, clip_stride=2, horizon_max=8, predictor_dim=384,
-                                     predictor_depth=12, predictor_heads=12, batch_size=32,
+                                     predictor_depth=12, predictor_heads=12, predictor_residual=False,
+                                     batch_size=32,
                                      steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
                                      warmup_steps=2000, log_every=100, snapshots=8,
                                      collapse_after=2000),

@@ -30,6 +30,12 @@ PRESET = "cpu"
 # * the loss is the squared L2 over the masked indices only (App. D.2):
 #   $\mathcal{L} = \sum_{t\in M}\lVert z_{teacher}(t) - \hat z_{student}(t)\rVert_2^2$ (we average over $M$).
 #
+# Our one addition (`predictor_residual=True` in the smoke and cpu presets, off in `paper`): the predicted
+# latent of patch p in a hidden frame is the student's token of p in the last context frame plus the
+# predictor's output. Without it, 300 cpu steps left the predictor about 17× worse than simply copying
+# z(t) (first cpu run, `predictor_residual=False`); with it the predictor starts from "nothing changes" and
+# learns the change.
+#
 # One reading had to be chosen: our encoder attends **within a frame** (`encoder_scope="frame"`), so the
 # frozen encoder is exactly the per-image map $W_\phi(I_\tau)$ that Stage 2 calls on one tactile image, and
 # the temporal structure lives in the predictor (V-JEPA's encoder also attends across frames: option
@@ -173,6 +179,8 @@ err_copy = np.abs(ex["copy"].astype(float) - ex["truth"]).mean()
 print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy baseline {err_copy:.1f})")
 
 # %% [markdown]
-# The numbers above are what this run measured; the closing note of issue 7 and the README quote them
-# for the cpu preset. Where pretrained and random encoders tie, or where the copy baseline wins, that is
-# the result on our simulated data, not the paper's claim.
+# The numbers above are what this run measured. On the cpu preset (300 steps a modality, 48 training
+# episodes) the gaps between the pretrained encoder and its random initialisation were a few thousandths of
+# R², and ẑ(t+N) was about as close to z(t+N) as the copy baseline: our short pretraining does **not**
+# reproduce the paper's picture of a W_φ that knows contact physics beyond what a random ViT already
+# exposes to a linear probe. The paper does not report such probes; we do not claim what we did not measure.
