@@ -109,7 +109,7 @@ class WorldModelConfig:
     ema_end: float = 1.0  # EMA momentum at the last step
     lr: float = 3e-4  # AdamW learning rate
     batch_size: int = 8  # clips per step
-    steps: int = 300  # pretraining steps per modality
+    steps: int = 1200  # pretraining steps per modality
     predictor_heads: int = 4  # attention heads of the predictor
     predictor_residual: bool = True  # predict last context frame's token + a learned change (not V-JEPA)
     encoder_scope: str = "frame"  # "frame": attention within a frame (z = W_φ(I_τ)); "clip": across the clip

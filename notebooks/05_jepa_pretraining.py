@@ -179,8 +179,12 @@ err_copy = np.abs(ex["copy"].astype(float) - ex["truth"]).mean()
 print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy baseline {err_copy:.1f})")
 
 # %% [markdown]
-# The numbers above are what this run measured. On the cpu preset (300 steps a modality, 48 training
-# episodes) the gaps between the pretrained encoder and its random initialisation were a few thousandths of
-# R², and ẑ(t+N) was about as close to z(t+N) as the copy baseline: our short pretraining does **not**
-# reproduce the paper's picture of a W_φ that knows contact physics beyond what a random ViT already
-# exposes to a linear probe. The paper does not report such probes; we do not claim what we did not measure.
+# The numbers above are what this run measured. On the cpu preset (1200 steps a modality, 48 training
+# episodes of the 4 × 100 MuJoCo dataset; about 3.5 minutes of pretraining for both modalities on 2 cores)
+# we saw: the pretrained tactile encoder's probes beat its random initialisation only by about 0.01 R² or
+# less (contact position, indentation depth, in-hand offset, slip), the RGB encoder's by more on the object
+# position (0.81 vs 0.74 R²); and ẑ(t+N) beat the copy baseline z(t) by a few percent, more at longer
+# horizons. That is **not** the paper's picture of a W_φ that knows contact physics beyond what a random ViT
+# already exposes to a linear probe; with 300 steps (an earlier run) the gaps were a few thousandths and the
+# forecast only matched copying. The paper does not report such probes; we do not claim what we did not
+# measure.
