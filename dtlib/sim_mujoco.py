@@ -33,18 +33,21 @@ import os
 
 import numpy as np
 
+from dtlib import egl, mjcf
 from dtlib import kinematics as kin
-from dtlib import mjcf
 from dtlib.tasks import (
     TOOL_DOWN,
     EpisodeSpec,
     TaskVariant,
     fixture_transform,
     grasp_transform,
+    observe_twin,
     occluder_pose,
     rot_z,
     transform,
 )
+
+egl.preload()  # before any GL context: see dtlib.egl
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object, before the first observation
 
@@ -349,14 +352,7 @@ class MujocoBackend:
         return out
 
     def observe(self) -> dict[str, np.ndarray]:
-        obs: dict[str, np.ndarray] = {}
-        if self.render_enabled:
-            obs["tpv_rgb"], obs["wrist_rgb"] = self.render_rgb()
-            depth = self.render_indentation()
-            obs["tactile_depth"] = depth
-            obs["tactile_shear"] = self.shear_field(depth)
-        obs["contact_force"] = self.pad_forces().astype(np.float32)
-        return obs
+        return observe_twin(self)
 
     def close(self) -> None:
         """Free the renderers (GL contexts)."""

@@ -57,6 +57,7 @@ from dtlib.tasks import (
     fixture_transform,
     grasp_transform,
     inv,
+    observe_twin,
     occluder_pose,
     rot_z,
     transform,
@@ -396,14 +397,7 @@ class PybulletBackend:
         return out
 
     def observe(self) -> dict[str, np.ndarray]:
-        obs: dict[str, np.ndarray] = {}
-        if self.render_enabled:
-            obs["tpv_rgb"], obs["wrist_rgb"] = self.render_rgb()
-            depth = self.render_indentation()
-            obs["tactile_depth"] = depth
-            obs["tactile_shear"] = self.shear_field(depth)
-        obs["contact_force"] = self.pad_forces().astype(np.float32)
-        return obs
+        return observe_twin(self)
 
     def close(self) -> None:
         """Disconnect both PyBullet worlds and remove the generated URDF files."""

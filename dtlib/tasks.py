@@ -428,3 +428,19 @@ class SimBackend(Protocol):
     def observe(self) -> dict[str, np.ndarray]:
         """Per-step observations: tpv_rgb (H, W, 3) uint8, wrist_rgb, tactile_depth (2, h, w) mm,
         tactile_shear (2, h, w, 2) mm, contact_force (2,) N; images only when rendering is on."""
+
+
+def observe_twin(backend) -> dict[str, np.ndarray]:
+    """`SimBackend.observe` shared by both twins, from their rendering primitives.
+
+    `backend` provides `render_enabled`, `render_rgb() -> (tpv, wrist)`, `render_indentation() -> (2, h, w)`,
+    `shear_field(depth) -> (2, h, w, 2)` and `pad_forces() -> (2,)`.
+    """
+    obs: dict[str, np.ndarray] = {}
+    if backend.render_enabled:
+        obs["tpv_rgb"], obs["wrist_rgb"] = backend.render_rgb()
+        depth = backend.render_indentation()
+        obs["tactile_depth"] = depth
+        obs["tactile_shear"] = backend.shear_field(depth)
+    obs["contact_force"] = backend.pad_forces().astype(np.float32)
+    return obs
