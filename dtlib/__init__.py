@@ -8,6 +8,7 @@ Geometry (App. C.1–C.3)
 - `kinematics`    Dobot Nova 2 standard-DH forward kinematics and the fingertip sensor mounts
 - `camera`        pinhole cameras, projection, sensor boxes and patch masks
 - `verify`        agreement with MuJoCo's kinematics and OpenCV's projection
+- `egl`           headless OpenGL hygiene (load triton before Mesa llvmpipe)
 - `plots`         calibration drawings (arm, frames, frusta, boxes, tokens)
 
 Data synthesis (§4.1, App. A)
