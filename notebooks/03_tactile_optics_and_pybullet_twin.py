@@ -31,7 +31,7 @@ from dtlib.config import get_preset
 from dtlib.paths import figures_dir
 from dtlib.shapes import TASK_OBJECTS, indentation_map
 from dtlib.tactile import SensorNoise, contact_shear, get_renderer, load_calibration, reference_renderer, render_rgb
-from dtlib.tactile.diagnostics import agreement, pipeline_stages
+from dtlib.tactile.diagnostics import REFERENCE_SHAPES, compare_with_reference, pipeline_stages
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
@@ -199,18 +199,14 @@ else:
     except ImportError as err:
         print(f"The Taxim reference is not available here, so no side-by-side comparison: {err}")
 if reference is not None:
-    shapes = {"sphere": dict(radius=4.0), "cylinder": dict(radius=5.0), "box": dict(size=(8.0, 6.0)),
-              "hex_prism": dict(across_flats=8.0), "usb_plug": dict(), "gear_teeth": dict(module=0.5, teeth=20)}
-    ours0, ref0 = get_renderer(REF_HW).background(markers=False), reference(np.zeros(REF_HW, np.float32))
     rows = []
-    fig, ax = plt.subplots(3, len(shapes), figsize=(18, 6.6))
-    for i, (name, kw) in enumerate(shapes.items()):
-        ind = indentation_map(name, REF_HW, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4, **kw)
-        ours, ref = render_rgb(ind, markers=False), reference(ind)
-        mad, corr = agreement(ours, ref, ours0, ref0, ind)
-        rows.append({"shape": name, "MAD [0–255]": round(mad, 3), "correlation": round(corr, 4)})
-        diff = np.abs(ours.astype(int) - ref).sum(-1)
-        for r_, img, t in ((0, ours, "ours"), (1, ref, "taxim (JAX)"), (2, diff, "|ours − ref| (sum of RGB)")):
+    fig, ax = plt.subplots(3, len(REFERENCE_SHAPES), figsize=(18, 6.6))
+    for i, name in enumerate(REFERENCE_SHAPES):
+        r = compare_with_reference(reference, name, REF_HW)
+        rows.append({"shape": name, "MAD [0–255]": round(r["mad"], 3), "correlation": round(r["correlation"], 4)})
+        diff = np.abs(r["ours"].astype(int) - r["reference"]).sum(-1)
+        for r_, img, t in ((0, r["ours"], "ours"), (1, r["reference"], "taxim (JAX)"),
+                           (2, diff, "|ours − ref| (sum of RGB)")):
             ax[r_, i].imshow(img, cmap="magma" if r_ == 2 else None, vmin=0 if r_ == 2 else None,
                              vmax=30 if r_ == 2 else None)
             ax[r_, i].set_title(f"{name}: {t}", fontsize=8)

@@ -22,7 +22,7 @@ from dtlib.tactile import (
     render_rgb,
 )
 from dtlib.tactile.calibration import kernel_size, resize, resize_matrix
-from dtlib.tactile.diagnostics import agreement, pipeline_stages
+from dtlib.tactile.diagnostics import REFERENCE_SHAPES, compare_with_reference, pipeline_stages
 
 HW = (120, 160)
 QUIET = SensorNoise(read_std=0.0, drift_std=0.0, blur_sigma_px=0.0, marker_loss=0.0, wear_strength=0.0)
@@ -333,16 +333,6 @@ def test_nine_task_objects_over_four_tasks():
 
 
 # ------------------------------------------------------------------------------------------ the reference
-REFERENCE_SHAPES = {
-    "sphere": dict(radius=4.0),
-    "cylinder": dict(radius=5.0),
-    "box": dict(size=(8.0, 6.0)),
-    "hex_prism": dict(across_flats=8.0),
-    "usb_plug": dict(),
-    "gear_teeth": dict(module=0.5, teeth=20),
-}
-
-
 @pytest.fixture(scope="module")
 def reference():
     try:
@@ -353,10 +343,7 @@ def reference():
 
 @pytest.mark.parametrize("name", list(REFERENCE_SHAPES))
 def test_agrees_with_the_taxim_reference(reference, name):
-    hw = (240, 320)
-    ind = indentation_map(name, hw, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4, **REFERENCE_SHAPES[name])
-    ours = render_rgb(ind, markers=False)
-    ref = reference(ind)
-    mad, corr = agreement(ours, ref, get_renderer(hw).background(markers=False), reference(np.zeros(hw)), ind)
+    result = compare_with_reference(reference, name)
+    mad, corr = result["mad"], result["correlation"]
     print(f"{name}: MAD {mad:.3f}, correlation {corr:.4f}")
     assert mad <= 4.0 and corr >= 0.95

@@ -41,3 +41,39 @@ def agreement(ours: np.ndarray, ref: np.ndarray, ours0: np.ndarray, ref0: np.nda
     a = (ours.astype(float) - ours0)[region].ravel()
     b = (ref.astype(float) - ref0)[region].ravel()
     return float(np.abs(ours.astype(float) - ref).mean()), float(np.corrcoef(a, b)[0, 1])
+
+
+# The six contact shapes of the agreement target (issue: sphere, cylinder, box, hex prism, USB plug, gear
+# teeth), pressed 0.8 mm deep, off-centre and turned, at the target's 240 × 320.
+REFERENCE_HW = (240, 320)
+REFERENCE_SHAPES = {
+    "sphere": dict(radius=4.0),
+    "cylinder": dict(radius=5.0),
+    "box": dict(size=(8.0, 6.0)),
+    "hex_prism": dict(across_flats=8.0),
+    "usb_plug": dict(),
+    "gear_teeth": dict(module=0.5, teeth=20),
+}
+
+
+def reference_case(name: str, hw: tuple[int, int] = REFERENCE_HW) -> np.ndarray:
+    """The indentation map (mm) of one agreement shape."""
+    from dtlib.shapes import indentation_map
+
+    if name not in REFERENCE_SHAPES:
+        raise ValueError(f"name must be one of {sorted(REFERENCE_SHAPES)}, got {name!r}")
+    return indentation_map(name, hw, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4, **REFERENCE_SHAPES[name])
+
+
+def compare_with_reference(reference, name: str, hw: tuple[int, int] = REFERENCE_HW) -> dict:
+    """Ours vs `reference` (e.g. `dtlib.tactile.reference_renderer()`) on one shape, shadows off, no markers.
+
+    Returns ``{"shape", "mad", "correlation", "ours", "reference"}`` (images uint8 (h, w, 3)).
+    """
+    from dtlib.tactile import get_renderer, render_rgb
+
+    ind = reference_case(name, hw)
+    ours, ref = render_rgb(ind, markers=False), reference(ind)
+    mad, corr = agreement(ours, ref, get_renderer(hw).background(markers=False),
+                          reference(np.zeros(hw, np.float32)), ind)
+    return {"shape": name, "mad": mad, "correlation": corr, "ours": ours, "reference": ref}
