@@ -53,6 +53,16 @@ WRIST_T_EE_CAM = np.array(  # wrist camera on the flange, behind the palm, looki
 DIST_SIZES = (4, 5, 8)
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+_GEL_POINTS = sensor_surface_points()  # the default sensor sample points (5 × 5 over the gel field)
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float, rtol: float = 1e-5) -> bool:
+    """`np.allclose` for finite arrays without its overhead (this runs several times per control step)."""
+    return bool((np.abs(a - b) <= atol + rtol * np.abs(b)).all())
+
+
 def check_rigid(T: np.ndarray, name: str, tol: float = 1e-6) -> np.ndarray:
     """Return `T` as a float (4, 4) array if it is a proper rigid transform, else raise ValueError."""
     T = np.asarray(T, dtype=float)
@@ -60,10 +70,10 @@ def check_rigid(T: np.ndarray, name: str, tol: float = 1e-6) -> np.ndarray:
         raise ValueError(f"{name} must be a (4, 4) homogeneous transform, got shape {T.shape}")
     if not np.isfinite(T).all():
         raise ValueError(f"{name} must be finite")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
+    if not _close(T[3], _LAST_ROW, tol):
         raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5):
+    if not _close(R.T @ R, _EYE3, 1e-5):
         raise ValueError(f"{name} rotation must be orthonormal (RᵀR = I)")
     det = float(np.linalg.det(R))
     if det < 0:
@@ -217,7 +227,7 @@ def sensor_box(
     `margin` pixels are added on every side before clipping (App. C.2 suggests 5–15 px at 640×480).
     """
     T = check_rigid(T_base_sensor, "T_base_sensor")
-    pts = sensor_surface_points() if sensor_points is None else np.asarray(sensor_points, dtype=float)
+    pts = _GEL_POINTS if sensor_points is None else np.asarray(sensor_points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
         raise ValueError(f"sensor_points must be a finite (P, 3) array, got shape {pts.shape}")
     if not np.isfinite(margin) or margin < 0:
