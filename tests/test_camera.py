@@ -85,7 +85,8 @@ def test_scaled_keeps_the_same_rays():
 
 
 poses = st.tuples(
-    st.floats(0.25, 0.6), st.floats(-0.55, -0.05), st.floats(0.05, 0.45), st.floats(-math.pi, math.pi),
+    # inside the TPV view at every height drawn (at z = 0.45 m the view ends near y = −0.10 m)
+    st.floats(0.25, 0.6), st.floats(-0.55, -0.15), st.floats(0.05, 0.45), st.floats(-math.pi, math.pi),
     st.floats(0.0, 0.08),
 )
 
