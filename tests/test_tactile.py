@@ -347,3 +347,238 @@ def test_agrees_with_the_taxim_reference(reference, name):
     mad, corr = result["mad"], result["correlation"]
     print(f"{name}: MAD {mad:.3f}, correlation {corr:.4f}")
     assert mad <= 4.0 and corr >= 0.95
+
+
+# ------------------------------------------------------------------------------------------ shadows
+SHW = (240, 320)  # shadows need this size: at 120 × 160 the reference's caster band rounds to almost nothing
+
+
+def plain_shadow_darkening(ind: np.ndarray, calib: str = "gelsight_mini") -> np.ndarray:
+    """Taxim's shadow pass written out full-frame in float64 numpy (deformation as `plain_taxim`, caster band
+    by explicit shifts, all rays at once with np.minimum.at): the darkening (h, w, 3) in 0–1 units added
+    before the clip, for `TactileRenderer(..., fast_blur=False)`."""
+    cal = load_calibration(calib)
+    h, w = ind.shape
+    gel = resize(cal.gel_map, (h, w))
+    joined = gel - ind
+
+    def blur(img, s):
+        return cv2.GaussianBlur(img, (kernel_size(s[0]), kernel_size(s[1])), s[0], sigmaY=s[1],
+                                borderType=cv2.BORDER_REFLECT_101)
+
+    mask = ind > cal.contact_scale * ind.max()
+    z = joined.copy()
+    for rel in cal.pyramid_sigma_rel:
+        z = blur(z, (rel[0] * w, rel[1] * h))
+        z[mask] = joined[mask]
+    z = blur(z, (cal.final_sigma_rel[0] * w, cal.final_sigma_rel[1] * h))
+    # caster band: two "same"-mode box convolutions per axis (a box of n covers i - n//2 … i + (n-1)//2)
+    grown = mask.copy()
+    for axis, (size, n_px) in enumerate(((cal.shadow_attach_rel[1], h), (cal.shadow_attach_rel[0], w))):
+        total = int(np.round(size * n_px * 2))
+        for n in (max(1, total // 2), max(1, total - total // 2)):
+            acc = np.zeros_like(grown)
+            for off in range(-(n // 2), (n - 1) // 2 + 1):
+                acc |= np.roll(grown, -off, axis=axis) & _inside(n_px, off, axis, grown.shape)
+            grown = acc
+    ys, xs = np.nonzero(grown & ~mask)
+    t_row = np.pad((z[:-2, 1:-1] - z[2:, 1:-1]) / 2 * h / cal.height / cal.pixmm, 1, mode="edge")
+    t_col = np.pad((z[1:-1, :-2] - z[1:-1, 2:]) / 2 * w / cal.width / cal.pixmm, 1, mode="edge")
+    phi = np.where(np.hypot(t_row, t_col) > 0, np.arctan2(t_row, t_col), 0.0)
+    n_dir = np.floor((phi[ys, xs] + np.pi) / cal.shadow_direction_bin).astype(int)
+    k = np.floor(((gel - z)[ys, xs] - cal.shadow_height0_mm) / cal.shadow_height_bin_mm).astype(int) + 6
+    keep = (k >= 0) & (k < cal.shadow_table.shape[1])
+    ys, xs, n_dir, k = ys[keep], xs[keep], n_dir[keep], k[keep]
+    steps = np.arange(1, cal.shadow_table.shape[2] + 1)
+    theta = cal.shadow_directions[n_dir][:, None] + np.asarray(cal.shadow_fan)[None, :]  # (P, F)
+    cx = (xs[:, None, None] + cal.shadow_step_rel[0] * w * steps * np.cos(theta)[..., None]).astype(int)
+    cy = (ys[:, None, None] + cal.shadow_step_rel[1] * h * steps * np.sin(theta)[..., None]).astype(int)
+    ok = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+    cxc, cyc = np.clip(cx, 0, w - 1), np.clip(cy, 0, h - 1)
+    ok &= z[ys, xs][:, None, None] < z[cyc, cxc]
+    vals = cal.shadow_table[n_dir, k]  # (P, S, 3), +inf past each list
+    vmin = np.full((h, w, 3), np.inf)
+    p, f, s = np.nonzero(ok)
+    for c in range(3):
+        np.minimum.at(vmin[..., c], (cyc[p, f, s], cxc[p, f, s]), vals[p, s, c])
+    # the lookup intensity P (no background) at each pixel, as plain_taxim
+    hm = -z / cal.pixmm
+    dzdx = (hm[2:, 1:-1] - hm[:-2, 1:-1]) / 2 * h / cal.height
+    dzdy = (hm[1:-1, 2:] - hm[1:-1, :-2]) / 2 * w / cal.width
+    mag = np.pad(np.arctan(np.hypot(dzdx, dzdy)), 1, mode="edge")
+    ang = np.pad(np.where(np.hypot(dzdx, dzdy) > 0, np.arctan2(dzdx, dzdy), 0.0), 1, mode="edge")
+    nb = cal.bins
+    im = np.floor(mag / (0.5 * np.pi / (nb - 1))).astype(int)
+    idr = np.floor((ang + np.pi) / (2 * np.pi / (nb - 1))).astype(int)
+    yy, xx = np.meshgrid(np.linspace(0, cal.height, h, endpoint=False),
+                         np.linspace(0, cal.width, w, endpoint=False), indexing="ij")
+    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
+    lookup = np.einsum("hwk,hwkc->hwc", feats, cal.poly[im, idr])
+    dark = np.where(np.isfinite(vmin), np.minimum(vmin - lookup, 0.0), 0.0)
+    dark = blur(dark, (cal.shadow_blur_sigma_rel[0] * w, cal.shadow_blur_sigma_rel[1] * h))
+    return blur(dark, (cal.final_sigma_rel[0] * w, cal.final_sigma_rel[1] * h))
+
+
+def _inside(n_px: int, off: int, axis: int, shape: tuple[int, int]) -> np.ndarray:
+    """Where np.roll by -off along `axis` did not wrap around (zero padding)."""
+    idx = np.arange(n_px) + off
+    ok = (idx >= 0) & (idx < n_px)
+    return ok[:, None] if axis == 0 else ok[None, :]
+
+
+def edge_contact(hw=SHW, depth=0.05, contact_left=True, edge_col=200):
+    """A flat-topped contact over one side of a vertical edge (a plate pressed `depth` mm)."""
+    cols = np.arange(hw[1])[None, :]
+    side = cols < edge_col if contact_left else cols >= edge_col
+    return np.broadcast_to(np.where(side, depth, 0.0), hw).astype(np.float32).copy()
+
+
+def test_shadows_are_off_by_default_and_settable_per_call():
+    ind = indentation_map("box", SHW, 0.8, size=(8.0, 6.0), center_mm=(1.5, -1.0), angle_rad=0.4)
+    plain, shadowed = render_rgb(ind), render_rgb(ind, shadow=True)
+    assert np.array_equal(render_rgb(ind, shadow=False), plain) and not np.array_equal(shadowed, plain)
+    r = TactileRenderer(SHW, shadow=True)
+    assert TactileRenderer(SHW).shadow is False and r.shadow is True
+    assert np.array_equal(r.render(ind), shadowed) and np.array_equal(r.render(ind, shadow=False), plain)
+    batch = render_rgb(np.stack([ind, np.zeros(SHW, np.float32)]), shadow=True)
+    assert np.array_equal(batch[0], shadowed) and np.array_equal(batch[1], get_renderer(SHW).background())
+
+
+def test_shadows_match_a_plain_full_frame_shadow_pass():
+    r = TactileRenderer(SHW, fast_blur=False)
+    for name in ("box", "sphere", "usb_plug"):
+        ind = indentation_map(name, SHW, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4)
+        from dtlib.tactile.diagnostics import darkening_map
+
+        ours, ref = darkening_map(r, ind) / 255.0, plain_shadow_darkening(ind)
+        assert ref.min() < -0.05, name  # the case casts a real shadow
+        err = np.abs(ours - ref)
+        # float32 vs float64: a caster on a bin edge may pick the neighbouring direction or height bin
+        assert err.mean() < 1e-5 and (err > 0.01).mean() < 0.001, (name, err.mean(), (err > 0.01).mean())
+
+
+def test_shadow_darkens_beside_a_tall_contact_edge():
+    ind = indentation_map("box", SHW, 0.8, size=(8.0, 6.0), center_mm=(1.5, -1.0), angle_rad=0.4)
+    for markers in (False, True):
+        plain = render_rgb(ind, markers=markers).astype(int)
+        diff = (render_rgb(ind, markers=markers, shadow=True).astype(int) - plain).sum(-1)
+        assert diff.max() <= 3  # shadows only darken (3 channels, ±1 from rounding a differently summed value)
+        dark = diff <= -15
+        assert dark.sum() > 300, dark.sum()
+        r = get_renderer(SHW)
+        k = 2 * max(r.shadow_margin) + 1
+        near = cv2.dilate((ind > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        pinned = ind > r.contact_scale * ind.max()
+        assert not np.any(dark & ~near)  # beside the contact, within the rays' reach
+        assert (dark & ~pinned).sum() > 0.9 * dark.sum()  # on the gel around the contact, not on it
+        far = ~cv2.dilate(near.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        assert np.array_equal(diff[far], np.zeros(far.sum(), int))
+
+
+@pytest.mark.parametrize("markers", [False, True])
+def test_shadow_without_contact_is_the_background_exactly(markers):
+    for hw in (HW, SHW):
+        assert np.array_equal(render_rgb(np.zeros(hw), markers=markers, shadow=True),
+                              get_renderer(hw).background(markers=markers))
+    assert np.array_equal(render_rgb(np.zeros(HW), markers=markers, shadow=True, noise=QUIET),
+                          get_renderer(HW).background(markers=markers))
+
+
+def test_shadow_is_identical_where_the_table_casts_nothing():
+    # a shallow plate whose only edge faces +x: every caster's gradient-direction bin (φ = π) holds no
+    # shadow in the Mini table below 0.6 mm (checked against the reference in the jax test below)
+    cal = load_calibration("gelsight_mini")
+    assert cal.shadow_steps[-1, :8].max() == 0
+    for depth in (0.02, 0.05, 0.3):
+        ind = edge_contact(depth=depth)
+        for markers in (False, True):
+            assert np.array_equal(render_rgb(ind, markers=markers, shadow=True), render_rgb(ind, markers=markers))
+    # the mirrored plate does cast: the table is what decides, not the depth
+    assert not np.array_equal(render_rgb(edge_contact(depth=0.05, contact_left=False), shadow=True),
+                              render_rgb(edge_contact(depth=0.05, contact_left=False)))
+
+
+def test_shadow_calibration_is_read_from_the_taxim_files():
+    from dtlib.tactile.calibration import taxim_calib_root
+
+    for calib in ("gelsight_mini", "gelsight"):
+        cal = load_calibration(calib)
+        with np.load(taxim_calib_root() / calib / "shadowTable.npz", allow_pickle=True) as d:
+            lists, directions = d["shadowTable"], d["shadowDirections"]
+        assert np.array_equal(cal.shadow_directions, directions)
+        n_dir, n_h, n_s, _ = cal.shadow_table.shape
+        assert (n_dir, n_h) == lists.shape[1:] and cal.shadow_fan == pytest.approx((-0.1, -0.1 / 3, 0.1 / 3, 0.1))
+        for d_, k in ((45, 2), (10, 5), (0, 0)):
+            for c in range(3):  # stored BGR: our channel c is the file's 2 − c
+                v = np.asarray(lists[2 - c, d_, k], float) / 255
+                assert np.allclose(cal.shadow_table[d_, k, :len(v), c], v, atol=1e-6)
+                assert np.all(np.isinf(cal.shadow_table[d_, k, len(v):, c]))
+            assert cal.shadow_steps[d_, k] == max(len(lists[c, d_, k]) for c in range(3))
+
+
+def test_bad_shadow_argument_is_refused_and_bad_input_still_is():
+    with pytest.raises(ValueError, match="shadow"):
+        render_rgb(np.zeros(HW), shadow="yes")
+    with pytest.raises(ValueError, match="shadow"):
+        TactileRenderer(HW, shadow=1)
+    with pytest.raises(ValueError, match="shadow"):
+        get_renderer(HW).render(np.zeros(HW), shadow="on")
+    for bad in (-np.ones(HW), np.full(HW, np.nan), np.zeros(160), np.zeros((4, 4))):
+        with pytest.raises(ValueError, match="indentation_mm"):
+            render_rgb(bad, shadow=True)
+    with pytest.raises(ValueError, match="calib"):
+        render_rgb(np.zeros(HW), calib="digit", shadow=True)
+    with pytest.raises(ValueError, match="shear"):
+        render_rgb(sphere(), shear=np.zeros(HW), shadow=True)
+
+
+def test_curved_gel_calibration_casts_shadows_too():
+    ind = indentation_map("box", SHW, 0.8, size=(8.0, 6.0), center_mm=(1.5, -1.0), angle_rad=0.4)
+    out = render_rgb(ind, calib="gelsight", markers=False, shadow=True).astype(int)
+    assert (out - render_rgb(ind, calib="gelsight", markers=False)).sum(-1).min() < -15
+    assert np.array_equal(render_rgb(np.zeros(SHW), calib="gelsight", shadow=True),
+                          get_renderer(SHW, "gelsight").background())
+
+
+@pytest.fixture(scope="module")
+def reference_shadow():
+    try:
+        from dtlib.tactile.diagnostics import reference_darkening
+
+        return reference_renderer("gelsight_mini", with_shadow=True), reference_darkening("gelsight_mini")
+    except ImportError as err:
+        pytest.skip(f"the taxim JAX reference is not installed (optional extra, requirements-extra.txt): {err}")
+
+
+@pytest.mark.parametrize("name", list(REFERENCE_SHAPES))
+def test_agrees_with_the_taxim_reference_with_shadows(reference_shadow, name):
+    from dtlib.tactile.diagnostics import compare_darkening
+
+    ref, ref_dark = reference_shadow
+    result = compare_with_reference(ref, name, shadow=True)
+    mad, corr = result["mad"], result["correlation"]
+    dark = compare_darkening(ref_dark, name)
+    exact = compare_darkening(ref_dark, name, renderer=TactileRenderer(SHW, fast_blur=False))
+    print(f"{name}: MAD {mad:.3f}, correlation {corr:.4f}; shadows alone: MAD {dark['mad']:.4f}, correlation "
+          f"{dark['correlation']:.4f} (exact blurs: {exact['mad']:.4f}, {exact['correlation']:.4f})")
+    assert mad <= 4.0 and corr >= 0.95
+    assert dark["reference"].min() < -10  # the reference casts a real shadow here
+    # the fast (downsampled) wide blurs move the surface ≤ 0.012 mm near the image border, enough to put a
+    # caster into the neighbouring 0.1-rad direction bin; with exact blurs the shadows are the reference's
+    assert dark["mad"] <= 0.1 and dark["correlation"] >= 0.85
+    assert exact["mad"] <= 0.01 and exact["correlation"] >= 0.999
+
+
+def test_the_reference_casts_where_ours_does(reference_shadow):
+    from dtlib.tactile.diagnostics import darkening_map
+
+    ref, ref_dark = reference_shadow
+    r = get_renderer(SHW)
+    for depth in (0.02, 0.05, 0.3):  # the plate whose edge faces +x: nothing cast, by either
+        ind = edge_contact(depth=depth)
+        assert np.abs(ref_dark(ind)).max() < 1e-3 and not darkening_map(r, ind).any()
+    ind = indentation_map("sphere", SHW, 0.02, radius=4.0)  # a barely touching sphere: both cast the same
+    a, b = darkening_map(r, ind), ref_dark(ind)
+    assert b.min() < -20 and np.abs(a - b).max() < 1.0
+    z = np.zeros(SHW, np.float32)
+    assert np.array_equal(ref(z), ref(z))  # deterministic (XLA on one thread)

@@ -9,7 +9,15 @@ We depend on `taxim` only for its data files; none of its code runs here. Per ca
 - `dataPack.npz`: `f0`, the no-contact frame, uint8 stored **BGR**.
 - `gelmap.npy`: the height of the undeformed gel pad in calibration pixels (flat for the Mini).
 - `params.json`: the simulator constants (blur pyramid σ relative to the image size, contact scale,
-  pixel pitch `pixmm`, bins, calibration resolution).
+  pixel pitch `pixmm`, bins, calibration resolution, and the shadow constants: ray step, fan, bin widths,
+  attachment-ring size and shadow blur, all relative to the image size like the blurs).
+- `shadowTable.npz` (optional shadows, `optics.py`): `shadowDirections` (63,) the ray angle of each gradient-
+  direction bin (0.1 rad apart) and `shadowTable` (3, 63, 9) of Python lists: for each colour channel,
+  direction bin and height bin (0.1 mm wide) of a contact-edge pixel, the intensity (0–255, the same units as
+  the polynomial) at each step along the shadow ray; the lists have different lengths (0–54 steps, empty =
+  no shadow). The channels are stored **BGR** like `f0` and are reversed, as the reference does. Height bin k
+  covers contact heights floor((z − 0.4 mm) / 0.1 mm) + 6 = k, constants of the reference's code (not
+  of `params.json`); we pad each list with +inf (no darkening) to one array.
 
 Resampling to any (h, w) uses the same antialiased triangle filter as `jax.image.resize(method="linear")`
 so that our images and the reference's line up pixel for pixel.
@@ -43,6 +51,17 @@ class Calibration:
     pyramid_sigma_rel: tuple[tuple[float, float], ...]  # (σx/W, σy/H) of each deformation-pyramid blur
     final_sigma_rel: tuple[float, float]  # (σx/W, σy/H) of the last deformation blur
     contact_scale: float  # pixels deeper than contact_scale × max depth are pinned to the object
+    shadow_table: np.ndarray  # (directions, heights, steps, 3) float32 RGB 0–1 along each shadow ray, +inf past its end
+    shadow_steps: np.ndarray  # (directions, heights) int32: longest ray list of the three channels
+    shadow_directions: np.ndarray  # (directions,) float64: ray angle (rad, x = columns, y = rows) per direction bin
+    shadow_fan: tuple[float, ...]  # offsets (rad) of the fan of rays around each direction
+    shadow_step_rel: tuple[float, float]  # (x/W, y/H) length of one ray step
+    shadow_blur_sigma_rel: tuple[float, float]  # (σx/W, σy/H) of the blur of the shadowed lookup image
+    shadow_attach_rel: tuple[float, float]  # (x/W, y/H) half-size of the ring around the pinned contact casting shadows
+    shadow_direction_bin: float  # width (rad) of a gradient-direction bin of the table
+    shadow_height_bin_mm: float  # width (mm) of a contact-height bin of the table
+    shadow_height0_mm: float  # contact height (mm) subtracted before binning (the reference's 0.4 mm)
+    shadow_height_shift: int  # index shift added after binning (the reference's 6)
 
     @property
     def bins(self) -> int:
@@ -115,7 +134,7 @@ def load_calibration(calib: str = "gelsight_mini") -> Calibration:
     if calib not in CALIBRATIONS:
         raise ValueError(f"calib: expected one of {CALIBRATIONS}, got {calib!r}")
     folder = taxim_calib_root() / calib
-    for f in ("polycalib.npz", "dataPack.npz", "gelmap.npy", "params.json"):
+    for f in ("polycalib.npz", "dataPack.npz", "gelmap.npy", "params.json", "shadowTable.npz"):
         if not (folder / f).is_file():
             raise ValueError(f"calib: {folder / f} is missing from the taxim package")
     params = json.loads((folder / "params.json").read_text())
@@ -143,11 +162,46 @@ def load_calibration(calib: str = "gelsight_mini") -> Calibration:
     gel = gel - gel.max()
 
     pyr = tuple(zip(sim["deform_pyramid_sigma_rel"][0], sim["deform_pyramid_sigma_rel"][1], strict=True))
+    table, steps, directions = load_shadow_table(folder / "shadowTable.npz")
+    fan = float(sim["fan_angle"])
+    n_fan = int(fan * 2 / float(sim["fan_precision"]))
+
+    def pair(key: str) -> tuple[float, float]:
+        return float(sim[key][0]), float(sim[key][1])
+
     out = Calibration(
         name=calib, poly=poly, background=background, gel_map=gel, pixmm=pixmm, height=H, width=W,
         pyramid_sigma_rel=tuple((float(a), float(b)) for a, b in pyr), final_sigma_rel=final_rel,
         contact_scale=float(sim["contact_scale"]),
+        shadow_table=table, shadow_steps=steps, shadow_directions=directions,
+        shadow_fan=tuple(float(v) for v in np.linspace(-fan, fan, n_fan)),
+        shadow_step_rel=pair("shadow_step_rel"), shadow_blur_sigma_rel=pair("shadow_blur_sigma_rel"),
+        shadow_attach_rel=pair("shadow_attachment_kernel_size_rel"),
+        shadow_direction_bin=float(sim["discretize_precision"]), shadow_height_bin_mm=float(sim["height_precision"]),
+        shadow_height0_mm=0.4, shadow_height_shift=6,
     )
-    for a in (out.poly, out.background, out.gel_map):
+    if len(directions) * out.shadow_direction_bin < 2 * np.pi - out.shadow_direction_bin:
+        raise ValueError(f"calib: shadowTable of {calib} has {len(directions)} directions, too few for "
+                         f"bins of {out.shadow_direction_bin} rad over 2π")
+    for a in (out.poly, out.background, out.gel_map, out.shadow_table, out.shadow_steps, out.shadow_directions):
         a.setflags(write=False)
     return out
+
+
+def load_shadow_table(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(table (directions, heights, steps, 3) float32 RGB 0–1 padded with +inf, longest list per (direction,
+    height) int32, ray angles (directions,) float64) from a Taxim `shadowTable.npz` (lists stored BGR)."""
+    with np.load(path, allow_pickle=True) as data:  # the ragged lists are stored as a pickled object array
+        lists, directions = data["shadowTable"], np.asarray(data["shadowDirections"], np.float64)
+    if lists.ndim != 3 or lists.shape[0] != 3 or lists.shape[1] != directions.shape[0]:
+        raise ValueError(f"calib: {path} holds shadowTable {lists.shape} and shadowDirections {directions.shape}, "
+                         "expected (3, D, heights) lists and (D,)")
+    lists = lists[::-1]  # BGR → RGB
+    _, n_dir, n_h = lists.shape
+    lengths = np.array([[[len(lists[c, d, k]) for k in range(n_h)] for d in range(n_dir)] for c in range(3)])
+    table = np.full((n_dir, n_h, max(1, int(lengths.max())), 3), np.inf, np.float32)
+    for c in range(3):
+        for d in range(n_dir):
+            for k in range(n_h):
+                table[d, k, :lengths[c, d, k], c] = np.asarray(lists[c, d, k], np.float64) / 255.0
+    return table, lengths.max(axis=0).astype(np.int32), directions

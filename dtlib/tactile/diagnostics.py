@@ -1,5 +1,11 @@
-"""Looking inside the optical model: the pipeline's intermediate maps and the agreement measure used
-against the Taxim reference (notebook 03, tests/test_tactile.py, bench/tactile_render.py)."""
+"""Looking inside the optical model: the pipeline's intermediate maps and the agreement measures used
+against the Taxim reference (notebook 03, tests/test_tactile.py, bench/tactile_render.py).
+
+Two measures with shadows: `compare_with_reference(..., shadow=True)` (whole images: the issue's MAD and
+contact-region correlation, against `reference_renderer(with_shadow=True)`), and `compare_darkening` (the
+shadows alone: our blurred darkening against the reference's shadowed image minus the same image rendered
+with an empty shadow table, which isolates the shadow model from the reference's extra whole-image blur).
+"""
 
 from __future__ import annotations
 
@@ -65,15 +71,61 @@ def reference_case(name: str, hw: tuple[int, int] = REFERENCE_HW) -> np.ndarray:
     return indentation_map(name, hw, 0.8, center_mm=(1.5, -1.0), angle_rad=0.4, **REFERENCE_SHAPES[name])
 
 
-def compare_with_reference(reference, name: str, hw: tuple[int, int] = REFERENCE_HW) -> dict:
-    """Ours vs `reference` (e.g. `dtlib.tactile.reference_renderer()`) on one shape, shadows off, no markers.
+def compare_with_reference(reference, name: str, hw: tuple[int, int] = REFERENCE_HW, shadow: bool = False) -> dict:
+    """Ours vs `reference` (e.g. `dtlib.tactile.reference_renderer()`) on one shape, no markers; `shadow`: ours
+    with shadows, against a reference made with `with_shadow=True` (checked when it says).
 
     Returns ``{"shape", "mad", "correlation", "ours", "reference"}`` (images uint8 (h, w, 3)).
     """
     from dtlib.tactile import get_renderer, render_rgb
 
+    if getattr(reference, "with_shadow", bool(shadow)) != bool(shadow):
+        raise ValueError(f"reference: made with with_shadow={reference.with_shadow}, compared with shadow={shadow}")
     ind = reference_case(name, hw)
-    ours, ref = render_rgb(ind, markers=False), reference(ind)
+    ours, ref = render_rgb(ind, markers=False, shadow=bool(shadow)), reference(ind)
     mad, corr = agreement(ours, ref, get_renderer(hw).background(markers=False),
                           reference(np.zeros(hw, np.float32)), ind)
     return {"shape": name, "mad": mad, "correlation": corr, "ours": ours, "reference": ref}
+
+
+def darkening_map(renderer: TactileRenderer, indentation_mm: np.ndarray) -> np.ndarray:
+    """Our shadows alone: the blurred darkening (h, w, 3) float32 in 0–255 units (≤ 0) that `shadow=True` adds
+    before the clip (steps 6–8 of `optics.py`)."""
+    ind = np.asarray(indentation_mm, np.float32)
+    out = np.zeros(renderer.hw + (3,), np.float32)
+    box = renderer.crop(ind, shadow=True)
+    if box is not None:
+        r0, r1, c0, c1 = box
+        out[r0:r1, c0:c1] = renderer.shadow_darkening(renderer.deform(ind, box), ind, box)[0] * 255.0
+    return out
+
+
+def reference_darkening(calib: str = "gelsight_mini"):
+    """The reference's shadows alone as indentation (mm) → (h, w, 3) float32 in 0–255 units: its shadowed image
+    minus the one it renders with an empty shadow table (same blurs, nothing cast). Needs the jax extra."""
+    from dtlib.tactile import _reference_sim, reference_height_map
+
+    sim, empty = _reference_sim(calib), _reference_sim(calib, empty_shadow_table=True)
+
+    def darkening(indentation_mm: np.ndarray) -> np.ndarray:
+        hm = reference_height_map(indentation_mm, calib)
+        return ((np.asarray(sim.render(hm, with_shadow=True), np.float32)
+                 - np.asarray(empty.render(hm, with_shadow=True), np.float32)) * 255.0)
+
+    return darkening
+
+
+def compare_darkening(reference_dark, name: str, hw: tuple[int, int] = REFERENCE_HW,
+                      renderer: TactileRenderer | None = None, threshold: float = 0.5) -> dict:
+    """Our shadows vs the reference's (`reference_darkening()`) on one agreement shape: ``{"shape", "mad",
+    "correlation", "ours", "reference"}`` with the mean |difference| over the image (0–255), the correlation
+    over the pixels that either darkens by more than `threshold`, and both darkening maps."""
+    from dtlib.tactile import get_renderer
+
+    ind = reference_case(name, hw)
+    ours = darkening_map(renderer if renderer is not None else get_renderer(hw), ind)
+    ref = reference_dark(ind)
+    region = (ours < -threshold) | (ref < -threshold)
+    corr = float(np.corrcoef(ours[region], ref[region])[0, 1]) if region.sum() > 1 else float("nan")
+    return {"shape": name, "mad": float(np.abs(ours - ref).mean()), "correlation": corr, "ours": ours,
+            "reference": ref}

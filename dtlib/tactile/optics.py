@@ -17,8 +17,38 @@ coefficient table in normalised positions, the marker texture, the no-contact fr
 `TactileRenderer`. Per frame, work is confined to the contact's bounding box grown by the blur pyramid's reach
 (outside it the image is exactly the no-contact frame); the two widest blurs run on 4×/2× downsampled crops
 (they are smooth; the exact path is `fast_blur=False`), and steps 2–5 run in one compiled loop
-(`_kernels.py`, numba) that bins the slopes exactly as the reference does. Shadows (Taxim's optional shadow
-table) are not modelled.
+(`_kernels.py`, numba) that bins the slopes exactly as the reference does.
+
+Optional shadows (`shadow=True`; off by default, and off for the datasets), Taxim's calibrated shadow table
+(`shadowTable.npz`, read in `calibration.py`) as the reference package's JAX backend applies it:
+
+6. casters: the pinned contact (step 1's mask) is dilated by a box of the calibration's attachment size
+   (two box filters, as the reference's convolutions, so the band reaches 1 px further on one side); the
+   band outside the pinned region casts. Each caster takes its gradient-direction bin n (0.1 rad) and contact-
+   height bin k (0.1 mm of gel − z, shifted as the reference's code does); the table holds for (n, k) the
+   shadow's intensity at each step along the ray, per channel, in the units of the polynomial;
+7. rays: a fan of 4 rays within ±0.1 rad of the table's direction for n walks outward in steps of
+   `shadow_step_rel` × the image size; a pixel it reaches that lies higher than the caster (less indented)
+   takes the table value if it is lower than what it holds, so the lookup intensity P becomes min(P, v);
+8. the darkening min(P, v) − P ≤ 0 is blurred by the shadow σ and the final deformation σ (the two blurs the
+   reference applies after casting) and added before the clip.
+
+The band size is the reference's rounding of a fraction of the image size: at 240 × 320 it is 1 px above/left
+and 2 px below/right of the pinned contact, at 120 × 160 it rounds to 1 px below and nothing sideways, so
+both renderers cast almost no shadows at that size. On the six agreement shapes at 240 × 320 our darkening
+equals the reference's (its shadowed image minus the one with an empty table) to < 0.001 / 255 mean with
+`fast_blur=False`; the default downsampled blurs move the surface ≤ 0.012 mm near the image border, which puts
+some casters there into the neighbouring 0.1-rad direction bin (tests/test_tactile.py gives the figures).
+
+Deviation from the reference, on purpose: the reference blurs its whole shadowed image (lookup image then
+image + background, σ ≈ 1.1 px at 240 × 320 combined), so with `with_shadow=True` even the no-contact frame and
+the unshadowed contact come out smoothed (0.45 / 255 mean change on the bare background at 240 × 320). Here
+only the shadow's darkening is blurred, so shadows add to the shadow-free image: a frame where no ray darkens
+anything is byte-identical to `shadow=False` (on the agreement shapes so is every pixel the blurred darkening
+leaves at 0, though its sum is compiled separately), and no contact gives the no-contact frame exactly. The
+reference's quirk of casting extra rays from pixel (−1, −1) (its padding of the caster list, which matters
+only when the bottom-right pixel is a caster) is not reproduced; float64 ray coordinates may put a rare
+step on the neighbouring pixel.
 
 Conventions: indentation δ in mm over the sensed field (rows = sensor y, columns = sensor x); shear (x, y) in
 mm. Where the reference takes a height map "distance to the gel top, ≤ 0 in contact", ours is its negation
@@ -32,7 +62,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dtlib.tactile._kernels import bin_edges, shade_box
+from dtlib.tactile._kernels import bin_edges, shade_box, shade_offsets, shadow_darkening
 from dtlib.tactile.calibration import Calibration, gaussian_blur, kernel_size, load_calibration, resize, smooth
 from dtlib.tactile.markers import MarkerConfig, marker_displacement, marker_texture
 from dtlib.tactile.noise import SensorNoise, drift_field, drift_step, wear_pattern
@@ -52,9 +82,10 @@ class TactileRenderer:
     """GelSight-style RGB images of indentation maps at one resolution (calibration resampled and cached)."""
 
     def __init__(self, hw: tuple[int, int], calib: str = "gelsight_mini", marker_config: MarkerConfig | None = None,
-                 field_mm: tuple[float, float] | None = None, fast_blur: bool = True):
+                 field_mm: tuple[float, float] | None = None, fast_blur: bool = True, shadow: bool = False):
         """`hw` = (h, w) of the indentation maps and images; `field_mm` = (height, width) of the sensed area
-        (default: the calibration's own, 14.2 × 18.9 mm for the Mini); `fast_blur` = run wide blurs downsampled."""
+        (default: the calibration's own, 14.2 × 18.9 mm for the Mini); `fast_blur` = run wide blurs downsampled;
+        `shadow` = cast Taxim's calibrated shadows by default in `render` / `render_frames` (off by default)."""
         if not (isinstance(hw, tuple | list) and len(hw) == 2 and all(isinstance(v, int | np.integer) for v in hw)
                 and min(hw) >= 8):
             raise ValueError(f"hw: expected (h, w) integers ≥ 8, got {hw!r}")
@@ -106,6 +137,34 @@ class TactileRenderer:
         self._bg_u8 = {False: _to_u8(self._flat), True: _to_u8(self._flat_marked)}
         self._wear_cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.drift_state: np.ndarray | None = None  # AR(1) illumination drift carried between `render` calls
+        if not isinstance(shadow, bool | np.bool_):
+            raise ValueError(f"shadow: expected True or False, got {shadow!r}")
+        self.shadow = bool(shadow)
+        self._init_shadow((fh, fw))
+
+    def _init_shadow(self, field: tuple[float, float]) -> None:
+        """Shadow constants in this renderer's pixels (steps 6–8); sizes are physical like the blurs: the
+        reference's fractions of the image size, scaled by calibration field / this field (1 by default)."""
+        cal, (h, w) = self.calib, self.hw
+        sx, sy = cal.field_mm[1] / field[1] * w, cal.field_mm[0] / field[0] * h  # image size in "reference" pixels
+        step_col, step_row = cal.shadow_step_rel[0] * sx, cal.shadow_step_rel[1] * sy
+        theta = cal.shadow_directions[:, None] + np.asarray(cal.shadow_fan)[None, :]
+        self._ray_col = np.ascontiguousarray(step_col * np.cos(theta))
+        self._ray_row = np.ascontiguousarray(step_row * np.sin(theta))
+        # the reference's dilation: total = round(2 × size) split into boxes of ⌊total/2⌋ and the rest, each a
+        # "same"-mode convolution; a box of n covers [i − ⌊n/2⌋, i + ⌊(n−1)/2⌋], the two together one box
+        boxes = []
+        for size in (cal.shadow_attach_rel[1] * sy, cal.shadow_attach_rel[0] * sx):  # rows, columns
+            total = int(np.round(size * 2))
+            parts = [max(1, total // 2), max(1, total - total // 2)]
+            boxes.append((sum(parts) - 1, sum(n // 2 for n in parts)))  # (kernel length, anchor)
+        (kr, ar), (kc, ac) = boxes
+        self._ring_kernel = np.ones((kr, kc), np.uint8)
+        self._ring_anchor = (ac, ar)  # cv2: (x, y)
+        self.shadow_sigma = (cal.shadow_blur_sigma_rel[0] * sx, cal.shadow_blur_sigma_rel[1] * sy)
+        reach = int(np.ceil(int(cal.shadow_steps.max()) * max(abs(step_col), abs(step_row)))) + 1
+        reach += max(kr, kc) + kernel_size(max(self.shadow_sigma)) // 2 + kernel_size(max(self.final_sigma)) // 2
+        self.shadow_margin = (max(self.margin[0], reach + 4), max(self.margin[1], reach + 4))
 
     @staticmethod
     def _factor(sigma: tuple[float, float]) -> int:
@@ -119,13 +178,13 @@ class TactileRenderer:
         """The no-contact image, uint8 (h, w, 3) (a copy)."""
         return self._bg_u8[bool(markers)].copy()
 
-    def crop(self, indentation: np.ndarray) -> tuple[int, int, int, int] | None:
+    def crop(self, indentation: np.ndarray, shadow: bool = False) -> tuple[int, int, int, int] | None:
         """(r0, r1, c0, c1) of the region a frame can differ from the no-contact one in; None without contact."""
         x, y, bw, bh = cv2.boundingRect((indentation > 0).view(np.uint8))
         if bw == 0:
             return None
         h, w = self.hw
-        my, mx = self.margin
+        my, mx = self.shadow_margin if shadow else self.margin
         r0, c0 = max(0, (y - my) // 4 * 4), max(0, (x - mx) // 4 * 4)
         r1, c1 = min(h, -(-(y + bh + my) // 4) * 4), min(w, -(-(x + bw + mx) // 4) * 4)
         return r0, r1, c0, c1
@@ -159,15 +218,62 @@ class TactileRenderer:
         the marker coverage `alpha` (h', w') when given; float32 (h', w', 3)."""
         r0, r1, c0, c1 = box
         h, w = self.hw
-        e0, e1, f0, f1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
-        ext = self._base[e0:e1, f0:f1].copy()
-        ext[r0 - e0:r0 - e0 + (r1 - r0), c0 - f0:c0 - f0 + (c1 - c0)] = surface
+        ext, e0, f0 = self._extend(surface, box)
         out = np.empty((r1 - r0, c1 - c0, 3), np.float32)
         dark = 0.0 if alpha is None else float(self.marker_config.darkness)
         shade_box(ext, e0, f0, r0, r1, c0, c1, h, w, 0.5 / self.px_mm[0], 0.5 / self.px_mm[1],
                   self._table, self.calib.bins, *self._edges, self._bg,
                   self._no_alpha if alpha is None else alpha, dark, out)
         return out
+
+    def shadow_ring(self, indentation: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """Step 6: the shadow casters over `box`, bool (h', w'): the pinned contact dilated, minus itself."""
+        r0, r1, c0, c1 = box
+        sub = indentation[r0:r1, c0:c1]
+        pinned = (sub > self.contact_scale * float(sub.max())).view(np.uint8)
+        grown = cv2.dilate(pinned, self._ring_kernel, anchor=self._ring_anchor, borderType=cv2.BORDER_CONSTANT,
+                           borderValue=0)
+        return (grown > pinned).view(np.uint8)
+
+    def shadow_darkening(self, surface: np.ndarray, indentation: np.ndarray,
+                         box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Steps 6–8 over `box`: (the blurred darkening to add before the clip (h', w', 3) float32 ≤ 0, the table
+        offsets of pass 1, the extended surface)."""
+        r0, r1, c0, c1 = box
+        h, w = self.hw
+        ext, e0, f0 = self._extend(surface, box)
+        kbuf = np.empty((r1 - r0, c1 - c0), np.int32)
+        dark = np.empty((r1 - r0, c1 - c0, 3), np.float32)
+        cal = self.calib
+        shadow_darkening(ext, e0, f0, r0, r1, c0, c1, h, w, 0.5 / self.px_mm[0], 0.5 / self.px_mm[1],
+                         self._table, cal.bins, *self._edges, self.shadow_ring(indentation, box),
+                         self.gel[r0:r1, c0:c1], cal.shadow_table, cal.shadow_steps, self._ray_col, self._ray_row,
+                         cal.shadow_direction_bin, cal.shadow_height_bin_mm, cal.shadow_height0_mm,
+                         cal.shadow_height_shift, kbuf, dark)
+        if dark.any():
+            dark = gaussian_blur(gaussian_blur(dark, self.shadow_sigma), self.final_sigma)
+        return dark, kbuf, ext
+
+    def shade_shadowed(self, surface: np.ndarray, indentation: np.ndarray, box: tuple[int, int, int, int],
+                       alpha: np.ndarray | None = None) -> np.ndarray:
+        """`shade` with Taxim's shadows (steps 2–8); where no shadow falls in the box, exactly `shade`."""
+        dark, kbuf, _ = self.shadow_darkening(surface, indentation, box)
+        if not dark.any():
+            return self.shade(surface, box, alpha)
+        r0, r1, c0, c1 = box
+        out = np.empty((r1 - r0, c1 - c0, 3), np.float32)
+        shade_offsets(kbuf, r0, r1, c0, c1, *self.hw, self._table, self._bg, dark,
+                      self._no_alpha if alpha is None else alpha,
+                      0.0 if alpha is None else float(self.marker_config.darkness), out)
+        return out
+
+    def _extend(self, surface: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, int, int]:
+        r0, r1, c0, c1 = box
+        h, w = self.hw
+        e0, e1, f0, f1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
+        ext = self._base[e0:e1, f0:f1].copy()
+        ext[r0 - e0:r0 - e0 + (r1 - r0), c0 - f0:c0 - f0 + (c1 - c0)] = surface
+        return ext, e0, f0
 
     def marker_alpha(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
                      alpha_rest: np.ndarray) -> np.ndarray:
@@ -185,26 +291,29 @@ class TactileRenderer:
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def _crop_image(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
-                    alpha_rest: np.ndarray | None) -> np.ndarray:
+                    alpha_rest: np.ndarray | None, shadow: bool = False) -> np.ndarray:
         alpha = None if alpha_rest is None else self.marker_alpha(indentation, shear, box, alpha_rest)
+        if shadow:
+            return self.shade_shadowed(self.deform(indentation, box), indentation, box, alpha)
         return self.shade(self.deform(indentation, box), box, alpha)
 
     # ---------------------------------------------------------------- frames
     def _frame(self, indentation: np.ndarray, shear: np.ndarray | None, markers: bool,
                noise: SensorNoise | None, rng: np.random.Generator | None,
-               drift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
-        box = self.crop(indentation)
+               drift: np.ndarray | None, shadow: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        box = self.crop(indentation, shadow)
         if noise is None:
             out = self._bg_u8[markers].copy()
             if box is not None:
                 r0, r1, c0, c1 = box
-                out[r0:r1, c0:c1] = _to_u8(self._crop_image(indentation, shear, box, self._alpha if markers else None))
+                out[r0:r1, c0:c1] = _to_u8(self._crop_image(indentation, shear, box, self._alpha if markers else None,
+                                                            shadow))
             return out, drift
         alpha_rest, flat_marked, wear = self._wear(noise)
         img = (flat_marked if markers else self._flat).copy()
         if box is not None:
             r0, r1, c0, c1 = box
-            img[r0:r1, c0:c1] = self._crop_image(indentation, shear, box, alpha_rest if markers else None)
+            img[r0:r1, c0:c1] = self._crop_image(indentation, shear, box, alpha_rest if markers else None, shadow)
         if noise.wear_strength > 0:
             half = 0.5 * wear[..., None]
             img = img * (1.0 - half) + half * self._flat.mean(axis=(0, 1))
@@ -230,9 +339,12 @@ class TactileRenderer:
 
     def render_frames(self, indentation_mm: np.ndarray, shear: np.ndarray | None = None, markers: bool = True,
                       noise: SensorNoise | None = None, rng: np.random.Generator | int | None = None,
-                      drift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """Render (h, w) or (N, h, w) maps; returns (images, final drift state). A batch is a sequence in time."""
+                      drift: np.ndarray | None = None,
+                      shadow: bool | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render (h, w) or (N, h, w) maps; returns (images, final drift state). A batch is a sequence in time.
+        `shadow`: cast Taxim's shadows (None = the renderer's `shadow` setting)."""
         ind, sh, batched = self._check(indentation_mm, shear)
+        shadow = self._check_shadow(shadow)
         if noise is not None:
             if not isinstance(noise, SensorNoise):
                 raise ValueError(f"noise: expected a SensorNoise or None, got {type(noise).__name__}")
@@ -243,14 +355,24 @@ class TactileRenderer:
                 raise ValueError(f"rng: expected a numpy Generator, an int seed or None, got {type(rng).__name__}")
         out = np.empty(ind.shape + (3,), np.uint8)
         for i in range(ind.shape[0]):
-            out[i], drift = self._frame(ind[i], None if sh is None else sh[i], bool(markers), noise, rng, drift)
+            out[i], drift = self._frame(ind[i], None if sh is None else sh[i], bool(markers), noise, rng, drift, shadow)
         return (out if batched else out[0]), drift
 
     def render(self, indentation_mm: np.ndarray, shear: np.ndarray | None = None, markers: bool = True,
-               noise: SensorNoise | None = None, rng: np.random.Generator | int | None = None) -> np.ndarray:
-        """uint8 (h, w, 3) or (N, h, w, 3); the illumination drift continues from the previous call (`reset`)."""
-        out, self.drift_state = self.render_frames(indentation_mm, shear, markers, noise, rng, self.drift_state)
+               noise: SensorNoise | None = None, rng: np.random.Generator | int | None = None,
+               shadow: bool | None = None) -> np.ndarray:
+        """uint8 (h, w, 3) or (N, h, w, 3); the illumination drift continues from the previous call (`reset`).
+        `shadow`: cast Taxim's shadows (None = the renderer's `shadow` setting)."""
+        out, self.drift_state = self.render_frames(indentation_mm, shear, markers, noise, rng, self.drift_state,
+                                                   shadow)
         return out
+
+    def _check_shadow(self, shadow: bool | None) -> bool:
+        if shadow is None:
+            return self.shadow
+        if not isinstance(shadow, bool | np.bool_):
+            raise ValueError(f"shadow: expected True, False or None, got {shadow!r}")
+        return bool(shadow)
 
     def reset(self) -> None:
         """Forget the drift state (a new episode)."""
