@@ -4,6 +4,10 @@ Frames: the nine task objects and the six agreement shapes pressed at a few pose
 a shear field, no noise; the reference: no markers, no shadows — it has no markers). Reports the median
 time per frame at 240 × 320 and 120 × 160 and the speed ratio at 240 × 320. The process is pinned to one
 CPU and every thread pool is set to one thread. Run: `.venv/bin/python bench/tactile_render.py`.
+
+With Taxim's optional shadows at 240 × 320 (ours: `shadow=True`, markers and shear as above; the reference:
+`with_shadow=True`, on the first pose of each object, two rounds, as it takes ~0.5 s a frame) the figures are
+printed above the last three lines, which stay the shadow-free targets.
 """
 
 from __future__ import annotations
@@ -80,8 +84,22 @@ def main() -> None:
             theirs = time_per_frame(lambda it: ref(it[0]), items, rounds=3)
             print(f"reference {hw[0]}x{hw[1]} (taxim JAX CPU, no shadow): {theirs[0]:.2f} / {theirs[1]:.2f} ms")
         results[hw] = (ours[0], theirs[0])
+        if hw == (240, 320):
+            shadow = time_per_frame(lambda it, r=r: r.render(it[0], shear=it[1], shadow=True), items, rounds=5)
+            print(f"ours {hw[0]}x{hw[1]} with shadows (markers+shear): {shadow[0]:.2f} / {shadow[1]:.2f} ms")
+            theirs_shadow = (float("nan"), float("nan"))
+            if ref is not None:
+                ref_shadow = reference_renderer("gelsight_mini", with_shadow=True)
+                first_pose = items[::3]
+                theirs_shadow = time_per_frame(lambda it, f=ref_shadow: f(it[0]), first_pose, rounds=2)
+                print(f"reference {hw[0]}x{hw[1]} (taxim JAX CPU, with shadow, {len(first_pose)} frames): "
+                      f"{theirs_shadow[0]:.2f} / {theirs_shadow[1]:.2f} ms")
+            results["shadow"] = (shadow[0], theirs_shadow[0])
     print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"shadow_ms_240x320: {results['shadow'][0]:.3f}")
     if ref is not None:
+        print(f"shadow_reference_ms_240x320: {results['shadow'][1]:.1f}")
+        print(f"shadow_speedup_vs_reference: {results['shadow'][1] / results['shadow'][0]:.1f}")
         print(f"speedup_120x160: {results[(120, 160)][1] / results[(120, 160)][0]:.1f}")
     print(f"ms_240x320: {results[(240, 320)][0]:.3f}")
     print(f"ms_120x160: {results[(120, 160)][0]:.3f}")
