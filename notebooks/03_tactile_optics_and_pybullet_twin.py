@@ -31,7 +31,13 @@ from dtlib.config import get_preset
 from dtlib.paths import figures_dir
 from dtlib.shapes import TASK_OBJECTS, indentation_map
 from dtlib.tactile import SensorNoise, contact_shear, get_renderer, load_calibration, reference_renderer, render_rgb
-from dtlib.tactile.diagnostics import REFERENCE_SHAPES, compare_with_reference, pipeline_stages
+from dtlib.tactile.diagnostics import (
+    REFERENCE_SHAPES,
+    compare_with_reference,
+    pipeline_stages,
+    reference_darkening,
+    shadow_panel,
+)
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
@@ -216,6 +222,28 @@ if reference is not None:
     table = pd.DataFrame(rows)
     table.to_csv(FIG / "03_reference_agreement.csv", index=False)
     print(table.to_string(index=False))
+
+# %% [markdown]
+# ## 1.7 Optional shadows (off by default)
+#
+# Taxim also calibrates the dark band a steep contact edge throws on the gel beside it (`shadowTable.npz`).
+# Every pixel of a thin band around the pinned contact casts a fan of 4 rays outward, along the table's
+# direction for its gradient-direction bin $n$ (0.1 rad); at step $s$ a ray reaches pixel $q$, and where $q$ is
+# less indented than the caster its lookup intensity becomes $P(q) \leftarrow \min(P(q),\, v_{n,k,s})$, with
+# $k$ the caster's contact-height bin (0.1 mm). We add the blurred darkening,
+# $I = \mathrm{clip}\big(f_0 + P + G * (\min(P, v) - P)\big)$, so a frame without shadow is unchanged; the
+# reference instead blurs its whole shadowed image (a ~1 px blur of the background and contact too), which is
+# the main part of the MAD below. The "darkening" columns isolate the shadows: the reference's is its
+# shadowed image minus the same render with an empty shadow table. Shadows stay off for the datasets; at
+# 120 × 160 the reference's caster band rounds to almost nothing, so it (and we) cast almost no shadow there.
+
+# %%
+shadow_ref = shadow_dark = None
+if reference is not None:
+    shadow_ref, shadow_dark = reference_renderer("gelsight_mini", with_shadow=True), reference_darkening()
+fig, rows = shadow_panel(("box", "usb_plug"), REF_HW, shadow_ref, shadow_dark)
+fig.savefig(FIG / "03_shadows.png", dpi=110)
+print(pd.DataFrame(rows).to_string(index=False))
 
 # %% [markdown]
 # Speed is measured by `bench/tactile_render.py` (one core, ours vs the reference in one run); the README quotes

@@ -129,3 +129,45 @@ def compare_darkening(reference_dark, name: str, hw: tuple[int, int] = REFERENCE
     corr = float(np.corrcoef(ours[region], ref[region])[0, 1]) if region.sum() > 1 else float("nan")
     return {"shape": name, "mad": float(np.abs(ours - ref).mean()), "correlation": corr, "ours": ours,
             "reference": ref}
+
+
+def shadow_panel(names, hw: tuple[int, int] = REFERENCE_HW, reference=None, reference_dark=None):
+    """Notebook 03's shadow figure: per shape, ours with shadows off, on, the reference with shadows (when
+    `reference`, a `reference_renderer(with_shadow=True)`, is given) and the darkening each adds (sum of RGB,
+    0–255; the reference's from `reference_darkening()`). Returns (matplotlib figure, rows of figures: pixels
+    darkened by ≥ 5 levels, and with the reference its image MAD / correlation and the darkening's)."""
+    import matplotlib.pyplot as plt
+
+    from dtlib.tactile import render_rgb
+
+    names = list(names)
+    cols = ["ours, shadow off", "ours, shadow on", "ours: darkening"]
+    if reference is not None:
+        cols += ["taxim, with_shadow", "taxim: darkening"]
+    fig, ax = plt.subplots(len(names), len(cols), figsize=(3.3 * len(cols), 2.7 * len(names)), squeeze=False)
+    rows = []
+    for i, name in enumerate(names):
+        ind = reference_case(name, hw)
+        off, on = render_rgb(ind, markers=False), render_rgb(ind, markers=False, shadow=True)
+        dark = (on.astype(int) - off).sum(-1)
+        row = {"shape": name, "ours: px darker by ≥ 5 (RGB sum)": int((dark <= -5).sum())}
+        panels = [off, on, dark]
+        if reference is not None:
+            res = compare_with_reference(reference, name, hw, shadow=True)
+            row.update({"MAD vs taxim [0–255]": round(res["mad"], 3), "correlation": round(res["correlation"], 4)})
+            if reference_dark is not None:
+                d = compare_darkening(reference_dark, name, hw)
+                row.update({"darkening MAD": round(d["mad"], 4), "darkening correlation": round(d["correlation"], 4),
+                            "taxim: px darker by ≥ 5 (RGB sum)": int((d["reference"].sum(-1) <= -5).sum())})
+                panels += [res["reference"], d["reference"].sum(-1)]
+            else:
+                panels += [res["reference"], np.zeros(hw)]
+        for j, (img, title) in enumerate(zip(panels, cols, strict=True)):
+            is_dark = img.ndim == 2
+            ax[i, j].imshow(-img if is_dark else img, cmap="magma" if is_dark else None, vmin=0 if is_dark else None,
+                            vmax=60 if is_dark else None)
+            ax[i, j].set_title(f"{name}: {title}", fontsize=8)
+            ax[i, j].axis("off")
+        rows.append(row)
+    fig.tight_layout()
+    return fig, rows
