@@ -582,3 +582,23 @@ def test_the_reference_casts_where_ours_does(reference_shadow):
     assert b.min() < -20 and np.abs(a - b).max() < 1.0
     z = np.zeros(SHW, np.float32)
     assert np.array_equal(ref(z), ref(z))  # deterministic (XLA on one thread)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(h=st.integers(24, 240), w=st.integers(24, 320), depth=st.floats(0.0, 2.0), cx=st.floats(-8, 8),
+       cy=st.floats(-6, 6), name=st.sampled_from(["box", "sphere", "gear_teeth"]))
+def test_property_shadows_only_darken_and_vanish_without_contact(h, w, depth, cx, cy, name):
+    ind = indentation_map(name, (h, w), depth, center_mm=(cx, cy))
+    plain, shadowed = render_rgb(ind), render_rgb(ind, shadow=True)
+    assert shadowed.dtype == np.uint8 and shadowed.shape == (h, w, 3)
+    assert (shadowed.astype(int) - plain).max() <= 1
+    if depth == 0:
+        assert np.array_equal(shadowed, get_renderer((h, w)).background())
+
+
+def test_shadows_with_another_field():
+    hw, field = (192, 256), (18.0, 24.0)
+    ind = indentation_map("box", hw, 0.8, size=(8.0, 6.0), angle_rad=0.4, field_mm=field)
+    r = TactileRenderer(hw, field_mm=field)
+    out = r.render(ind, markers=False, shadow=True).astype(int)
+    assert out.shape == hw + (3,) and (out - r.render(ind, markers=False)).sum(-1).min() < -15
