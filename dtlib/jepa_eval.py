@@ -3,9 +3,15 @@
 * Linear probes (held out by episode): frozen teacher tokens → pooled features (mean over patches +
   a coarse 2×2 average-pool grid, so position survives) → ridge regression (α picked by grouped
   cross-validation over training episodes) → R² and RMSE on held-out episodes. The same probe on the
-  same architecture at random initialisation is the reference the pretrained encoder must beat.
+  same architecture at random initialisation is the reference the pretrained encoder must beat, and
+  `pixel_features` (each patch's mean colour, no encoder at all) shows what the probe reads off the
+  pixels alone.
   Per-finger targets (contact position, indentation depth, slip direction) use one finger's frame;
   per-step targets (in-hand offset; RGB: object position, gripper pose) concatenate both views.
+* Drift from initialisation: linear CKA (Kornblith et al. 2019) between the pretrained and the
+  random-init teacher's tokens on the same frames, the teacher's relative weight change, and the share
+  of token variance that is across frames (time) rather than across patches (space). A CKA near 1
+  means pretraining left the representation where it started, whatever the probes say.
 * Forecasting: with the last N frames of a held-out clip hidden, the predicted latent ẑ(t+N) of the
   last frame is compared with the teacher's z(t+N), and with the "nothing changes" baseline z(t)
   (the last context frame): mean squared L2 per token and cosine similarity, per N.
@@ -16,6 +22,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -101,11 +108,35 @@ def _subsample(streams: Streams, max_frames: int) -> list[np.ndarray]:
     return [np.arange(0, len(f), every) for f in streams.frames]
 
 
-def probe_dataset(model: WorldModel, streams: Streams, max_frames: int = 2000) -> dict:
-    """Features and labels of an evenly spaced subset of `streams` (for `probe_table`)."""
+def pixel_features(frames: np.ndarray, grid_hw: tuple[int, int] = (6, 8)) -> np.ndarray:
+    """The no-encoder reference: uint8 frames (M, H, W, 3) area-averaged to `grid_hw` cells → (M, gh·gw·3).
+
+    The default grid is the cpu tactile ViT's patch grid, so the probe sees each patch's mean colour.
+    """
+    import cv2
+
+    gh, gw = grid_hw
+    if len(frames) == 0:
+        return np.zeros((0, gh * gw * 3))
+    small = np.stack([cv2.resize(f, (gw, gh), interpolation=cv2.INTER_AREA) for f in frames])
+    return small.reshape(len(frames), -1).astype(np.float64) / 255.0
+
+
+Featurizer = WorldModel | Callable[[np.ndarray], np.ndarray]
+
+
+def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000) -> dict:
+    """Features and labels of an evenly spaced subset of `streams` (for `probe_table`).
+
+    `model` is a world model (frozen teacher tokens → `pooled_features`) or any function of uint8
+    frames (M, H, W, 3) → features (M, k), e.g. `pixel_features`.
+    """
     idx = _subsample(streams, max_frames)
-    feats = [pooled_features(encode_frames(model, f[i]), model.grid_hw)
-             for f, i in zip(streams.frames, idx, strict=True)]
+    if isinstance(model, WorldModel):
+        feats = [pooled_features(encode_frames(model, f[i]), model.grid_hw)
+                 for f, i in zip(streams.frames, idx, strict=True)]
+    else:
+        feats = [np.asarray(model(f[i]), np.float64) for f, i in zip(streams.frames, idx, strict=True)]
     return {"feats": feats, "idx": idx, "episode": list(streams.episode), "view": list(streams.view),
             "labels": {k: [v[i] for v, i in zip(vals, idx, strict=True)] for k, vals in streams.labels.items()}}
 
@@ -132,7 +163,7 @@ def _design(ds: dict, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x[ok], y[ok], g[ok]
 
 
-def probe_table(encoders: dict[str, WorldModel], train: Streams, test: Streams,
+def probe_table(encoders: dict[str, Featurizer], train: Streams, test: Streams,
                 targets: tuple[str, ...] | None = None, max_frames: int = 2000) -> pd.DataFrame:
     """Rows (target, encoder, metric ∈ {r2, rmse}, value, n_train, n_test) for each encoder and target."""
     if targets is None:
@@ -150,6 +181,37 @@ def probe_table(encoders: dict[str, WorldModel], train: Streams, test: Streams,
                 rows.append({"target": target, "encoder": name, "metric": metric, "value": res[metric],
                              "n_train": len(xtr), "n_test": len(xte)})
     return pd.DataFrame(rows, columns=["target", "encoder", "metric", "value", "n_train", "n_test"])
+
+
+def linear_cka(a: np.ndarray, b: np.ndarray) -> float:
+    """Linear CKA of two feature matrices (M, p) and (M, q) over the same M samples: ‖AᵀB‖²_F / (‖AᵀA‖_F ‖BᵀB‖_F)
+    after centring the columns; 1 for features equal up to rotation and scale, near 0 for unrelated ones."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or len(a) != len(b):
+        raise ValueError(f"a and b must be (M, p) and (M, q) with the same M, got {a.shape} and {b.shape}")
+    a, b = a - a.mean(0), b - b.mean(0)
+    den = np.linalg.norm(a.T @ a) * np.linalg.norm(b.T @ b)
+    return float(np.linalg.norm(a.T @ b) ** 2 / den) if den > 0 else float("nan")
+
+
+@torch.no_grad()
+def representation_drift(model: WorldModel, init: WorldModel, frames: np.ndarray) -> dict[str, float]:
+    """How far pretraining moved the frozen teacher from its initialisation, on uint8 frames (M, H, W, 3).
+
+    Returns `cka_tokens` (over all patch tokens), `cka_pooled` (over patch-mean tokens), `weight_change`
+    (‖θ̄ − θ̄₀‖ / ‖θ̄₀‖) and `time_variance_share` of each model (variance of the patch-mean token over
+    frames ÷ total token variance): `*_pretrained` and `*_random`.
+    """
+    z, z0 = encode_frames(model, frames), encode_frames(init, frames)
+    flat = lambda t: t.reshape(-1, t.shape[-1]).numpy()  # noqa: E731
+    share = lambda t: float(t.mean(1).var(0).sum() / t.reshape(-1, t.shape[-1]).var(0).sum())  # noqa: E731
+    dw = sum(float((p - q).pow(2).sum()) for p, q in zip(model.teacher.parameters(), init.teacher.parameters(),
+                                                           strict=True))
+    w0 = sum(float(q.pow(2).sum()) for q in init.teacher.parameters())
+    return {"cka_tokens": linear_cka(flat(z), flat(z0)),
+            "cka_pooled": linear_cka(z.mean(1).numpy(), z0.mean(1).numpy()),
+            "weight_change": float(np.sqrt(dw / w0)), "time_variance_share_pretrained": share(z),
+            "time_variance_share_random": share(z0)}
 
 
 def eval_clips(streams: Streams, clip_len: int, max_clips: int = 256) -> np.ndarray:

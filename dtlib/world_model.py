@@ -438,7 +438,9 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     train, held = split_episodes(len(files), wm.holdout_fraction, wm.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    split = {"files": [str(f) for f in files], "train": train, "holdout": held}
+    # paths relative to `out`, so that moving the data root (with its world-model folders) keeps it valid
+    split = {"files": [os.path.relpath(Path(f).resolve(), out.resolve()) for f in files], "train": train,
+             "holdout": held}
     (out / "split.json").write_text(json.dumps(split, indent=1))
     ck = out / CHECKPOINT
     if ck.is_file() and load_checkpoint(ck)["step"] >= wm.steps:  # finished: no need to read the data
@@ -459,8 +461,11 @@ def split_streams(preset: Preset, out: Path, modality: str) -> tuple[Streams, St
     """(train, held-out) streams of the episode split stored in `out/split.json` by a pretraining run."""
     from dtlib.jepa_data import load_streams
 
-    split = json.loads((Path(out) / "split.json").read_text())
-    files = [Path(f) for f in split["files"]]
+    path = Path(out) / "split.json"
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist: run pretrain_from_dataset for {out} first")
+    split = json.loads(path.read_text())
+    files = [Path(out) / f for f in split["files"]]  # relative to `out` (absolute paths stay absolute)
     kw = encoder_kwargs(preset.model, preset.world_model, modality)
     load = lambda ids: load_streams([files[i] for i in ids], modality, kw["image_hw"],  # noqa: E731
                                     preset.world_model.clip_stride)

@@ -11,10 +11,13 @@ from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
 from dtlib.jepa_eval import (
     eval_clips,
     forecast_curve,
+    linear_cka,
     nearest,
+    pixel_features,
     pooled_features,
     probe_table,
     r2_score,
+    representation_drift,
     ridge_probe,
     similarity_maps,
 )
@@ -86,6 +89,49 @@ def test_probe_table_columns(modality):
     assert list(df.columns[:4]) == ["target", "encoder", "metric", "value"]
     assert set(df.encoder) == {"pretrained", "random"} and set(df.metric) == {"r2", "rmse"}
     assert np.isfinite(df.value).all() and len(df) >= 4
+
+
+def test_pixel_features_are_block_means_and_probe_like_an_encoder():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 12, 16, 3), dtype=np.uint8)
+    feats = pixel_features(frames, (3, 4))
+    manual = frames.reshape(3, 3, 4, 4, 4, 3).mean(axis=(2, 4)).reshape(3, -1) / 255  # 4×4 blocks
+    np.testing.assert_allclose(feats, manual, atol=0.5 / 255 + 1e-9)  # cv2 rounds uint8 means
+    assert pixel_features(frames[:0]).shape == (0, 6 * 8 * 3)
+    df = probe_table({"pixels": pixel_features}, streams(4), streams(2, seed0=10), max_frames=80)
+    assert set(df.encoder) == {"pixels"} and np.isfinite(df.value).all()
+    # the synthetic blob's contact position is a smooth function of the pixels: the probe must find it
+    r2 = df[(df.target == "contact_position") & (df.metric == "r2")].value.item()
+    assert r2 > 0.5
+
+
+def hsic_cka(a, b):
+    """Independent reference: CKA from the linear-kernel HSIC with an explicit centring matrix."""
+    m = len(a)
+    h = np.eye(m) - np.ones((m, m)) / m
+    ka, kb = h @ (a @ a.T) @ h, h @ (b @ b.T) @ h
+    return (ka * kb).sum() / np.sqrt((ka * ka).sum() * (kb * kb).sum())
+
+
+def test_linear_cka_matches_hsic_and_is_rotation_and_scale_invariant():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(40, 6)), rng.normal(size=(40, 4))
+    assert linear_cka(a, b) == pytest.approx(hsic_cka(a, b), rel=1e-10)
+    q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    assert linear_cka(a, 3.0 * a @ q + 1.0) == pytest.approx(1.0, abs=1e-12)
+    assert linear_cka(rng.normal(size=(4000, 3)), rng.normal(size=(4000, 3))) < 0.01
+    with pytest.raises(ValueError, match="same M"):
+        linear_cka(a, b[:10])
+
+
+def test_representation_drift_is_zero_for_the_initialisation_itself():
+    frames = streams(2).frames[0][:6]
+    model = build(SMOKE)
+    same = representation_drift(model, model, frames)
+    assert same["cka_tokens"] == pytest.approx(1.0) and same["weight_change"] == 0.0
+    other = representation_drift(build(SMOKE, seed=5), model, frames)
+    assert other["weight_change"] > 0.5 and other["cka_tokens"] < 1.0
+    assert 0.0 <= other["time_variance_share_random"] <= 1.0
 
 
 def test_similarity_maps_over_snapshots(tmp_path):

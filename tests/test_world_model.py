@@ -308,6 +308,23 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
         main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "none"), "--out", str(out)])
 
 
+def test_split_survives_moving_the_data_root(tmp_path):
+    from dtlib.world_model import pretrain_from_dataset, split_streams
+
+    root = tmp_path / "root"
+    write_synthetic_dataset(root / "episodes", n=3)
+    p = tiny_preset(steps=1)
+    pretrain_from_dataset(p, root / "episodes", root / "wm", progress=False)
+    train, held = split_streams(p, root / "wm", "tactile")
+    moved = tmp_path / "moved"
+    root.rename(moved)  # the whole data root, episodes and world-model folder together
+    train2, held2 = split_streams(p, moved / "wm", "tactile")
+    assert train2.num_frames == train.num_frames > 0 and held2.num_frames == held.num_frames > 0
+    np.testing.assert_array_equal(train2.frames[0], train.frames[0])
+    with pytest.raises(ValueError, match="split.json"):
+        split_streams(p, tmp_path / "nowhere", "tactile")
+
+
 @pytest.mark.parametrize("spatial", [False, True])
 def test_residual_predictor_adds_the_last_context_token(spatial):
     p = tiny_preset(predictor_residual=True)
