@@ -53,7 +53,8 @@ class Streams:
         return int(sum(len(f) for f in self.frames))
 
 
-def _resize(frames: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+def resize_frames(frames: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    """uint8 frames (T, h, w, 3) → (T, H, W, 3) by area averaging (unchanged when already that size)."""
     h, w = image_hw
     if frames.shape[1:3] == (h, w):
         return np.ascontiguousarray(frames)
@@ -92,7 +93,7 @@ def streams_from_arrays(episodes: list[dict], modality: str, image_hw: tuple[int
         sl = slice(None, None, stride)
         if modality == "tactile":
             for side in (0, 1):
-                out.frames.append(_resize(np.asarray(arrays["obs/tactile_rgb"][sl, side]), image_hw))
+                out.frames.append(resize_frames(np.asarray(arrays["obs/tactile_rgb"][sl, side]), image_hw))
                 labels = tactile_labels(np.asarray(arrays["obs/tactile_depth"][sl, side]),
                                         np.asarray(arrays["obs/tactile_shear"][sl, side]))
                 labels["in_hand_offset"] = np.asarray(arrays["privileged/in_hand_offset"][sl], np.float32)
@@ -105,7 +106,7 @@ def streams_from_arrays(episodes: list[dict], modality: str, image_hw: tuple[int
             grip = np.concatenate([np.asarray(arrays["obs/ee_pose"][sl, :3], np.float32),
                                    np.asarray(arrays["obs/gripper"][sl], np.float32)[:, None]], axis=1)
             for v, key in enumerate(("obs/wrist_rgb", "obs/tpv_rgb")):
-                out.frames.append(_resize(np.asarray(arrays[key][sl]), image_hw))
+                out.frames.append(resize_frames(np.asarray(arrays[key][sl]), image_hw))
                 out.labels.setdefault("object_position", []).append(obj)
                 out.labels.setdefault("gripper_pose", []).append(grip)
                 out.episode.append(e)

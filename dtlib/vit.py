@@ -126,7 +126,26 @@ class ViT(nn.Module):
             self.pos_embed = nn.Parameter(torch.randn(1, self.num_patches, dim) * 0.02)
         self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
+        # a fixed image subtracted from every input in the [-1, 1] space (zero: none); saved with the weights
+        self.register_buffer("input_reference", torch.zeros(1, in_chans, h, w))
         self.apply(_init_weights)
+
+    def set_input_reference(self, image: torch.Tensor | None) -> None:
+        """Subtract `image` (C, H, W) or (1, C, H, W) in [0, 1] from every input: the patches then see 2·(x − image).
+
+        This is the GelSight "difference image" (frame minus the no-contact frame) that the tactile world model
+        can train on; None restores plain inputs. The reference is part of the state dict, so a loaded
+        encoder preprocesses exactly as it was trained.
+        """
+        if image is None:
+            self.input_reference.zero_()
+            return
+        ref = torch.as_tensor(image, dtype=torch.float32).reshape(1, *self.input_reference.shape[1:]) \
+            if torch.as_tensor(image).numel() == self.input_reference.numel() else None
+        if ref is None:
+            raise ValueError(f"image must be ({self.in_chans}, {self.image_hw[0]}, {self.image_hw[1]}) in [0, 1], "
+                             f"got {tuple(torch.as_tensor(image).shape)}")
+        self.input_reference.copy_(ref * 2.0 - 1.0)
 
     def check_images(self, images: torch.Tensor, name: str = "images") -> None:
         """Raise ValueError unless `images` is a float (B, C, H, W) batch of this ViT's size."""
@@ -141,7 +160,7 @@ class ViT(nn.Module):
     def embed(self, images: torch.Tensor) -> torch.Tensor:
         """Patch tokens with the spatial positional embedding, before any block: (B, N, D)."""
         self.check_images(images)
-        x = self.patch_embed(images * 2.0 - 1.0)  # [0, 1] → [-1, 1]
+        x = self.patch_embed(images * 2.0 - 1.0 - self.input_reference)  # [0, 1] → [-1, 1], minus the reference
         return x.flatten(2).transpose(1, 2) + self.pos_embed
 
     def run_blocks(self, tokens: torch.Tensor, return_layers: bool | Sequence[int] = False):

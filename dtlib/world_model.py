@@ -53,6 +53,8 @@ from dtlib.jepa_masks import ClipMask, sample_mask
 from dtlib.vit import Block, ViT, sincos_1d, sincos_2d, to_input
 
 ENCODER_SCOPES = ("frame", "clip")
+RESIDUAL_SOURCES = ("student", "teacher")
+INPUT_REFERENCES = ("none", "no_contact")
 LOSSES = ("l2", "l1")
 CHECKPOINT = "checkpoint.pt"
 ENCODER = "encoder.pt"  # the frozen W_φ: teacher ViT state dict, loadable by `dtlib.vit.ViT.load_state_dict`
@@ -116,6 +118,13 @@ class WorldModel(nn.Module):
             raise ValueError(f"encoder_scope must be one of {ENCODER_SCOPES}, got {wm.encoder_scope!r}")
         if wm.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {wm.loss!r}")
+        if wm.residual_source not in RESIDUAL_SOURCES:
+            raise ValueError(f"residual_source must be one of {RESIDUAL_SOURCES}, got {wm.residual_source!r}")
+        if wm.input_reference not in INPUT_REFERENCES:
+            raise ValueError(f"input_reference must be one of {INPUT_REFERENCES}, got {wm.input_reference!r}")
+        if wm.input_reference != "none" and modality != "tactile":
+            raise ValueError(f"input_reference={wm.input_reference!r} applies to the tactile modality only, "
+                             f"got modality={modality!r}")
         self.modality = modality
         self.encoder_kwargs = dict(encoder_kwargs)
         self.scope = wm.encoder_scope
@@ -123,6 +132,8 @@ class WorldModel(nn.Module):
         self.loss_kind = wm.loss
         self.norm_targets = wm.norm_targets
         self.residual = wm.predictor_residual
+        self.residual_source = wm.residual_source
+        self.input_reference = wm.input_reference
         self.student = ViT(**encoder_kwargs)
         self.teacher = copy.deepcopy(self.student)
         for p in self.teacher.parameters():
@@ -186,7 +197,10 @@ class WorldModel(nn.Module):
         ctx = self.encode_clip(self.student, clips, mask.context_frames, None if bool(keep.all()) else keep)
         tgt = mask.target_index()
         skip = None
-        if self.residual:  # ẑ(t+k, p) = z_student(t, p) + predictor: starts from "nothing changes"
+        if self.residual and self.residual_source == "teacher":  # ẑ(t+k, p) = z̄(t, p) + predictor
+            now = self.targets(clips, [mask.context_frames[-1]])  # (B, n, D), no gradient
+            skip = now[:, tgt % mask.num_patches]
+        elif self.residual:  # ẑ(t+k, p) = z_student(t, p) + predictor: starts from "nothing changes"
             n_keep = int(keep.sum())
             last = ctx[:, -n_keep:]  # the last context frame's visible patches, in patch order
             slot = torch.full((mask.num_patches,), -1, dtype=torch.long)
@@ -216,6 +230,11 @@ class WorldModel(nn.Module):
             value = (pred - target).abs().mean()
         return value, z
 
+    def set_input_reference(self, image: torch.Tensor | None) -> None:
+        """The fixed image (1, 3, H, W) in [0, 1] that student and teacher subtract from every input."""
+        self.student.set_input_reference(image)
+        self.teacher.set_input_reference(image)
+
     @torch.no_grad()
     def update_teacher(self, momentum: float) -> None:
         """θ̄ ← m θ̄ + (1 − m) θ (buffers copied)."""
@@ -234,11 +253,26 @@ def encoder_kwargs(model: ModelConfig, wm: WorldModelConfig, modality: str) -> d
     return kw
 
 
+def no_contact_frame(preset: Preset, image_hw: tuple[int, int]) -> torch.Tensor:
+    """The simulated sensors' no-contact frame (`dtlib.rollout.tactile_rgb` of a zero indentation at the
+    dataset's tactile size, resized like the training streams) as float (1, 3, H, W) in [0, 1]."""
+    from dtlib.jepa_data import resize_frames
+    from dtlib.rollout import tactile_rgb
+
+    h, w = preset.sim.tactile_hw
+    frame, _ = tactile_rgb(np.zeros((1, 1, h, w)), np.zeros((1, 1, h, w, 2)))
+    small = resize_frames(frame[:, 0], tuple(image_hw))[0]
+    return torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255.0
+
+
 def build(preset: Preset, modality: str = "tactile", seed: int | None = None) -> WorldModel:
-    """A freshly initialised world model for `preset` (seeded)."""
+    """A freshly initialised world model for `preset` (seeded); with `input_reference="no_contact"` its
+    encoders subtract `no_contact_frame` (the GelSight difference image)."""
     torch.manual_seed(preset.world_model.seed if seed is None else seed)
-    return WorldModel(encoder_kwargs(preset.model, preset.world_model, modality), preset.world_model,
-                      modality)
+    model = WorldModel(encoder_kwargs(preset.model, preset.world_model, modality), preset.world_model, modality)
+    if preset.world_model.input_reference == "no_contact":
+        model.set_input_reference(no_contact_frame(preset, model.image_hw))
+    return model
 
 
 # ----- collapse watch -------------------------------------------------------------------------------

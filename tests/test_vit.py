@@ -107,3 +107,24 @@ def test_to_input_resizes_uint8():
     assert torch.allclose(x, torch.ones_like(x))
     with pytest.raises(ValueError, match="images"):
         to_input(torch.zeros(4, 4), (4, 4))
+
+
+def test_input_reference_subtracts_a_fixed_image_and_travels_with_the_weights():
+    torch.manual_seed(0)
+    vit = ViT((32, 48), patch=16, dim=16, depth=1, heads=2)
+    x = torch.rand(2, 3, 32, 48)
+    plain = vit.patch_embed(x * 2.0 - 1.0).flatten(2).transpose(1, 2) + vit.pos_embed  # independent formula
+    assert torch.equal(vit.embed(x), plain)  # the zero reference changes nothing, bit for bit
+    ref = torch.rand(3, 32, 48)
+    vit.set_input_reference(ref)
+    want = vit.patch_embed(2.0 * (x - ref)).flatten(2).transpose(1, 2) + vit.pos_embed
+    assert torch.allclose(vit.embed(x), want, atol=1e-5)
+    bias_only = vit.patch_embed.bias[None, None] + vit.pos_embed  # the reference itself embeds as "nothing"
+    assert torch.allclose(vit.embed(ref[None]), bias_only, atol=1e-5)
+    other = ViT((32, 48), patch=16, dim=16, depth=1, heads=2)
+    other.load_state_dict(vit.state_dict())
+    assert torch.allclose(other(x), vit(x))
+    vit.set_input_reference(None)
+    assert torch.equal(vit.embed(x), plain)
+    with pytest.raises(ValueError, match="image"):
+        vit.set_input_reference(torch.rand(3, 16, 16))

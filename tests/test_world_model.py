@@ -31,6 +31,7 @@ from dtlib.world_model import (
     embedding_stats,
     encoder_kwargs,
     load_encoder,
+    model_from_checkpoint,
     pretrain,
     sincos_3d,
 )
@@ -323,6 +324,47 @@ def test_split_survives_moving_the_data_root(tmp_path):
     np.testing.assert_array_equal(train2.frames[0], train.frames[0])
     with pytest.raises(ValueError, match="split.json"):
         split_streams(p, tmp_path / "nowhere", "tactile")
+
+
+@pytest.mark.parametrize("spatial", [False, True])
+def test_teacher_residual_adds_the_teachers_last_context_token(spatial):
+    p = tiny_preset(predictor_residual=True, residual_source="teacher")
+    model = build(p)
+    x = clips(preset=p)
+    mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(3), spatial)
+    plain = WorldModel(model.encoder_kwargs, replace(p.world_model, predictor_residual=False))
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        delta = model.predict(x, mask) - plain.predict(x, mask)
+        now = model.teacher(x[:, mask.context_frames[-1]])  # reference: the teacher ViT on that frame, all patches
+    n = mask.num_patches
+    for j, i in enumerate(mask.target_index().tolist()):
+        assert torch.allclose(delta[:, j], now[:, i % n], atol=1e-5)
+    loss, _ = model.loss(x, mask)
+    loss.backward()  # the skip carries no gradient: only the predictor path reaches the student
+    assert all(p.grad is None for p in model.teacher.parameters())
+
+
+def test_no_contact_reference_makes_the_blank_gel_embed_as_nothing(tmp_path):
+    from dtlib.world_model import no_contact_frame
+
+    p = tiny_preset(input_reference="no_contact")
+    model = build(p)
+    blank = no_contact_frame(p, model.image_hw)
+    assert blank.shape == (1, 3, *model.image_hw) and 0.2 < float(blank.mean()) < 0.9  # a lit gel, not black
+    tok = model.student.embed(blank)
+    assert torch.allclose(tok, model.student.patch_embed.bias[None, None] + model.student.pos_embed, atol=1e-5)
+    assert torch.equal(model.teacher.input_reference, model.student.input_reference)
+    pretrain(model, ClipSampler(smoke_streams(3, preset=p).frames, p.world_model.clip_len, 0), p, tmp_path,
+             progress=False)
+    again = model_from_checkpoint(tmp_path / CHECKPOINT)
+    assert torch.equal(again.teacher.input_reference, model.teacher.input_reference)
+    with pytest.raises(ValueError, match="input_reference"):
+        build(p, "rgb")
+    with pytest.raises(ValueError, match="input_reference"):
+        build(tiny_preset(input_reference="mean"))
+    with pytest.raises(ValueError, match="residual_source"):
+        build(tiny_preset(residual_source="both"))
 
 
 @pytest.mark.parametrize("spatial", [False, True])
