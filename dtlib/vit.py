@@ -128,15 +128,21 @@ class ViT(nn.Module):
         self.norm = nn.LayerNorm(dim)
         # a fixed image subtracted from every input in the [-1, 1] space (zero: none); saved with the weights
         self.register_buffer("input_reference", torch.zeros(1, in_chans, h, w))
+        self.register_buffer("input_scale", torch.ones(1, in_chans, 1, 1))  # per-channel gain after it
         self.apply(_init_weights)
 
-    def set_input_reference(self, image: torch.Tensor | None) -> None:
-        """Subtract `image` (C, H, W) or (1, C, H, W) in [0, 1] from every input: the patches then see 2·(x − image).
+    def set_input_reference(self, image: torch.Tensor | None, scale: torch.Tensor | float = 1.0) -> None:
+        """Subtract `image` (C, H, W) or (1, C, H, W) in [0, 1] from every input and multiply by `scale`
+        (scalar or one per channel): the patches then see 2·(x − image)·scale.
 
-        This is the GelSight "difference image" (frame minus the no-contact frame) that the tactile world model
-        can train on; None restores plain inputs. The reference is part of the state dict, so a loaded
-        encoder preprocesses exactly as it was trained.
+        This is the GelSight "difference image" (frame minus the no-contact frame), standardised, that the
+        tactile world model can train on; None restores plain inputs. Reference and scale are part of the
+        state dict, so a loaded encoder preprocesses exactly as it was trained.
         """
+        gain = torch.as_tensor(scale, dtype=torch.float32).reshape(-1)
+        if gain.numel() not in (1, self.in_chans) or not bool(torch.isfinite(gain).all() and (gain > 0).all()):
+            raise ValueError(f"scale must be a positive number or {self.in_chans} of them, got {scale!r}")
+        self.input_scale.copy_(gain.reshape(1, -1, 1, 1).expand_as(self.input_scale))
         if image is None:
             self.input_reference.zero_()
             return
@@ -160,7 +166,7 @@ class ViT(nn.Module):
     def embed(self, images: torch.Tensor) -> torch.Tensor:
         """Patch tokens with the spatial positional embedding, before any block: (B, N, D)."""
         self.check_images(images)
-        x = self.patch_embed(images * 2.0 - 1.0 - self.input_reference)  # [0, 1] → [-1, 1], minus the reference
+        x = self.patch_embed((images * 2.0 - 1.0 - self.input_reference) * self.input_scale)  # [0, 1] → [-1, 1]
         return x.flatten(2).transpose(1, 2) + self.pos_embed
 
     def run_blocks(self, tokens: torch.Tensor, return_layers: bool | Sequence[int] = False):

@@ -230,10 +230,23 @@ class WorldModel(nn.Module):
             value = (pred - target).abs().mean()
         return value, z
 
-    def set_input_reference(self, image: torch.Tensor | None) -> None:
-        """The fixed image (1, 3, H, W) in [0, 1] that student and teacher subtract from every input."""
-        self.student.set_input_reference(image)
-        self.teacher.set_input_reference(image)
+    def set_input_reference(self, image: torch.Tensor | None, scale: torch.Tensor | float = 1.0) -> None:
+        """The fixed image (1, 3, H, W) in [0, 1] that student and teacher subtract from every input, and the
+        per-channel gain applied after it (`dtlib.vit.ViT.set_input_reference`)."""
+        self.student.set_input_reference(image, scale)
+        self.teacher.set_input_reference(image, scale)
+
+    def standardise_inputs(self, frames: np.ndarray) -> torch.Tensor:
+        """Set the per-channel gain so that the difference input 2·(x − reference) of `frames` (uint8
+        (M, H, W, 3), training frames) has unit standard deviation; returns the gain (3,)."""
+        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+        diff = x * 2.0 - 1.0 - self.student.input_reference
+        std = diff.transpose(0, 1).reshape(3, -1).std(dim=1)
+        if not bool((std > 1e-6).all()):
+            raise ValueError("frames show no difference from the reference image: cannot standardise")
+        gain = 1.0 / std
+        self.set_input_reference((self.student.input_reference + 1.0) / 2.0, gain)
+        return gain
 
     @torch.no_grad()
     def update_teacher(self, momentum: float) -> None:
@@ -511,6 +524,9 @@ def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str 
     """Pretrain on already loaded streams (see `pretrain_from_dataset`)."""
     wm = preset.world_model
     model = build(preset, modality)
+    if wm.input_reference != "none":  # standardise the difference input on (a subset of) the training frames
+        every = max(1, streams.num_frames // 2000)
+        model.standardise_inputs(np.concatenate([f[::every] for f in streams.frames]))
     sampler = ClipSampler(streams.frames, wm.clip_len, wm.seed)
     ck = Path(out) / CHECKPOINT
     start = load_checkpoint(ck)["step"] if ck.is_file() else 0

@@ -128,3 +128,11 @@ def test_input_reference_subtracts_a_fixed_image_and_travels_with_the_weights():
     assert torch.equal(vit.embed(x), plain)
     with pytest.raises(ValueError, match="image"):
         vit.set_input_reference(torch.rand(3, 16, 16))
+    gain = torch.tensor([2.0, 3.0, 4.0])
+    vit.set_input_reference(ref, gain)
+    want = vit.patch_embed(2.0 * (x - ref) * gain[None, :, None, None]).flatten(2).transpose(1, 2) + vit.pos_embed
+    assert torch.allclose(vit.embed(x), want, atol=1e-5)
+    with pytest.raises(ValueError, match="scale"):
+        vit.set_input_reference(ref, -1.0)
+    with pytest.raises(ValueError, match="scale"):
+        vit.set_input_reference(ref, torch.ones(2))

@@ -355,6 +355,14 @@ def test_no_contact_reference_makes_the_blank_gel_embed_as_nothing(tmp_path):
     tok = model.student.embed(blank)
     assert torch.allclose(tok, model.student.patch_embed.bias[None, None] + model.student.pos_embed, atol=1e-5)
     assert torch.equal(model.teacher.input_reference, model.student.input_reference)
+    frames = smoke_streams(2, preset=p).frames[0]
+    gain = model.standardise_inputs(frames)
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+    diff = (x * 2 - 1 - model.student.input_reference) * model.student.input_scale
+    np.testing.assert_allclose(diff.transpose(0, 1).reshape(3, -1).std(1).numpy(), 1.0, rtol=1e-4)
+    assert torch.equal(model.teacher.input_scale.reshape(-1), gain)
+    with pytest.raises(ValueError, match="no difference"):
+        model.standardise_inputs(np.repeat((blank[0].permute(1, 2, 0) * 255).round().byte().numpy()[None], 2, 0))
     pretrain(model, ClipSampler(smoke_streams(3, preset=p).frames, p.world_model.clip_len, 0), p, tmp_path,
              progress=False)
     again = model_from_checkpoint(tmp_path / CHECKPOINT)
