@@ -113,6 +113,7 @@ class WorldModelConfig:
     predictor_heads: int = 4  # attention heads of the predictor
     predictor_residual: bool = True  # predict last context frame's token + a learned change (not V-JEPA)
     residual_source: str = "student"  # whose last-context token that residual adds: "student" or "teacher"
+    mask_tokens: str = "learned"  # "learned" (V-JEPA) or "last_context": + that patch's last context token
     input_reference: str = "none"  # "none" or "no_contact": the tactile encoder sees frame − no-contact frame
     encoder_scope: str = "frame"  # "frame": attention within a frame (z = W_φ(I_τ)); "clip": across the clip
     spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style

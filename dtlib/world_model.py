@@ -54,6 +54,7 @@ from dtlib.vit import Block, ViT, sincos_1d, sincos_2d, to_input
 
 ENCODER_SCOPES = ("frame", "clip")
 RESIDUAL_SOURCES = ("student", "teacher")
+MASK_TOKENS = ("learned", "last_context")
 INPUT_REFERENCES = ("none", "no_contact")
 LOSSES = ("l2", "l1")
 CHECKPOINT = "checkpoint.pt"
@@ -92,14 +93,17 @@ class Predictor(nn.Module):
         self.out = nn.Linear(pred_dim, dim)
 
     def forward(self, context: torch.Tensor, context_index: torch.Tensor, target_index: torch.Tensor,
-                skip: torch.Tensor | None = None) -> torch.Tensor:
+                skip: torch.Tensor | None = None, seed: torch.Tensor | None = None) -> torch.Tensor:
         """context (B, |C|, D) at flat indices `context_index` → predictions (B, |M|, D) at `target_index`.
 
-        `skip` (B, |M|, D), when given, is added to the output (residual forecasting: see `WorldModel`).
+        `skip` (B, |M|, D), when given, is added to the output (residual forecasting: see `WorldModel`);
+        `seed` (B, |M|, D), when given, is embedded and added to the mask tokens (`mask_tokens="last_context"`).
         """
         b = context.shape[0]
         x = self.embed(context) + self.pos[context_index]
         m = self.mask_token.expand(b, len(target_index), -1) + self.pos[target_index]
+        if seed is not None:
+            m = m + self.embed(seed)
         x = torch.cat([x, m], dim=1)
         for block in self.blocks:
             x = block(x)
@@ -120,6 +124,8 @@ class WorldModel(nn.Module):
             raise ValueError(f"loss must be one of {LOSSES}, got {wm.loss!r}")
         if wm.residual_source not in RESIDUAL_SOURCES:
             raise ValueError(f"residual_source must be one of {RESIDUAL_SOURCES}, got {wm.residual_source!r}")
+        if wm.mask_tokens not in MASK_TOKENS:
+            raise ValueError(f"mask_tokens must be one of {MASK_TOKENS}, got {wm.mask_tokens!r}")
         if wm.input_reference not in INPUT_REFERENCES:
             raise ValueError(f"input_reference must be one of {INPUT_REFERENCES}, got {wm.input_reference!r}")
         if wm.input_reference != "none" and modality != "tactile":
@@ -133,6 +139,7 @@ class WorldModel(nn.Module):
         self.norm_targets = wm.norm_targets
         self.residual = wm.predictor_residual
         self.residual_source = wm.residual_source
+        self.mask_tokens = wm.mask_tokens
         self.input_reference = wm.input_reference
         self.student = ViT(**encoder_kwargs)
         self.teacher = copy.deepcopy(self.student)
@@ -196,18 +203,23 @@ class WorldModel(nn.Module):
         keep = mask.keep_patches
         ctx = self.encode_clip(self.student, clips, mask.context_frames, None if bool(keep.all()) else keep)
         tgt = mask.target_index()
+        last = None
+        if self.mask_tokens == "last_context" or (self.residual and self.residual_source == "student"):
+            # the student's token of each target's patch in the last context frame (zero where hidden)
+            n_keep = int(keep.sum())
+            tokens = ctx[:, -n_keep:]  # the last context frame's visible patches, in patch order
+            slot = torch.full((mask.num_patches,), -1, dtype=torch.long)
+            slot[keep] = torch.arange(n_keep)
+            src = slot[tgt % mask.num_patches]
+            last = torch.where((src >= 0)[None, :, None], tokens[:, src.clamp_min(0)], torch.zeros(()))
         skip = None
         if self.residual and self.residual_source == "teacher":  # ẑ(t+k, p) = z̄(t, p) + predictor
             now = self.targets(clips, [mask.context_frames[-1]])  # (B, n, D), no gradient
             skip = now[:, tgt % mask.num_patches]
         elif self.residual:  # ẑ(t+k, p) = z_student(t, p) + predictor: starts from "nothing changes"
-            n_keep = int(keep.sum())
-            last = ctx[:, -n_keep:]  # the last context frame's visible patches, in patch order
-            slot = torch.full((mask.num_patches,), -1, dtype=torch.long)
-            slot[keep] = torch.arange(n_keep)
-            src = slot[tgt % mask.num_patches]
-            skip = torch.where((src >= 0)[None, :, None], last[:, src.clamp_min(0)], torch.zeros(()))
-        return self.predictor(ctx, mask.context_index(), tgt, skip)
+            skip = last
+        seed = last if self.mask_tokens == "last_context" else None
+        return self.predictor(ctx, mask.context_index(), tgt, skip, seed)
 
     def loss(self, clips: torch.Tensor, mask: ClipMask) -> tuple[torch.Tensor, torch.Tensor]:
         """(loss over masked indices, the teacher latents computed) for float clips (B, T, 3, H, W)."""

@@ -376,6 +376,31 @@ def test_no_contact_reference_makes_the_blank_gel_embed_as_nothing(tmp_path):
 
 
 @pytest.mark.parametrize("spatial", [False, True])
+def test_last_context_mask_tokens_carry_that_patch_token(spatial):
+    p = tiny_preset(predictor_residual=False, mask_tokens="last_context")
+    model = build(p)
+    x = clips(preset=p)
+    mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(3), spatial)
+    with torch.no_grad():
+        got = model.predict(x, mask)
+        last_frame = x[:, mask.context_frames[-1]]  # reference: the student on that frame alone
+        last = torch.zeros(x.shape[0], mask.num_patches, model.dim)
+        last[:, mask.keep_patches] = model.student.run_blocks(model.student.embed(last_frame)[:, mask.keep_patches])
+        seed = last[:, mask.target_index() % mask.num_patches]
+        ctx = model.encode_clip(model.student, x, mask.context_frames,
+                                None if bool(mask.keep_patches.all()) else mask.keep_patches)
+        pr = model.predictor
+        tokens = torch.cat([pr.embed(ctx) + pr.pos[mask.context_index()],
+                            pr.mask_token + pr.pos[mask.target_index()] + pr.embed(seed)], dim=1)
+        for block in pr.blocks:
+            tokens = block(tokens)
+        want = pr.out(pr.norm(tokens[:, ctx.shape[1]:]))
+    assert torch.allclose(got, want, atol=1e-5)
+    with pytest.raises(ValueError, match="mask_tokens"):
+        build(tiny_preset(mask_tokens="copy"))
+
+
+@pytest.mark.parametrize("spatial", [False, True])
 def test_residual_predictor_adds_the_last_context_token(spatial):
     p = tiny_preset(predictor_residual=True)
     model = build(p)
