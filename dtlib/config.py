@@ -103,18 +103,18 @@ class WorldModelConfig:
     clip_len: int = 6  # T: frames per clip
     clip_stride: int = 2  # s: control steps between clip frames
     horizon_max: int = 3  # N_max: masked future frames drawn from {1..N_max}
-    predictor_dim: int = 64  # narrow predictor width
-    predictor_depth: int = 2  # predictor transformer blocks
+    predictor_dim: int = 128  # narrow predictor width
+    predictor_depth: int = 3  # predictor transformer blocks
     ema_start: float = 0.996  # EMA momentum at the first step
     ema_end: float = 1.0  # EMA momentum at the last step
-    lr: float = 3e-4  # AdamW learning rate
+    lr: float = 1e-3  # AdamW learning rate
     batch_size: int = 8  # clips per step
     steps: int = 1200  # pretraining steps per modality
     predictor_heads: int = 4  # attention heads of the predictor
-    predictor_residual: bool = True  # predict last context frame's token + a learned change (not V-JEPA)
-    residual_source: str = "student"  # whose last-context token that residual adds: "student" or "teacher"
-    mask_tokens: str = "learned"  # "learned" (V-JEPA) or "last_context": + that patch's last context token
-    input_reference: str = "none"  # "none" or "no_contact": the tactile encoder sees frame − no-contact frame
+    predictor_residual: bool = False  # predict last context frame's token + a learned change (not V-JEPA)
+    residual_source: str = "student"  # that residual's token: "student", "student_sg" (no gradient), "teacher"
+    mask_tokens: str = "last_context"  # "learned" (V-JEPA) or "last_context": + that patch's last context token
+    input_reference: str = "no_contact"  # "none"/"no_contact": tactile input is frame − no-contact frame (RGB: none)
     encoder_scope: str = "frame"  # "frame": attention within a frame (z = W_φ(I_τ)); "clip": across the clip
     spatial_mask: bool = False  # also hide a spatial block (a tube through the context frames), V-JEPA style
     spatial_mask_scale: float = 0.25  # fraction of the patch grid covered by that block
@@ -195,6 +195,7 @@ def _paper() -> Preset:
                           stage1_steps=100_000, stage2_steps=50_000, lambda_hsa=1.0),
         world_model=WorldModelConfig(clip_len=16, clip_stride=2, horizon_max=8, predictor_dim=384,
                                      predictor_depth=12, predictor_heads=12, predictor_residual=False,
+                                     lr=3e-4, mask_tokens="learned", input_reference="none",
                                      batch_size=32,
                                      steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
                                      warmup_steps=2000, log_every=100, snapshots=8,

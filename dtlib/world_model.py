@@ -53,7 +53,7 @@ from dtlib.jepa_masks import ClipMask, sample_mask
 from dtlib.vit import Block, ViT, sincos_1d, sincos_2d, to_input
 
 ENCODER_SCOPES = ("frame", "clip")
-RESIDUAL_SOURCES = ("student", "teacher")
+RESIDUAL_SOURCES = ("student", "student_sg", "teacher")
 MASK_TOKENS = ("learned", "last_context")
 INPUT_REFERENCES = ("none", "no_contact")
 LOSSES = ("l2", "l1")
@@ -128,9 +128,6 @@ class WorldModel(nn.Module):
             raise ValueError(f"mask_tokens must be one of {MASK_TOKENS}, got {wm.mask_tokens!r}")
         if wm.input_reference not in INPUT_REFERENCES:
             raise ValueError(f"input_reference must be one of {INPUT_REFERENCES}, got {wm.input_reference!r}")
-        if wm.input_reference != "none" and modality != "tactile":
-            raise ValueError(f"input_reference={wm.input_reference!r} applies to the tactile modality only, "
-                             f"got modality={modality!r}")
         self.modality = modality
         self.encoder_kwargs = dict(encoder_kwargs)
         self.scope = wm.encoder_scope
@@ -140,7 +137,7 @@ class WorldModel(nn.Module):
         self.residual = wm.predictor_residual
         self.residual_source = wm.residual_source
         self.mask_tokens = wm.mask_tokens
-        self.input_reference = wm.input_reference
+        self.input_reference = wm.input_reference if modality == "tactile" else "none"  # RGB: plain frames
         self.student = ViT(**encoder_kwargs)
         self.teacher = copy.deepcopy(self.student)
         for p in self.teacher.parameters():
@@ -204,7 +201,7 @@ class WorldModel(nn.Module):
         ctx = self.encode_clip(self.student, clips, mask.context_frames, None if bool(keep.all()) else keep)
         tgt = mask.target_index()
         last = None
-        if self.mask_tokens == "last_context" or (self.residual and self.residual_source == "student"):
+        if self.mask_tokens == "last_context" or (self.residual and self.residual_source != "teacher"):
             # the student's token of each target's patch in the last context frame (zero where hidden)
             n_keep = int(keep.sum())
             tokens = ctx[:, -n_keep:]  # the last context frame's visible patches, in patch order
@@ -217,7 +214,7 @@ class WorldModel(nn.Module):
             now = self.targets(clips, [mask.context_frames[-1]])  # (B, n, D), no gradient
             skip = now[:, tgt % mask.num_patches]
         elif self.residual:  # ẑ(t+k, p) = z_student(t, p) + predictor: starts from "nothing changes"
-            skip = last
+            skip = last.detach() if self.residual_source == "student_sg" else last
         seed = last if self.mask_tokens == "last_context" else None
         return self.predictor(ctx, mask.context_index(), tgt, skip, seed)
 
@@ -295,7 +292,7 @@ def build(preset: Preset, modality: str = "tactile", seed: int | None = None) ->
     encoders subtract `no_contact_frame` (the GelSight difference image)."""
     torch.manual_seed(preset.world_model.seed if seed is None else seed)
     model = WorldModel(encoder_kwargs(preset.model, preset.world_model, modality), preset.world_model, modality)
-    if preset.world_model.input_reference == "no_contact":
+    if model.input_reference == "no_contact":
         model.set_input_reference(no_contact_frame(preset, model.image_hw))
     return model
 
@@ -364,6 +361,23 @@ def _meta(model: WorldModel, preset: Preset) -> dict:
             "world_model": asdict(preset.world_model)}
 
 
+def check_resumable(ck: dict, preset: Preset, modality: str, path: Path) -> None:
+    """Raise ValueError when checkpoint `ck` (at `path`) was trained with another recipe than `preset`'s.
+
+    Only `steps` may differ (extending a finished run is allowed); anything else would silently mix recipes.
+    """
+    norm = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples → lists, as stored)
+    saved, now = norm(ck["meta"]["world_model"]), norm(asdict(preset.world_model))
+    diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
+    if ck["meta"]["modality"] != modality:
+        diff.append("modality")
+    if diff:
+        fields = ", ".join(f"{k}: {saved.get(k, ck['meta']['modality'] if k == 'modality' else None)!r} → "
+                           f"{now.get(k, modality if k == 'modality' else None)!r}" for k in diff)
+        raise ValueError(f"checkpoint {path} was trained with another world-model recipe ({fields}); "
+                         f"delete that folder or pass --fresh to start over")
+
+
 def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -421,6 +435,7 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
     ck_path = out / CHECKPOINT
     if resume and ck_path.is_file():
         ck = load_checkpoint(ck_path)
+        check_resumable(ck, preset, model.modality, ck_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sampler.load_state_dict(ck["sampler"])
@@ -502,6 +517,8 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
              "holdout": held}
     (out / "split.json").write_text(json.dumps(split, indent=1))
     ck = out / CHECKPOINT
+    if ck.is_file():
+        check_resumable(load_checkpoint(ck), preset, modality, ck)
     if ck.is_file() and load_checkpoint(ck)["step"] >= wm.steps:  # finished: no need to read the data
         model = model_from_checkpoint(ck)
         if not (out / ENCODER).is_file():
@@ -536,7 +553,7 @@ def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str 
     """Pretrain on already loaded streams (see `pretrain_from_dataset`)."""
     wm = preset.world_model
     model = build(preset, modality)
-    if wm.input_reference != "none":  # standardise the difference input on (a subset of) the training frames
+    if model.input_reference != "none":  # standardise the difference input on (a subset of) the training frames
         every = max(1, streams.num_frames // 2000)
         model.standardise_inputs(np.concatenate([f[::every] for f in streams.frames]))
     sampler = ClipSampler(streams.frames, wm.clip_len, wm.seed)

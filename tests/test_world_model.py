@@ -309,6 +309,20 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
         main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "none"), "--out", str(out)])
 
 
+def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
+    from dtlib.world_model import pretrain_from_dataset
+
+    write_synthetic_dataset(tmp_path / "data", n=3)
+    p = tiny_preset(steps=1)
+    pretrain_from_dataset(p, tmp_path / "data", tmp_path / "wm", progress=False)
+    with pytest.raises(ValueError, match="lr: 0.001 → 0.002"):
+        pretrain_from_dataset(replace(p, world_model=replace(p.world_model, lr=2e-3)), tmp_path / "data",
+                              tmp_path / "wm", progress=False)
+    longer = pretrain_from_dataset(replace(p, world_model=replace(p.world_model, steps=2)), tmp_path / "data",
+                                   tmp_path / "wm", progress=False)  # extending the same recipe is fine
+    assert longer["history"][-1]["step"] == 2
+
+
 def test_split_survives_moving_the_data_root(tmp_path):
     from dtlib.world_model import pretrain_from_dataset, split_streams
 
@@ -367,12 +381,28 @@ def test_no_contact_reference_makes_the_blank_gel_embed_as_nothing(tmp_path):
              progress=False)
     again = model_from_checkpoint(tmp_path / CHECKPOINT)
     assert torch.equal(again.teacher.input_reference, model.teacher.input_reference)
-    with pytest.raises(ValueError, match="input_reference"):
-        build(p, "rgb")
+    assert float(build(p, "rgb").student.input_reference.abs().sum()) == 0.0  # RGB frames stay plain
     with pytest.raises(ValueError, match="input_reference"):
         build(tiny_preset(input_reference="mean"))
     with pytest.raises(ValueError, match="residual_source"):
         build(tiny_preset(residual_source="both"))
+
+
+def test_stop_gradient_skip_changes_gradients_not_predictions():
+    p = tiny_preset(predictor_residual=True, mask_tokens="learned")
+    mask = future_mask(p.world_model.clip_len, build(p).grid_hw, 2)
+    x = clips(preset=p)
+    grads, preds = {}, {}
+    for source in ("student", "student_sg"):
+        model = build(replace(p, world_model=replace(p.world_model, residual_source=source)))
+        pred = model.predict(x, mask)
+        pred.sum().backward()
+        preds[source] = pred.detach()
+        grads[source] = model.student.patch_embed.weight.grad.clone()
+        # with the skip detached, the identity path is gone: the student's gradient comes via the predictor only
+        assert model.predictor.out.weight.grad is not None
+    assert torch.allclose(preds["student"], preds["student_sg"], atol=1e-6)
+    assert not torch.allclose(grads["student"], grads["student_sg"])
 
 
 @pytest.mark.parametrize("spatial", [False, True])

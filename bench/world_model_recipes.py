@@ -1,0 +1,91 @@
+"""World-model recipe study (§3.1.3, App. D): what each pretraining choice does to the probes and forecasts.
+
+Each recipe overrides fields of the cpu preset's `WorldModelConfig`, pretrains the tactile (or RGB) world
+model on the episode split of an existing cpu run (`data/cpu/world_model_<modality>/split.json`, written
+by notebook 05 or `python -m dtlib pretrain-world-model`), then prints the held-out linear-probe R² of
+the pretrained teacher and of the same network at initialisation, and the forecast errors against the
+"nothing changes" baseline. One recipe takes about 5 minutes on one core of this machine.
+
+    .venv/bin/python bench/world_model_recipes.py --list
+    .venv/bin/python bench/world_model_recipes.py --recipe v1 [--modality tactile] [--threads 1]
+
+Last lines `name: value`: per probe target `r2_<target>_pretrained` / `_random`, and `forecast_ratio_N<k>`
+(predicted ÷ copy error; below 1 the forecast beats copying).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from dtlib.config import get_preset
+from dtlib.jepa_eval import eval_clips, forecast_curve, probe_table
+from dtlib.paths import data_dir
+from dtlib.world_model import CHECKPOINT, model_from_checkpoint, pretrain_streams, split_streams
+
+# the cpu recipe until this study (raw frames, identity skip from the student's last context token)
+V1 = dict(predictor_dim=64, predictor_depth=2, lr=3e-4, predictor_residual=True, mask_tokens="learned",
+          input_reference="none")
+DIFF = dict(input_reference="no_contact", predictor_residual=False, lr=1e-3)  # difference input, no skip
+RECIPES: dict[str, dict] = {
+    "v1": V1,
+    "v1_norm_targets_lr1e-3": {**V1, "lr": 1e-3, "norm_targets": True},
+    "v1_spatial_mask": {**V1, "norm_targets": True, "spatial_mask": True, "spatial_mask_scale": 0.5},
+    "v1_no_skip_lr1e-3": {**V1, "predictor_residual": False, "lr": 1e-3},
+    "v1_no_skip_spatial": {**V1, "predictor_residual": False, "norm_targets": True, "spatial_mask": True,
+                           "spatial_mask_scale": 0.5, "lr": 1e-3},
+    "v1_fast_ema": {**V1, "ema_start": 0.99, "ema_end": 0.999, "lr": 1e-3, "norm_targets": True},
+    "v1_l1_batch16": {**V1, "ema_start": 0.99, "ema_end": 0.999, "lr": 1e-3, "norm_targets": True, "loss": "l1",
+                      "batch_size": 16, "steps": 800},
+    "diff_skip": {**V1, "input_reference": "no_contact", "lr": 1e-3},
+    "diff_teacher_skip_norm": {**V1, "input_reference": "no_contact", "residual_source": "teacher",
+                               "norm_targets": True, "lr": 1e-3},
+    "diff_no_skip": {**V1, **DIFF},
+    "diff_no_skip_last_context": {**V1, **DIFF, "mask_tokens": "last_context"},
+    "diff_no_skip_wide": {**V1, **DIFF, "predictor_dim": 128, "predictor_depth": 3},
+    "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="cpu")
+    ap.add_argument("--modality", choices=["tactile", "rgb"], default="tactile")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--list", action="store_true", help="print the recipes and exit")
+    args = ap.parse_args()
+    if args.list:
+        for name, over in RECIPES.items():
+            print(f"{name}: {over}")
+        return
+    torch.set_num_threads(args.threads)
+    preset = get_preset("cpu")
+    preset = replace(preset, world_model=replace(preset.world_model, **RECIPES[args.recipe]))
+    run = data_dir("cpu") / f"world_model_{args.modality}"
+    if not (run / "split.json").is_file():
+        raise SystemExit(f"{run}/split.json is missing: run notebook 05 (cpu) or pretrain-world-model first")
+    train, held = split_streams(preset, run, args.modality)
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = pretrain_streams(preset, train, Path(tmp), args.modality, progress=True)
+        enc = {"pretrained": model_from_checkpoint(Path(tmp) / CHECKPOINT),
+               "random": model_from_checkpoint(Path(tmp) / "snapshot_000000.pt")}
+        table = probe_table(enc, train, held, max_frames=3000)
+        curve = forecast_curve(enc["pretrained"], eval_clips(held, preset.world_model.clip_len, 256),
+                               range(1, preset.world_model.horizon_max + 1))
+    r2 = table[table.metric == "r2"].pivot_table(index="target", columns="encoder", values="value")
+    print(f"recipe {args.recipe}: {RECIPES[args.recipe]}; pretraining {summary['wall_s']:.0f} s")
+    print(r2.round(3).to_string())
+    print(curve[["horizon", "pred_error", "copy_error", "pred_better_fraction"]].round(4).to_string())
+    for target, row in r2.iterrows():
+        print(f"r2_{target}_pretrained: {row['pretrained']:.4f}")
+        print(f"r2_{target}_random: {row['random']:.4f}")
+    for _, row in curve.iterrows():
+        print(f"forecast_ratio_N{int(row.horizon)}: {row.pred_error / row.copy_error:.4f}")
+
+
+if __name__ == "__main__":
+    main()
