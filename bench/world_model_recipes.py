@@ -9,6 +9,9 @@ the pretrained teacher and of the same network at initialisation, and the foreca
     .venv/bin/python bench/world_model_recipes.py --list
     .venv/bin/python bench/world_model_recipes.py --recipe v1 [--modality tactile] [--threads 1]
 
+`figures/05_recipe_study.csv` holds one row per recipe from such runs on this machine (two recipes at a
+time, one thread each; tactile; probe R² pretrained / random, forecast ratio = predicted ÷ copy error).
+
 Last lines `name: value`: per probe target `r2_<target>_pretrained` / `_random`, and `forecast_ratio_N<k>`
 (predicted ÷ copy error; below 1 the forecast beats copying).
 """
@@ -48,6 +51,8 @@ RECIPES: dict[str, dict] = {
     "diff_no_skip_last_context": {**V1, **DIFF, "mask_tokens": "last_context"},
     "diff_no_skip_wide": {**V1, **DIFF, "predictor_dim": 128, "predictor_depth": 3},
     "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens
+    "cpu_sg_skip": {"predictor_residual": True, "residual_source": "student_sg"},
+    "cpu_sg_skip_norm_targets": {"predictor_residual": True, "residual_source": "student_sg", "norm_targets": True},
 }
 
 

@@ -15,16 +15,25 @@
   predictor, whose tokens are spatio-temporal (patch + frame position). `encoder_scope="clip"` lets the
   encoder attend across frames too (with a temporal sin-cos embedding), as V-JEPA does.
 * Teacher: θ̄ ← m θ̄ + (1 − m) θ with m rising linearly from `ema_start` to `ema_end` (App. D.1).
-* `predictor_residual` (our option, not in V-JEPA): each target patch's prediction is the student's
-  token of the same patch in the last context frame plus the predictor's output, so the predictor
-  starts from the "nothing changes" forecast and learns the change.
+* Difference input (`input_reference="no_contact"`, tactile only; our choice, cpu and smoke presets):
+  student and teacher see the frame minus the simulated sensor's no-contact frame (`no_contact_frame`),
+  standardised per channel on the training frames (`standardise_inputs`), i.e. the GelSight difference
+  image. Reference and gain are ViT buffers, saved in `encoder.pt`. On raw frames the static gel and
+  markers carry 99.5 % of the token variance and the loss barely touches contact.
+* `mask_tokens="last_context"` (ours): each target's mask token also carries the student's token of the
+  same patch in the last context frame, so the predictor can express "nothing changes" easily.
+* `predictor_residual` (ours, off by default since the recipe study of notebook 05): the prediction
+  is that last-context token plus the predictor's output. With `residual_source="student"` this pulls
+  z(t) towards z(t+N) (a slow-feature objective that kept the encoder at its initialisation, CKA
+  0.996); `"student_sg"` stops that gradient, `"teacher"` adds z̄(t) instead.
 * Loss (App. D.2): squared L2 over masked indices only (averaged over them); V-JEPA's L1 and
   layer-normed targets are options (`loss`, `norm_targets`).
 * Collapse watch (vjepa2#56, #74): every `log_every` steps the teacher targets' mean per-dimension std
   and effective rank (Roy & Vetterli 2007) are logged; below `collapse_std` / `collapse_rank` after
   `collapse_after` steps the run stops with `CollapseError`.
 * Checkpoints (atomic) hold model, optimizer, EMA teacher, sampler RNG and torch RNG state; resuming
-  reproduces the uninterrupted run's losses exactly.
+  reproduces the uninterrupted run's losses exactly, and a checkpoint of another recipe is refused
+  (`check_resumable`). `split.json` stores episode paths relative to the run folder.
 
 CLI: `python -m dtlib pretrain-world-model --preset P --data DIR --out DIR [--modality tactile|rgb]`.
 Frozen-encoder contract: `WorldModel.encode(tactile_images) -> patch tokens (B, n, D)` and

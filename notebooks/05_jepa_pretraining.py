@@ -30,11 +30,20 @@ PRESET = "cpu"
 # * the loss is the squared L2 over the masked indices only (App. D.2):
 #   $\mathcal{L} = \sum_{t\in M}\lVert z_{teacher}(t) - \hat z_{student}(t)\rVert_2^2$ (we average over $M$).
 #
-# Our one addition (`predictor_residual=True` in the smoke and cpu presets, off in `paper`): the predicted
-# latent of patch p in a hidden frame is the student's token of p in the last context frame plus the
-# predictor's output. Without it, 300 cpu steps left the predictor about 17× worse than simply copying
-# z(t) (first cpu run, `predictor_residual=False`); with it the predictor starts from "nothing changes" and
-# learns the change.
+# Three choices of ours, each measured (recipe study below and `bench/world_model_recipes.py`):
+#
+# * **Difference input** (`input_reference="no_contact"`, tactile only): the encoder sees the frame minus
+#   the simulated sensor's no-contact frame, standardised per channel on the training frames — the
+#   GelSight "difference image" most tactile learning works use. On raw frames 99.5 % of the token
+#   variance is the static gel and markers, identical in every frame, and the forecasting loss barely
+#   touches contact. The reference image and gain are stored with the weights (`ViT.input_reference`,
+#   `input_scale`), so Stage 2 loading `encoder.pt` preprocesses identically.
+# * **No identity skip** (`predictor_residual=False`, as V-JEPA). Our first cpu recipe added the student's
+#   last-context token to each prediction; that pulls z(t) towards z(t+N), a slow-feature objective, and
+#   left the teacher where it started (linear CKA 0.996 with its initialisation). Instead
+# * **last-context mask tokens** (`mask_tokens="last_context"`): each hidden patch's mask token also carries
+#   that patch's token from the last context frame, so "nothing changes" is easy to express without
+#   an identity path into the loss; the predictor is 128 wide and 3 blocks deep (V-JEPA's is 384 × 12).
 #
 # One reading had to be chosen: our encoder attends **within a frame** (`encoder_scope="frame"`), so the
 # frozen encoder is exactly the per-image map $W_\phi(I_\tau)$ that Stage 2 calls on one tactile image, and
@@ -54,7 +63,9 @@ from dtlib.jepa_eval import (
     forecast_curve,
     frame_bank,
     most_changing_clip,
+    pixel_features,
     probe_table,
+    representation_drift,
     retrieval_example,
     similarity_maps,
 )
@@ -131,7 +142,30 @@ probes.pivot_table(index=["target", "metric"], columns="encoder", values="value"
 r2 = probes[probes.metric == "r2"].pivot_table(index="target", columns="encoder", values="value")
 wins = (r2["pretrained"] > r2["random"]).sum()
 print(f"pretrained beats its random initialisation on {wins} of {len(r2)} targets (R², held-out episodes)")
-print((r2["pretrained"] - r2["random"]).round(3).to_string())
+print(pd.DataFrame({"R² gain": r2["pretrained"] - r2["random"],
+                    "unexplained variance, random / pretrained": (1 - r2["random"]) / (1 - r2["pretrained"])})
+      .round(3).to_string())
+
+# %% [markdown]
+# Two references put those numbers in context. **Pixels**: the same ridge probe on each patch's mean
+# colour (a 6 × 8 grid for the cpu tactile frames, no encoder at all): where it is already close to 1, the
+# target is nearly linear in the image and no encoder can add much. **Drift**: linear CKA between the
+# pretrained and the random-init teacher's tokens on the same held-out frames (1 = the representation did
+# not move), the teacher's relative weight change, and the share of token variance that lies across frames
+# (what changes with contact) rather than across patches (the static gel).
+
+# %%
+pixels = probe_table({"pixels": lambda f: pixel_features(f, models["tactile"].grid_hw)}, *streams["tactile"],
+                     max_frames=3000 if PRESET != "smoke" else 200)
+pixels[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes_pixels.csv", index=False)
+held_frames = frame_bank(models["tactile"], streams["tactile"][1], max_frames=600)[0]
+drift = pd.DataFrame({m: representation_drift(models[m], model_from_checkpoint(out[m] / "snapshot_000000.pt"),
+                                              held_frames if m == "tactile" else
+                                              frame_bank(models[m], streams[m][1], max_frames=600)[0])
+                      for m in out})
+drift.to_csv(FIG / "05_drift.csv")
+print(pixels[pixels.metric == "r2"].set_index("target")["value"].round(3).rename("pixels R²").to_string())
+drift.round(3)
 
 # %% [markdown]
 # ## Forecasting: is ẑ(t+N) closer to the teacher's z(t+N) than "nothing changes", z(t)?
@@ -180,11 +214,23 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 
 # %% [markdown]
 # The numbers above are what this run measured. On the cpu preset (1200 steps a modality, 48 training
-# episodes of the 4 × 100 MuJoCo dataset; about 3.5 minutes of pretraining for both modalities on 2 cores)
-# we saw: the pretrained tactile encoder's probes beat its random initialisation only by about 0.01 R² or
-# less (contact position, indentation depth, in-hand offset, slip), the RGB encoder's by more on the object
-# position (0.81 vs 0.74 R²); and ẑ(t+N) beat the copy baseline z(t) by a few percent, more at longer
-# horizons. That is **not** the paper's picture of a W_φ that knows contact physics beyond what a random ViT
-# already exposes to a linear probe; with 300 steps (an earlier run) the gaps were a few thousandths and the
-# forecast only matched copying. The paper does not report such probes; we do not claim what we did not
-# measure.
+# episodes; 379 s of pretraining for both modalities on 2 cores) we saw:
+#
+# * **Probes.** The pretrained tactile encoder beats its random initialisation on contact position
+#   (R² 0.969 vs 0.953, 1.5× less unexplained variance) and indentation depth (0.979 vs 0.938, 3×). It
+#   gains little on slip direction (0.809 vs 0.802) and nothing on the in-hand offset (0.322 vs 0.331);
+#   raw pixels (0.346) do best there. The RGB encoder gains on object position (0.816 vs 0.735) and gripper
+#   pose (0.954 vs 0.919). Against pixels, the encoder adds most where the target is not a linear function
+#   of the image (slip 0.81 vs 0.56, depth 0.98 vs 0.93).
+# * **Forecasting.** ẑ(t+N) beats "nothing changes" at N = 2 and 3 (tactile 8 % and 10 % lower error,
+#   RGB 5 % and 10 %), but **not at N = 1**, two control steps ahead: it is 8 % worse there (RGB 32 %).
+#   The predictor maps the student's tokens into the teacher's space; when the true change is small, the
+#   error of that mapping is larger than the change.
+# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`). Our first recipe
+#   (raw frames, identity skip) forecast better than copying at every N but left the encoder where it
+#   started: probes were within 0.01 R² of random init, and linear CKA with the initialisation was 0.996.
+#   No recipe we tried gave both clearly better probes and a forecast that beats copying at N = 1.
+#
+# The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
+# geometry beyond a random ViT, but not the in-hand state, and at cpu scale it does not yet forecast the
+# next frame better than copying it.
