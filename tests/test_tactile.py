@@ -28,6 +28,23 @@ HW = (120, 160)
 QUIET = SensorNoise(read_std=0.0, drift_std=0.0, blur_sigma_px=0.0, marker_loss=0.0, wear_strength=0.0)
 
 
+
+def plain_lookup(hm: np.ndarray, cal) -> np.ndarray:
+    """Plain-numpy Taxim lookup of a height map (pixels, (h, w)): slope bins → per-bin polynomial (no background)."""
+    h, w = hm.shape
+    dzdx = (hm[2:, 1:-1] - hm[:-2, 1:-1]) / 2 * h / cal.height
+    dzdy = (hm[1:-1, 2:] - hm[1:-1, :-2]) / 2 * w / cal.width
+    mag = np.pad(np.arctan(np.hypot(dzdx, dzdy)), 1, mode="edge")
+    ang = np.pad(np.where(np.hypot(dzdx, dzdy) > 0, np.arctan2(dzdx, dzdy), 0.0), 1, mode="edge")
+    nb = cal.bins
+    im = np.floor(mag / (0.5 * np.pi / (nb - 1))).astype(int)
+    idr = np.floor((ang + np.pi) / (2 * np.pi / (nb - 1))).astype(int)
+    yy, xx = np.meshgrid(np.linspace(0, cal.height, h, endpoint=False),
+                         np.linspace(0, cal.width, w, endpoint=False), indexing="ij")
+    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
+    return np.einsum("hwk,hwkc->hwc", feats, cal.poly[im, idr])
+
+
 def plain_taxim(ind: np.ndarray, calib: str = "gelsight_mini") -> np.ndarray:
     """The Taxim pipeline written out full-frame in float64 numpy from the calibration files (no crop, no
     downsampled blur, no compiled loop): our independent reference when jax is not installed."""
@@ -48,17 +65,7 @@ def plain_taxim(ind: np.ndarray, calib: str = "gelsight_mini") -> np.ndarray:
         z[mask] = joined[mask]
     z = blur(z, cal.final_sigma_rel) / cal.pixmm
     hm = -z
-    dzdx = (hm[2:, 1:-1] - hm[:-2, 1:-1]) / 2 * h / cal.height
-    dzdy = (hm[1:-1, 2:] - hm[1:-1, :-2]) / 2 * w / cal.width
-    mag = np.pad(np.arctan(np.hypot(dzdx, dzdy)), 1, mode="edge")
-    ang = np.pad(np.where(np.hypot(dzdx, dzdy) > 0, np.arctan2(dzdx, dzdy), 0.0), 1, mode="edge")
-    nb = cal.bins
-    im = np.floor(mag / (0.5 * np.pi / (nb - 1))).astype(int)
-    idr = np.floor((ang + np.pi) / (2 * np.pi / (nb - 1))).astype(int)
-    yy, xx = np.meshgrid(np.linspace(0, cal.height, h, endpoint=False),
-                         np.linspace(0, cal.width, w, endpoint=False), indexing="ij")
-    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
-    img = np.einsum("hwk,hwkc->hwc", feats, cal.poly[im, idr]) + resize(cal.background, (h, w))
+    img = plain_lookup(hm, cal) + resize(cal.background, (h, w))
     return np.clip(np.clip(img, 0, 1) * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -403,17 +410,7 @@ def plain_shadow_darkening(ind: np.ndarray, calib: str = "gelsight_mini") -> np.
         np.minimum.at(vmin[..., c], (cyc[p, f, s], cxc[p, f, s]), vals[p, s, c])
     # the lookup intensity P (no background) at each pixel, as plain_taxim
     hm = -z / cal.pixmm
-    dzdx = (hm[2:, 1:-1] - hm[:-2, 1:-1]) / 2 * h / cal.height
-    dzdy = (hm[1:-1, 2:] - hm[1:-1, :-2]) / 2 * w / cal.width
-    mag = np.pad(np.arctan(np.hypot(dzdx, dzdy)), 1, mode="edge")
-    ang = np.pad(np.where(np.hypot(dzdx, dzdy) > 0, np.arctan2(dzdx, dzdy), 0.0), 1, mode="edge")
-    nb = cal.bins
-    im = np.floor(mag / (0.5 * np.pi / (nb - 1))).astype(int)
-    idr = np.floor((ang + np.pi) / (2 * np.pi / (nb - 1))).astype(int)
-    yy, xx = np.meshgrid(np.linspace(0, cal.height, h, endpoint=False),
-                         np.linspace(0, cal.width, w, endpoint=False), indexing="ij")
-    feats = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], -1)
-    lookup = np.einsum("hwk,hwkc->hwc", feats, cal.poly[im, idr])
+    lookup = plain_lookup(hm, cal)
     dark = np.where(np.isfinite(vmin), np.minimum(vmin - lookup, 0.0), 0.0)
     dark = blur(dark, (cal.shadow_blur_sigma_rel[0] * w, cal.shadow_blur_sigma_rel[1] * h))
     return blur(dark, (cal.final_sigma_rel[0] * w, cal.final_sigma_rel[1] * h))

@@ -340,9 +340,9 @@ def test_split_survives_moving_the_data_root(tmp_path):
         split_streams(p, tmp_path / "nowhere", "tactile")
 
 
-@pytest.mark.parametrize("spatial", [False, True])
-def test_teacher_residual_adds_the_teachers_last_context_token(spatial):
-    p = tiny_preset(predictor_residual=True, residual_source="teacher")
+def residual_delta(spatial: bool, **wm):
+    """(model, clips, mask, prediction minus the same model's prediction without the residual)."""
+    p = tiny_preset(predictor_residual=True, **wm)
     model = build(p)
     x = clips(preset=p)
     mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(3), spatial)
@@ -350,6 +350,13 @@ def test_teacher_residual_adds_the_teachers_last_context_token(spatial):
     plain.load_state_dict(model.state_dict())
     with torch.no_grad():
         delta = model.predict(x, mask) - plain.predict(x, mask)
+    return model, x, mask, delta
+
+
+@pytest.mark.parametrize("spatial", [False, True])
+def test_teacher_residual_adds_the_teachers_last_context_token(spatial):
+    model, x, mask, delta = residual_delta(spatial, residual_source="teacher")
+    with torch.no_grad():
         now = model.teacher(x[:, mask.context_frames[-1]])  # reference: the teacher ViT on that frame, all patches
     n = mask.num_patches
     for j, i in enumerate(mask.target_index().tolist()):
@@ -432,14 +439,8 @@ def test_last_context_mask_tokens_carry_that_patch_token(spatial):
 
 @pytest.mark.parametrize("spatial", [False, True])
 def test_residual_predictor_adds_the_last_context_token(spatial):
-    p = tiny_preset(predictor_residual=True)
-    model = build(p)
-    x = clips(preset=p)
-    mask = sample_mask(p.world_model.clip_len, model.grid_hw, 2, torch.Generator().manual_seed(3), spatial)
-    plain = WorldModel(model.encoder_kwargs, replace(p.world_model, predictor_residual=False))
-    plain.load_state_dict(model.state_dict())
+    model, x, mask, delta = residual_delta(spatial)
     with torch.no_grad():
-        delta = model.predict(x, mask) - plain.predict(x, mask)
         last_frame = x[:, mask.context_frames[-1]]  # reference: the student on that frame alone
         tok = model.student.embed(last_frame)[:, mask.keep_patches]
         last = torch.zeros(x.shape[0], mask.num_patches, model.dim)
