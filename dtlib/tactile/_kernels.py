@@ -174,7 +174,10 @@ def shade_offsets(kbuf: np.ndarray, r0: int, r1: int, c0: int, c1: int, h: int, 
                   bg: np.ndarray, extra: np.ndarray, alpha: np.ndarray, dark: float,
                   out: np.ndarray) -> None:  # pragma: no cover - compiled
     """Pass 2 of `shade_box` from precomputed table offsets, with `extra` (r1-r0, c1-c0, 3) added before the clip:
-    clip(f0 + P_bin(x, y) + extra, 0, 1) · (1 − dark · alpha)."""
+    clip(f0 + P_bin(x, y) + extra, 0, 1) · (1 − dark · alpha).
+
+    Kept apart from `shade_box`'s own pass 2 on purpose: folding the two into one loop with an "is there
+    an extra term" branch measured 6.8 vs 4.8 ms a shadowed 240×320 frame (`bench/tactile_render.py`)."""
     for i in range(r0, r1):
         y = i / h
         yy = y * y
