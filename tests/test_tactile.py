@@ -586,11 +586,13 @@ def test_the_reference_casts_where_ours_does(reference_shadow):
        cy=st.floats(-6, 6), name=st.sampled_from(["box", "sphere", "gear_teeth"]))
 def test_property_shadows_only_darken_and_vanish_without_contact(h, w, depth, cx, cy, name):
     ind = indentation_map(name, (h, w), depth, center_mm=(cx, cy))
-    plain, shadowed = render_rgb(ind), render_rgb(ind, shadow=True)
+    # markers off: with markers the shadowed render crops a larger box, and the FOTS marker displacement,
+    # computed over the crop, moves by a fraction of a pixel (seen: +2/255 on a 159×115 box contact)
+    plain, shadowed = render_rgb(ind, markers=False), render_rgb(ind, markers=False, shadow=True)
     assert shadowed.dtype == np.uint8 and shadowed.shape == (h, w, 3)
-    assert (shadowed.astype(int) - plain).max() <= 1
+    assert (shadowed.astype(int) - plain).max() <= 0
     if depth == 0:
-        assert np.array_equal(shadowed, get_renderer((h, w)).background())
+        assert np.array_equal(render_rgb(ind, shadow=True), get_renderer((h, w)).background())
 
 
 def test_shadows_with_another_field():
