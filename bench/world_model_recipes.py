@@ -53,6 +53,7 @@ RECIPES: dict[str, dict] = {
     "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens
     "cpu_sg_skip": {"predictor_residual": True, "residual_source": "student_sg"},
     "cpu_sg_skip_norm_targets": {"predictor_residual": True, "residual_source": "student_sg", "norm_targets": True},
+    "cpu_ema_end_0.999": {"ema_end": 0.999},
 }
 
 
