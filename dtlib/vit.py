@@ -139,19 +139,22 @@ class ViT(nn.Module):
         tactile world model can train on; None restores plain inputs. Reference and scale are part of the
         state dict, so a loaded encoder preprocesses exactly as it was trained.
         """
+        self.set_input_scale(scale)
+        if image is None:
+            self.input_reference.zero_()
+            return
+        ref = torch.as_tensor(image, dtype=torch.float32)
+        if ref.numel() != self.input_reference.numel():
+            raise ValueError(f"image must be ({self.in_chans}, {self.image_hw[0]}, {self.image_hw[1]}) in [0, 1], "
+                             f"got {tuple(ref.shape)}")
+        self.input_reference.copy_(ref.reshape(self.input_reference.shape) * 2.0 - 1.0)
+
+    def set_input_scale(self, scale: torch.Tensor | float) -> None:
+        """The per-channel gain applied after subtracting the input reference (scalar or one per channel)."""
         gain = torch.as_tensor(scale, dtype=torch.float32).reshape(-1)
         if gain.numel() not in (1, self.in_chans) or not bool(torch.isfinite(gain).all() and (gain > 0).all()):
             raise ValueError(f"scale must be a positive number or {self.in_chans} of them, got {scale!r}")
         self.input_scale.copy_(gain.reshape(1, -1, 1, 1).expand_as(self.input_scale))
-        if image is None:
-            self.input_reference.zero_()
-            return
-        ref = torch.as_tensor(image, dtype=torch.float32).reshape(1, *self.input_reference.shape[1:]) \
-            if torch.as_tensor(image).numel() == self.input_reference.numel() else None
-        if ref is None:
-            raise ValueError(f"image must be ({self.in_chans}, {self.image_hw[0]}, {self.image_hw[1]}) in [0, 1], "
-                             f"got {tuple(torch.as_tensor(image).shape)}")
-        self.input_reference.copy_(ref * 2.0 - 1.0)
 
     def check_images(self, images: torch.Tensor, name: str = "images") -> None:
         """Raise ValueError unless `images` is a float (B, C, H, W) batch of this ViT's size."""

@@ -263,7 +263,8 @@ class WorldModel(nn.Module):
         if not bool((std > 1e-6).all()):
             raise ValueError("frames show no difference from the reference image: cannot standardise")
         gain = 1.0 / std
-        self.set_input_reference((self.student.input_reference + 1.0) / 2.0, gain)
+        self.student.set_input_scale(gain)
+        self.teacher.set_input_scale(gain)
         return gain
 
     @torch.no_grad()
@@ -376,13 +377,11 @@ def check_resumable(ck: dict, preset: Preset, modality: str, path: Path) -> None
     Only `steps` may differ (extending a finished run is allowed); anything else would silently mix recipes.
     """
     norm = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples → lists, as stored)
-    saved, now = norm(ck["meta"]["world_model"]), norm(asdict(preset.world_model))
+    saved = {**norm(ck["meta"]["world_model"]), "modality": ck["meta"]["modality"]}
+    now = {**norm(asdict(preset.world_model)), "modality": modality}
     diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
-    if ck["meta"]["modality"] != modality:
-        diff.append("modality")
     if diff:
-        fields = ", ".join(f"{k}: {saved.get(k, ck['meta']['modality'] if k == 'modality' else None)!r} → "
-                           f"{now.get(k, modality if k == 'modality' else None)!r}" for k in diff)
+        fields = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" for k in diff)
         raise ValueError(f"checkpoint {path} was trained with another world-model recipe ({fields}); "
                          f"delete that folder or pass --fresh to start over")
 
@@ -396,7 +395,11 @@ def load_checkpoint(path: Path) -> dict:
 
 def model_from_checkpoint(path: Path) -> WorldModel:
     """Rebuild the world model saved in a checkpoint or snapshot."""
-    ck = load_checkpoint(path)
+    return model_from_state(load_checkpoint(path))
+
+
+def model_from_state(ck: dict) -> WorldModel:
+    """Rebuild the world model of an already loaded checkpoint or snapshot (`load_checkpoint`)."""
     wm = WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v
                              for k, v in ck["meta"]["world_model"].items()})
     model = WorldModel(ck["meta"]["encoder_kwargs"], wm, ck["meta"]["modality"])
@@ -526,13 +529,14 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
              "holdout": held}
     (out / "split.json").write_text(json.dumps(split, indent=1))
     ck = out / CHECKPOINT
-    if ck.is_file():
-        check_resumable(load_checkpoint(ck), preset, modality, ck)
-    if ck.is_file() and load_checkpoint(ck)["step"] >= wm.steps:  # finished: no need to read the data
-        model = model_from_checkpoint(ck)
+    state = load_checkpoint(ck) if ck.is_file() else None
+    if state is not None:  # refuse another recipe before reading the data
+        check_resumable(state, preset, modality, ck)
+    if state is not None and state["step"] >= wm.steps:  # finished: no need to read the data
+        model = model_from_state(state)
         if not (out / ENCODER).is_file():
             export_encoder(model, out / ENCODER)
-        history = load_checkpoint(ck)["history"]
+        history = state["history"]
         return {"history": history, "wall_s": 0.0, "steps_run": 0, "train_wall_s": history[-1]["wall_s"],
                 "clips_per_s": float("nan"), "checkpoint": str(ck), "model": model, "split": split}
     kw = encoder_kwargs(preset.model, wm, modality)
