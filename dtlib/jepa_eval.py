@@ -290,10 +290,15 @@ def most_changing_clip(model: WorldModel, clips_u8: np.ndarray, horizon: int) ->
     return int((z[:, :n] - z[:, n:]).pow(2).sum(-1).mean(1).argmax())
 
 
+def sample_frames(streams: Streams, max_frames: int = 2000) -> np.ndarray:
+    """An evenly spaced subset (K ≤ max_frames, H, W, 3) of the frames of `streams`, deterministic."""
+    idx = _subsample(streams, max_frames)
+    return np.concatenate([f[i] for f, i in zip(streams.frames, idx, strict=True)])
+
+
 def frame_bank(model: WorldModel, streams: Streams, max_frames: int = 2000) -> tuple[np.ndarray, torch.Tensor]:
     """(frames (K, H, W, 3), teacher tokens (K, n, D)) of an evenly spaced subset of `streams`."""
-    idx = _subsample(streams, max_frames)
-    frames = np.concatenate([f[i] for f, i in zip(streams.frames, idx, strict=True)])
+    frames = sample_frames(streams, max_frames)
     return frames, encode_frames(model, frames)
 
 

@@ -67,6 +67,7 @@ from dtlib.jepa_eval import (
     probe_table,
     representation_drift,
     retrieval_example,
+    sample_frames,
     similarity_maps,
 )
 from dtlib.jepa_masks import sample_mask
@@ -130,9 +131,10 @@ fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
 # is what pretraining added. R² is on held-out episodes (1 is perfect, 0 is predicting the mean).
 
 # %%
+initial = {m: model_from_checkpoint(out[m] / "snapshot_000000.pt") for m in out}  # the same nets at step 0
 tables = []
 for m in out:
-    encoders = {"pretrained": models[m], "random": model_from_checkpoint(out[m] / "snapshot_000000.pt")}
+    encoders = {"pretrained": models[m], "random": initial[m]}
     tables.append(probe_table(encoders, *streams[m], max_frames=3000 if PRESET != "smoke" else 200))
 probes = pd.concat(tables, ignore_index=True)
 probes[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes.csv", index=False)
@@ -158,10 +160,7 @@ print(pd.DataFrame({"R² gain": r2["pretrained"] - r2["random"],
 pixels = probe_table({"pixels": lambda f: pixel_features(f, models["tactile"].grid_hw)}, *streams["tactile"],
                      max_frames=3000 if PRESET != "smoke" else 200)
 pixels[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes_pixels.csv", index=False)
-held_frames = frame_bank(models["tactile"], streams["tactile"][1], max_frames=600)[0]
-drift = pd.DataFrame({m: representation_drift(models[m], model_from_checkpoint(out[m] / "snapshot_000000.pt"),
-                                              held_frames if m == "tactile" else
-                                              frame_bank(models[m], streams[m][1], max_frames=600)[0])
+drift = pd.DataFrame({m: representation_drift(models[m], initial[m], sample_frames(streams[m][1], max_frames=600))
                       for m in out})
 drift.to_csv(FIG / "05_drift.csv")
 print(pixels[pixels.metric == "r2"].set_index("target")["value"].round(3).rename("pixels R²").to_string())

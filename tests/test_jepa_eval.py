@@ -11,6 +11,7 @@ from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
 from dtlib.jepa_eval import (
     eval_clips,
     forecast_curve,
+    frame_bank,
     linear_cka,
     nearest,
     pixel_features,
@@ -19,6 +20,7 @@ from dtlib.jepa_eval import (
     r2_score,
     representation_drift,
     ridge_probe,
+    sample_frames,
     similarity_maps,
 )
 from dtlib.world_model import build, encoder_kwargs, pretrain
@@ -132,6 +134,16 @@ def test_representation_drift_is_zero_for_the_initialisation_itself():
     other = representation_drift(build(SMOKE, seed=5), model, frames)
     assert other["weight_change"] > 0.5 and other["cka_tokens"] < 1.0
     assert 0.0 <= other["time_variance_share_random"] <= 1.0
+
+
+def test_sample_frames_are_evenly_spaced_and_match_the_frame_bank():
+    s = streams(3)
+    frames = sample_frames(s, max_frames=20)
+    assert 0 < len(frames) <= 20 and frames.dtype == np.uint8
+    np.testing.assert_array_equal(frames[0], s.frames[0][0])
+    bank, tokens = frame_bank(build(SMOKE), s, max_frames=20)
+    np.testing.assert_array_equal(bank, frames)
+    assert tokens.shape[0] == len(frames)
 
 
 def test_similarity_maps_over_snapshots(tmp_path):
