@@ -39,7 +39,7 @@ import numpy as np
 from dtlib.tactile.calibration import CALIBRATIONS, Calibration, load_calibration
 from dtlib.tactile.markers import MarkerConfig
 from dtlib.tactile.noise import SensorNoise
-from dtlib.tactile.optics import TactileRenderer
+from dtlib.tactile.optics import TactileRenderer, shadow_flag
 
 __all__ = [
     "CALIBRATIONS", "Calibration", "MarkerConfig", "SensorNoise", "TactileRenderer", "contact_shear",
@@ -63,8 +63,7 @@ def render_rgb(indentation_mm: np.ndarray, shear: np.ndarray | None = None, cali
     `shadow`: cast Taxim's calibrated shadows beside steep contact edges (off by default; `optics.py`).
     A batch is treated as consecutive frames (the illumination drift evolves through it).
     """
-    if not isinstance(shadow, bool | np.bool_):
-        raise ValueError(f"shadow: expected True or False, got {shadow!r}")
+    shadow = shadow_flag(shadow)
     if not isinstance(calib, str) or calib not in CALIBRATIONS:
         raise ValueError(f"calib: expected one of {CALIBRATIONS}, got {calib!r}")
     ind = np.asarray(indentation_mm)
@@ -73,7 +72,7 @@ def render_rgb(indentation_mm: np.ndarray, shear: np.ndarray | None = None, cali
     hw = (int(ind.shape[-2]), int(ind.shape[-1]))
     if min(hw) < 8:
         raise ValueError(f"indentation_mm: expected H, W ≥ 8, got shape {ind.shape}")
-    out, _ = get_renderer(hw, calib).render_frames(ind, shear, markers, noise, rng, drift=None, shadow=bool(shadow))
+    out, _ = get_renderer(hw, calib).render_frames(ind, shear, markers, noise, rng, drift=None, shadow=shadow)
     return out
 
 

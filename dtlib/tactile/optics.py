@@ -78,6 +78,13 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
     return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
 
 
+def shadow_flag(shadow, expected: str = "True or False") -> bool:
+    """`shadow` as a bool; ValueError naming the argument unless it is one (numpy bools accepted)."""
+    if not isinstance(shadow, bool | np.bool_):
+        raise ValueError(f"shadow: expected {expected}, got {shadow!r}")
+    return bool(shadow)
+
+
 class TactileRenderer:
     """GelSight-style RGB images of indentation maps at one resolution (calibration resampled and cached)."""
 
@@ -137,9 +144,7 @@ class TactileRenderer:
         self._bg_u8 = {False: _to_u8(self._flat), True: _to_u8(self._flat_marked)}
         self._wear_cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.drift_state: np.ndarray | None = None  # AR(1) illumination drift carried between `render` calls
-        if not isinstance(shadow, bool | np.bool_):
-            raise ValueError(f"shadow: expected True or False, got {shadow!r}")
-        self.shadow = bool(shadow)
+        self.shadow = shadow_flag(shadow)
         self._init_shadow((fh, fw))
 
     def _init_shadow(self, field: tuple[float, float]) -> None:
@@ -368,11 +373,7 @@ class TactileRenderer:
         return out
 
     def _check_shadow(self, shadow: bool | None) -> bool:
-        if shadow is None:
-            return self.shadow
-        if not isinstance(shadow, bool | np.bool_):
-            raise ValueError(f"shadow: expected True, False or None, got {shadow!r}")
-        return bool(shadow)
+        return self.shadow if shadow is None else shadow_flag(shadow, "True, False or None")
 
     def reset(self) -> None:
         """Forget the drift state (a new episode)."""
