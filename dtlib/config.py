@@ -135,6 +135,17 @@ class WorldModelConfig:
 
 
 @dataclass(frozen=True)
+class LatentForecastConfig:
+    """Latent forecaster refit on the frozen world model (V-JEPA 2-AC's second phase, without actions)."""
+
+    steps: int = 600  # AdamW steps of the forecaster alone (teacher tokens cached, encoder frozen)
+    batch_size: int = 16  # clips per step
+    lr: float = 1e-3  # peak learning rate (linear warm-up over 5 % of the steps, cosine decay to 10 %)
+    weight_decay: float = 0.05  # AdamW weight decay
+    seed: int = 0  # seed of clip sampling and initialisation
+
+
+@dataclass(frozen=True)
 class EvalConfig:
     """Closed-loop evaluation protocol (App. E)."""
 
@@ -151,6 +162,7 @@ class Preset:
     model: ModelConfig = field(default_factory=ModelConfig)  # encoders and policy
     train: TrainConfig = field(default_factory=TrainConfig)  # two-stage training
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)  # JEPA pretraining
+    latent_forecast: LatentForecastConfig = field(default_factory=LatentForecastConfig)  # forecaster on frozen W_φ
     eval: EvalConfig = field(default_factory=EvalConfig)  # evaluation protocol
 
 
@@ -170,6 +182,7 @@ def _smoke() -> Preset:
                                      predictor_heads=2, batch_size=4, steps=3, rgb_image_hw=(32, 48),
                                      train_episodes=0, warmup_steps=1, log_every=1, snapshots=2,
                                      collapse_after=1000),
+        latent_forecast=LatentForecastConfig(steps=4, batch_size=4),
         eval=EvalConfig(trials=2, runs=1),
     )
 
@@ -200,6 +213,7 @@ def _paper() -> Preset:
                                      steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
                                      warmup_steps=2000, log_every=100, snapshots=8,
                                      collapse_after=2000),
+        latent_forecast=LatentForecastConfig(steps=20_000, batch_size=64, lr=3e-4),
         eval=EvalConfig(trials=100, runs=3),
     )
 

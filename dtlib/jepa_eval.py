@@ -224,8 +224,13 @@ def eval_clips(streams: Streams, clip_len: int, max_clips: int = 256) -> np.ndar
 
 
 @torch.no_grad()
-def forecast_curve(model: WorldModel, clips_u8: np.ndarray, horizons=None, batch: int = 32) -> pd.DataFrame:
-    """Per N: error of ẑ(t+N) vs z(t+N) and of the copy baseline z(t) (mean squared L2 per token, cosine)."""
+def forecast_curve(model: WorldModel, clips_u8: np.ndarray, horizons=None, batch: int = 32,
+                   forecaster: torch.nn.Module | None = None) -> pd.DataFrame:
+    """Per N: error of ẑ(t+N) vs z(t+N) and of the copy baseline z(t) (mean squared L2 per token, cosine).
+
+    ẑ comes from the pretraining predictor (student context), or from `forecaster`, a
+    `dtlib.latent_forecast.LatentForecaster` over the frozen teacher's tokens, when one is given.
+    """
     model.eval()
     t_len = clips_u8.shape[1]
     horizons = list(horizons or range(1, t_len))
@@ -236,9 +241,14 @@ def forecast_curve(model: WorldModel, clips_u8: np.ndarray, horizons=None, batch
         acc = {"pred_error": [], "copy_error": [], "pred_cos": [], "copy_cos": []}
         for i in range(0, len(clips_u8), batch):
             x = torch.from_numpy(clips_u8[i:i + batch]).permute(0, 1, 4, 2, 3).float() / 255
-            z = model.targets(x, [t_len - 1 - h, t_len - 1])
-            now, true = z[:, :n], z[:, n:]
-            pred = model.predict(x, mask)[:, -n:]
+            if forecaster is None:
+                z = model.targets(x, [t_len - 1 - h, t_len - 1])
+                now, true = z[:, :n], z[:, n:]
+                pred = model.predict(x, mask)[:, -n:]
+            else:
+                z = model.targets(x).reshape(len(x), t_len, n, -1)
+                now, true = z[:, t_len - 1 - h], z[:, t_len - 1]
+                pred = forecaster(z, h)[:, -n:]
             acc["pred_error"].append((pred - true).pow(2).sum(-1).mean(1))
             acc["copy_error"].append((now - true).pow(2).sum(-1).mean(1))
             acc["pred_cos"].append(F.cosine_similarity(pred, true, dim=-1).mean(1))

@@ -74,11 +74,15 @@ def plot_heatmaps(steps: list[int], maps: np.ndarray):
 
 
 def plot_forecast(curves: dict[str, pd.DataFrame], stride: int):
-    """Predicted-vs-teacher error and the copy baseline against the horizon, per modality."""
+    """Predicted-vs-teacher error and the copy baseline against the horizon, per modality; one line per
+    value of a `predictor` column when the curves have one (e.g. pretraining vs frozen-token forecaster)."""
     fig, axes = plt.subplots(1, len(curves), figsize=(4.5 * len(curves), 3.2), squeeze=False)
     for ax, (name, df) in zip(axes[0], curves.items(), strict=True):
-        ax.plot(df.horizon * stride, df.pred_error, "o-", label="predicted ẑ(t+N)")
-        ax.plot(df.horizon * stride, df.copy_error, "s--", label="copy z(t)")
+        groups = df.groupby("predictor", sort=False) if "predictor" in df else [("predicted", df)]
+        for (label, g), marker in zip(groups, "o^vD", strict=False):
+            ax.plot(g.horizon * stride, g.pred_error, f"{marker}-", label=f"ẑ(t+N), {label}")
+        first = df[df.predictor == df.predictor.iloc[0]] if "predictor" in df else df
+        ax.plot(first.horizon * stride, first.copy_error, "s--", color="k", label="copy z(t)")
         ax.set(title=name, xlabel="horizon N (control steps)", ylabel="mean ‖· − z(t+N)‖² per token")
         ax.legend(fontsize=8)
     fig.tight_layout()

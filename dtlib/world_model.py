@@ -35,7 +35,8 @@
   reproduces the uninterrupted run's losses exactly, and a checkpoint of another recipe is refused
   (`check_resumable`). `split.json` stores episode paths relative to the run folder.
 
-CLI: `python -m dtlib pretrain-world-model --preset P --data DIR --out DIR [--modality tactile|rgb]`.
+CLI: `python -m dtlib pretrain-world-model --preset P --data DIR --out DIR [--modality tactile|rgb]`; it then
+fits the frozen-token forecaster of `dtlib.latent_forecast` (`--skip-forecaster` to leave it out).
 Frozen-encoder contract: `WorldModel.encode(tactile_images) -> patch tokens (B, n, D)` and
 `load_encoder(checkpoint)`; a finished run also writes `encoder.pt`, the teacher ViT's state dict, which
 `dtlib.models` loads through `ModelConfig.tactile_weights` (same tokens as `encode` in "frame" scope).
@@ -604,6 +605,12 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     print(f"final loss: {h[-1]['loss']:.5f}" if h else "nothing to do")
     print(f"checkpoint: {summary['checkpoint']}")
     print(f"wall_s: {summary['wall_s']:.1f}")
+    if h and not args.skip_forecaster:  # the frozen-token forecaster of notebook 05 (`dtlib.latent_forecast`)
+        from dtlib.latent_forecast import FORECASTER, fit_latent_forecaster
+
+        fit_latent_forecaster(summary["model"], split_streams(preset, out, args.modality)[0], preset, out,
+                              h[-1]["step"])
+        print(f"latent forecaster: {out / FORECASTER}")
     return 0
 
 
@@ -615,4 +622,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--modality", default="tactile", choices=list(MODALITIES))
     p.add_argument("--steps", type=int, default=None, help="override the preset's step count")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out")
+    p.add_argument("--skip-forecaster", action="store_true",
+                   help="do not fit the frozen-token latent forecaster (dtlib.latent_forecast) afterwards")
     p.set_defaults(func=_cmd_pretrain)

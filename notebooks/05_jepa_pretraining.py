@@ -72,6 +72,7 @@ from dtlib.jepa_eval import (
 )
 from dtlib.jepa_masks import sample_mask
 from dtlib.jepa_plots import draw_mask, plot_forecast, plot_heatmaps, plot_predictions, plot_training
+from dtlib.latent_forecast import fit_latent_forecaster
 from dtlib.paths import data_dir, figures_dir
 from dtlib.world_model import CHECKPOINT, load_encoder, model_from_checkpoint, pretrain_from_dataset, split_streams
 
@@ -171,9 +172,22 @@ drift.round(3)
 #
 # On held-out clips the last N frames are hidden; we compare the predicted latent of the last frame with
 # the teacher's latent of that frame, and with the copy baseline z(t) of the last context frame.
+#
+# Two predictors answer. **pretraining** is the predictor trained jointly with the encoder: it reads the
+# *student's* context tokens and chased a teacher that moved at every step, so part of its error is the
+# student→teacher mapping. **frozen** is `dtlib.latent_forecast`: V-JEPA 2's second phase (freeze the
+# encoder, train a predictor on its own tokens), without actions. It predicts the change,
+# $\hat z(t+k) = \bar z(t) + \Delta(\bar z_{\text{context}})$, with Δ's output layer zero-initialised,
+# so before training it *is* the copy baseline; it is fitted on the training episodes only
+# (`preset.latent_forecast`, teacher tokens cached), and judged here on held-out ones.
 
 # %%
-curves = {m: forecast_curve(models[m], clips[m], range(1, wm.horizon_max + 1)) for m in out}  # trained N
+forecasters = {m: fit_latent_forecaster(models[m], streams[m][0], preset, out[m],
+                                        summaries[m]["history"][-1]["step"])[0] for m in out}
+horizons = range(1, wm.horizon_max + 1)  # the N pretraining trained on
+curves = {m: pd.concat([forecast_curve(models[m], clips[m], horizons).assign(predictor="pretraining"),
+                        forecast_curve(models[m], clips[m], horizons, forecaster=forecasters[m]).assign(
+                            predictor="frozen")], ignore_index=True) for m in out}
 forecast = pd.concat([c.assign(modality=m, horizon_steps=c.horizon * wm.clip_stride) for m, c in curves.items()],
                      ignore_index=True)
 forecast.to_csv(FIG / "05_forecast.csv", index=False)

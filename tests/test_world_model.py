@@ -301,6 +301,7 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
     assert rc == 0 and "final loss" in capsys.readouterr().out
     enc = load_encoder(out / CHECKPOINT)
     assert enc.modality == modality and (out / "split.json").is_file() and (out / ENCODER).is_file()
+    assert (out / "latent_forecaster.pt").is_file()  # the frozen-token forecaster is fitted afterwards
     before = (out / CHECKPOINT).stat().st_mtime_ns
     assert main(["pretrain-world-model", "--preset", "smoke", "--data", str(tmp_path / "data"), "--out", str(out),
                  "--modality", modality, "--steps", "2"]) == 0  # finished: returns without training
