@@ -10,8 +10,10 @@ draws the same clips as an uninterrupted one.
 Per frame the streams also carry privileged labels for the linear probes of notebook 05 (never seen
 by pretraining): for tactile streams the contact position (indentation-weighted centroid, in [0, 1]
 image coordinates), the indentation depth (max, mm), the slip direction (unit vector of the mean
-shear over the contact patch) and the in-hand offset; for RGB streams the target object's position
-(`privileged/object_pose[:, 0, :3]`) and the gripper pose (flange position + opening).
+shear over the contact patch) and the in-hand offset (along m, across m, tilt rad; only at steps where
+both gels touch the object: otherwise touch cannot see it and the label is NaN); for RGB streams the
+target object's position (`privileged/object_pose[:, 0, :3]`) and the gripper pose (flange position +
+opening).
 """
 
 from __future__ import annotations
@@ -92,11 +94,15 @@ def streams_from_arrays(episodes: list[dict], modality: str, image_hw: tuple[int
     for e, arrays in enumerate(episodes):
         sl = slice(None, None, stride)
         if modality == "tactile":
-            for side in (0, 1):
+            sides = [tactile_labels(np.asarray(arrays["obs/tactile_depth"][sl, side]),
+                                    np.asarray(arrays["obs/tactile_shear"][sl, side])) for side in (0, 1)]
+            # the in-hand offset is what touch can reveal only while the object touches both gels
+            held = np.isfinite(sides[0]["contact_position"]).all(1) & np.isfinite(sides[1]["contact_position"]).all(1)
+            in_hand = np.asarray(arrays["privileged/in_hand_offset"][sl], np.float32).copy()
+            in_hand[~held] = np.nan
+            for side, labels in zip((0, 1), sides, strict=True):
                 out.frames.append(resize_frames(np.asarray(arrays["obs/tactile_rgb"][sl, side]), image_hw))
-                labels = tactile_labels(np.asarray(arrays["obs/tactile_depth"][sl, side]),
-                                        np.asarray(arrays["obs/tactile_shear"][sl, side]))
-                labels["in_hand_offset"] = np.asarray(arrays["privileged/in_hand_offset"][sl], np.float32)
+                labels["in_hand_offset"] = in_hand
                 for k, v in labels.items():
                     out.labels.setdefault(k, []).append(v)
                 out.episode.append(e)
@@ -119,15 +125,18 @@ RGB_KEYS = ("obs/wrist_rgb", "obs/tpv_rgb", "privileged/object_pose", "obs/ee_po
 
 
 def episode_files(data: Path) -> list[Path]:
-    """Episode files under `data` (`dtlib.episode.list_episodes`), sorted; ValueError when none."""
-    from dtlib.episode import list_episodes
+    """Episode files of `data`, sorted: a folder (recursive), a manifest ``.txt`` such as the hybrid
+    dataset's ``hybrid.txt`` (`dtlib.hybrid`; lines relative to it), or one ``.h5`` file
+    (`dtlib.data.resolve_files`). ValueError when there are none or a listed file is missing."""
+    from dtlib.data import resolve_files
 
     data = Path(data)
-    if not data.is_dir():
-        raise ValueError(f"data must be a folder of episode files, got {data}")
-    files = list_episodes(data)
-    if not files:
-        raise ValueError(f"data folder {data} holds no episode files (*.h5)")
+    if not data.exists():
+        raise ValueError(f"data must be a folder of episode files or a manifest .txt, got {data} (does not exist)")
+    files = sorted(resolve_files(data))
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(f"data {data} lists {len(missing)} missing episode file(s), first {missing[0]}")
     return files
 
 

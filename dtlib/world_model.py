@@ -513,10 +513,13 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
 
 def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str = "tactile",
                           progress: bool = True, stop_at: int | None = None) -> dict:
-    """Load streams of `modality` from the episode files under `data`, pretrain, return a summary.
+    """Load streams of `modality` from the episode files of `data`, pretrain, return a summary.
 
-    The episode split (train / held-out for probes and forecasting) is seeded and stored in
-    `out/split.json`; the summary holds `history`, `wall_s`, `clips_per_s`, `checkpoint`.
+    `data` is a folder of episodes or a manifest ``.txt`` (e.g. the hybrid dataset's ``hybrid.txt``,
+    MuJoCo + PyBullet at the paper's 80 : 20; `dtlib.jepa_data.episode_files`). The episode split
+    (train / held-out for probes and forecasting) is seeded and stored in `out/split.json`; a checkpoint
+    in `out` trained on another split is refused. The summary holds `history`, `wall_s`, `clips_per_s`,
+    `checkpoint`.
     """
     from dtlib.jepa_data import episode_files, load_streams, pick_episodes, split_episodes
 
@@ -528,11 +531,15 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     # paths relative to `out`, so that moving the data root (with its world-model folders) keeps it valid
     split = {"files": [os.path.relpath(Path(f).resolve(), out.resolve()) for f in files], "train": train,
              "holdout": held}
-    (out / "split.json").write_text(json.dumps(split, indent=1))
     ck = out / CHECKPOINT
     state = load_checkpoint(ck) if ck.is_file() else None
-    if state is not None:  # refuse another recipe before reading the data
+    if state is not None:  # refuse another recipe, or other episodes, before reading the data
         check_resumable(state, preset, modality, ck)
+        old = out / "split.json"
+        if old.is_file() and json.loads(old.read_text()) != split:
+            raise ValueError(f"checkpoint {ck} was trained on another episode split ({old}) than {data} gives now; "
+                             f"delete that folder or pass --fresh to start over")
+    (out / "split.json").write_text(json.dumps(split, indent=1))
     if state is not None and state["step"] >= wm.steps:  # finished: no need to read the data
         model = model_from_state(state)
         if not (out / ENCODER).is_file():
@@ -617,7 +624,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pretrain-world-model", help="V-JEPA-style pretraining of the tactile / RGB world model")
     p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
-    p.add_argument("--data", default=None, help="folder of episode files (default data/<preset>/)")
+    p.add_argument("--data", default=None,
+                   help="episode folder or manifest .txt (default data/<preset>/: every episode, both engines)")
     p.add_argument("--out", default=None, help="output folder (default data/<preset>/world_model_<modality>)")
     p.add_argument("--modality", default="tactile", choices=list(MODALITIES))
     p.add_argument("--steps", type=int, default=None, help="override the preset's step count")

@@ -2,6 +2,7 @@
 checkpoint resume, the frozen-encoder contract, the CLI."""
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,6 +101,22 @@ def test_tactile_labels_against_hand_computation():
     np.testing.assert_allclose(lab["contact_position"][1], [4.5 / 6, 1.5 / 4])
     np.testing.assert_allclose(lab["indentation_depth"][:, 0], [0.0, 0.5])
     np.testing.assert_allclose(lab["slip_direction"][1], [0.0, -1.0])
+
+
+def test_in_hand_offset_is_labelled_only_while_both_gels_touch():
+    t = 5
+    depth = np.zeros((t, 2, 4, 6), np.float32)
+    depth[1:, 0, 1, 2] = 0.4  # left gel touches from step 1
+    depth[3:, 1, 2, 3] = 0.4  # right gel from step 3
+    arrays = {"obs/tactile_rgb": np.zeros((t, 2, 4, 6, 3), np.uint8), "obs/tactile_depth": depth,
+              "obs/tactile_shear": np.zeros((t, 2, 4, 6, 2), np.float32),
+              "privileged/in_hand_offset": np.arange(3 * t, dtype=np.float32).reshape(t, 3)}
+    s = streams_from_arrays([arrays], "tactile", (4, 6), 1)
+    for side in (0, 1):
+        lab = s.labels["in_hand_offset"][side]
+        assert np.isnan(lab[:3]).all()
+        np.testing.assert_array_equal(lab[3:], arrays["privileged/in_hand_offset"][3:])
+    assert np.isfinite(s.labels["contact_position"][0][1:]).all()  # per-finger labels are unaffected
 
 
 def test_streams_and_sampler_are_seeded():
@@ -322,6 +339,22 @@ def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
     longer = pretrain_from_dataset(replace(p, world_model=replace(p.world_model, steps=2)), tmp_path / "data",
                                    tmp_path / "wm", progress=False)  # extending the same recipe is fine
     assert longer["history"][-1]["step"] == 2
+
+
+def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
+    from dtlib.world_model import pretrain_from_dataset
+
+    write_synthetic_dataset(tmp_path / "data", n=4)
+    two = tmp_path / "data" / "two.txt"
+    two.write_text("# a manifest, as dtlib.hybrid writes it\nep0.h5\nep2.h5\n")
+    p = tiny_preset(steps=1, holdout_fraction=0.5)
+    s = pretrain_from_dataset(p, two, tmp_path / "wm", progress=False)
+    assert sorted(Path(f).name for f in s["split"]["files"]) == ["ep0.h5", "ep2.h5"]
+    with pytest.raises(ValueError, match="another episode split"):  # the same checkpoint, other episodes
+        pretrain_from_dataset(p, tmp_path / "data", tmp_path / "wm", progress=False)
+    (tmp_path / "data" / "gone.txt").write_text("ep0.h5\nep9.h5\n")
+    with pytest.raises(ValueError, match="missing episode file.*ep9.h5"):
+        pretrain_from_dataset(p, tmp_path / "data" / "gone.txt", tmp_path / "wm2", progress=False)
 
 
 def test_split_survives_moving_the_data_root(tmp_path):
