@@ -1,11 +1,13 @@
-"""What the world model learned: linear probes, latent forecasting vs. copy, retrieval, heatmaps (§3.1.3).
+"""What the world model learned: probes, latent forecasting vs. copy, retrieval, heatmaps (§3.1.3).
 
-* Linear probes (held out by episode): frozen teacher tokens → pooled features (mean over patches +
+* Probes (held out by episode): frozen teacher tokens → pooled features (mean over patches +
   a coarse 2×2 average-pool grid, so position survives) → ridge regression (α picked by grouped
-  cross-validation over training episodes) → R² and RMSE on held-out episodes. The same probe on the
-  same architecture at random initialisation is the reference the pretrained encoder must beat, and
-  `pixel_features` (each patch's mean colour, no encoder at all) shows what the probe reads off the
-  pixels alone.
+  cross-validation over training episodes), and V-JEPA's attentive probe on all patch tokens
+  (`dtlib.attentive_probe`) → R² and RMSE on held-out episodes. The same probe on the same
+  architecture at random initialisation is the reference the pretrained encoder must beat; an
+  episode-bootstrap interval of the R² gain (`probe_gains`) says whether it beat it by more than the
+  choice of held-out episodes explains. `pixel_features` (each patch's mean colour, no encoder at all)
+  shows what the probe reads off the pixels alone.
   Per-finger targets (contact position, indentation depth, slip direction) use one finger's frame;
   per-step targets (in-hand offset; RGB: object position, gripper pose) concatenate both views.
 * Drift from initialisation: linear CKA (Kornblith et al. 2019) between the pretrained and the
@@ -30,6 +32,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 
+from dtlib.attentive_probe import AttentiveProbeConfig, attentive_probe, episode_bootstrap_gain
 from dtlib.jepa_data import RGB_TARGETS, TACTILE_TARGETS, Streams
 from dtlib.jepa_masks import future_mask
 from dtlib.world_model import WorldModel, model_from_checkpoint
@@ -80,7 +83,7 @@ def ridge_predict(params, x: np.ndarray) -> np.ndarray:
 
 
 def ridge_probe(x_train, y_train, groups, x_test, y_test, alphas=ALPHAS, folds: int = 3) -> dict[str, float]:
-    """Fit ridge with α chosen by grouped k-fold CV (groups = episodes); R², RMSE on the test split."""
+    """Fit ridge with α chosen by grouped k-fold CV (groups = episodes); R², RMSE and predictions on the test split."""
     y_train = np.asarray(y_train, float).reshape(len(y_train), -1)
     y_test = np.asarray(y_test, float).reshape(len(y_test), -1)
     uniq = np.unique(groups)
@@ -98,7 +101,8 @@ def ridge_probe(x_train, y_train, groups, x_test, y_test, alphas=ALPHAS, folds: 
             if scores and np.nanmean(scores) > best_score:
                 best, best_score = a, float(np.nanmean(scores))
     pred = ridge_predict(ridge_fit(x_train, y_train, best), x_test)
-    return {"r2": r2_score(y_test, pred), "rmse": float(np.sqrt(np.mean((y_test - pred) ** 2))), "alpha": best}
+    return {"r2": r2_score(y_test, pred), "rmse": float(np.sqrt(np.mean((y_test - pred) ** 2))), "alpha": best,
+            "pred": pred}
 
 
 def _subsample(streams: Streams, max_frames: int) -> list[np.ndarray]:
@@ -125,27 +129,33 @@ def pixel_features(frames: np.ndarray, grid_hw: tuple[int, int] = (6, 8)) -> np.
 Featurizer = WorldModel | Callable[[np.ndarray], np.ndarray]
 
 
-def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000) -> dict:
+def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000, tokens: bool = False) -> dict:
     """Features and labels of an evenly spaced subset of `streams` (for `probe_table`).
 
     `model` is a world model (frozen teacher tokens → `pooled_features`) or any function of uint8
-    frames (M, H, W, 3) → features (M, k), e.g. `pixel_features`.
+    frames (M, H, W, 3) → features (M, k), e.g. `pixel_features`. With `tokens`, a world model's
+    patch tokens (M, n, D) are kept too (for `dtlib.attentive_probe`).
     """
     idx = _subsample(streams, max_frames)
+    out = {"idx": idx, "episode": list(streams.episode), "view": list(streams.view),
+           "labels": {k: [v[i] for v, i in zip(vals, idx, strict=True)] for k, vals in streams.labels.items()}}
     if isinstance(model, WorldModel):
-        feats = [pooled_features(encode_frames(model, f[i]), model.grid_hw)
-                 for f, i in zip(streams.frames, idx, strict=True)]
+        toks = [encode_frames(model, f[i]) for f, i in zip(streams.frames, idx, strict=True)]
+        out["feats"] = [pooled_features(t, model.grid_hw) for t in toks]
+        if tokens:
+            out["tokens"] = toks
     else:
-        feats = [np.asarray(model(f[i]), np.float64) for f, i in zip(streams.frames, idx, strict=True)]
-    return {"feats": feats, "idx": idx, "episode": list(streams.episode), "view": list(streams.view),
-            "labels": {k: [v[i] for v, i in zip(vals, idx, strict=True)] for k, vals in streams.labels.items()}}
+        out["feats"] = [np.asarray(model(f[i]), np.float64) for f, i in zip(streams.frames, idx, strict=True)]
+    return out
 
 
-def _design(ds: dict, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _design(ds: dict, target: str, key: str = "feats") -> tuple:
+    """(x, y, episode) rows of `target`: x from `ds[key]` — pooled features (rows, k), or with
+    key="tokens" patch tokens (rows, views, n, D); per-step targets join the views of an episode."""
     xs, ys, gs = [], [], []
     if target in PER_VIEW_TARGETS:
-        for f, y, e in zip(ds["feats"], ds["labels"][target], ds["episode"], strict=True):
-            xs.append(f)
+        for f, y, e in zip(ds[key], ds["labels"][target], ds["episode"], strict=True):
+            xs.append(f[:, None] if key == "tokens" else f)
             ys.append(y)
             gs.append(np.full(len(f), e))
     else:  # one row per step: concatenate the views of the episode
@@ -154,33 +164,86 @@ def _design(ds: dict, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             by_ep.setdefault(e, []).append(s)
         for e, ss in by_ep.items():
             ss = sorted(ss, key=lambda s: ds["view"][s])
-            xs.append(np.concatenate([ds["feats"][s] for s in ss], axis=1))
+            views = [ds[key][s] for s in ss]
+            xs.append(torch.stack(views, 1) if key == "tokens" else np.concatenate(views, axis=1))
             ys.append(ds["labels"][target][ss[0]])
             gs.append(np.full(len(xs[-1]), e))
-    x, y, g = np.concatenate(xs), np.concatenate(ys), np.concatenate(gs)
+    x = torch.cat(xs) if key == "tokens" else np.concatenate(xs)
+    y, g = np.concatenate(ys), np.concatenate(gs)
     y = y.reshape(len(y), -1)
     ok = np.isfinite(y).all(1)
-    return x[ok], y[ok], g[ok]
+    return x[torch.from_numpy(ok)] if key == "tokens" else x[ok], y[ok], g[ok]
+
+
+PROBES = ("ridge", "attentive")
 
 
 def probe_table(encoders: dict[str, Featurizer], train: Streams, test: Streams,
-                targets: tuple[str, ...] | None = None, max_frames: int = 2000) -> pd.DataFrame:
-    """Rows (target, encoder, metric ∈ {r2, rmse}, value, n_train, n_test) for each encoder and target."""
+                targets: tuple[str, ...] | None = None, max_frames: int = 2000,
+                probes: tuple[str, ...] = ("ridge",), reference: str | None = None,
+                attentive: AttentiveProbeConfig | None = None) -> pd.DataFrame:
+    """Rows (target, encoder, metric, value, probe, n_train, n_test) for each encoder, target and probe kind.
+
+    `probes` ⊆ ("ridge", "attentive"); the attentive probe (`dtlib.attentive_probe`) needs patch tokens,
+    so it runs for world models only. With `reference` (an encoder name, e.g. "random"), every other
+    encoder also gets rows `r2_gain_lo` / `r2_gain_hi`: the 90 % episode-bootstrap interval of its R²
+    minus the reference's on the same held-out rows (`episode_bootstrap_gain`).
+    """
+    bad = set(probes) - set(PROBES)
+    if bad or not probes:
+        raise ValueError(f"probes must be a non-empty subset of {PROBES}, got {probes!r}")
+    if reference is not None and reference not in encoders:
+        raise ValueError(f"reference must name one of the encoders {list(encoders)}, got {reference!r}")
     if targets is None:
         targets = TACTILE_TARGETS if train.modality == "tactile" else RGB_TARGETS
-    rows = []
+    rows, preds = [], {}
     for name, model in encoders.items():
-        tr, te = probe_dataset(model, train, max_frames), probe_dataset(model, test, max_frames // 2)
+        keep = "attentive" in probes and isinstance(model, WorldModel)
+        tr = probe_dataset(model, train, max_frames, tokens=keep)
+        te = probe_dataset(model, test, max_frames // 2, tokens=keep)
         for target in targets:
             xtr, ytr, gtr = _design(tr, target)
-            xte, yte, _ = _design(te, target)
+            xte, yte, gte = _design(te, target)
             if len(xtr) < 5 or len(xte) < 2:
                 continue
-            res = ridge_probe(xtr, ytr, gtr, xte, yte)
-            for metric in ("r2", "rmse"):
-                rows.append({"target": target, "encoder": name, "metric": metric, "value": res[metric],
-                             "n_train": len(xtr), "n_test": len(xte)})
-    return pd.DataFrame(rows, columns=["target", "encoder", "metric", "value", "n_train", "n_test"])
+            for kind in probes:
+                if kind == "ridge":
+                    pred = ridge_probe(xtr, ytr, gtr, xte, yte)["pred"]
+                elif keep:
+                    pred = attentive_probe(_design(tr, target, "tokens")[0], ytr, _design(te, target, "tokens")[0],
+                                           attentive or AttentiveProbeConfig())
+                else:
+                    continue
+                preds[name, target, kind] = (yte, pred, gte)
+                rmse = float(np.sqrt(np.mean((yte - pred) ** 2)))
+                rows += [{"target": target, "encoder": name, "probe": kind, "metric": m, "value": v,
+                          "n_train": len(xtr), "n_test": len(xte)} for m, v in (("r2", r2_score(yte, pred)),
+                                                                                ("rmse", rmse))]
+    if reference is not None:
+        for (name, target, kind), (yte, pred, gte) in list(preds.items()):
+            if name == reference or (reference, target, kind) not in preds:
+                continue
+            lo, hi = episode_bootstrap_gain(yte, pred, preds[reference, target, kind][1], gte)
+            rows += [{"target": target, "encoder": name, "probe": kind, "metric": m, "value": v, "n_train": np.nan,
+                      "n_test": len(yte)} for m, v in (("r2_gain_lo", lo), ("r2_gain_hi", hi))]
+    return pd.DataFrame(rows, columns=["target", "encoder", "metric", "value", "probe", "n_train", "n_test"])
+
+
+def probe_gains(table: pd.DataFrame, encoder: str = "pretrained", reference: str = "random") -> pd.DataFrame:
+    """Per (target, probe) of a `probe_table(..., reference=reference)`: both R², the gain, its 90 %
+    episode-bootstrap interval, the ratio of unexplained variance (reference ÷ encoder) and `clear`
+    (the interval excludes 0: the gain is more than the sampling of held-out episodes explains)."""
+    wide = table[table.encoder.isin([encoder, reference])].pivot_table(
+        index=["target", "probe"], columns=["encoder", "metric"], values="value")
+    if (encoder, "r2_gain_lo") not in wide:
+        raise ValueError(f"table has no gain interval of {encoder!r} vs {reference!r}: "
+                         f"build it with probe_table(..., reference={reference!r})")
+    out = pd.DataFrame({encoder: wide[encoder, "r2"], reference: wide[reference, "r2"]})
+    out["gain"] = out[encoder] - out[reference]
+    out["gain_lo"], out["gain_hi"] = wide[encoder, "r2_gain_lo"], wide[encoder, "r2_gain_hi"]
+    out["unexplained_ratio"] = (1 - out[reference]) / (1 - out[encoder])
+    out["clear"] = out.gain_lo > 0
+    return out
 
 
 def linear_cka(a: np.ndarray, b: np.ndarray) -> float:
