@@ -19,7 +19,8 @@ PRESET = "cpu"
 #
 # The paper's W_φ is a V-JEPA 2 ViT-L pretrained on unlabeled tactile sequences and then frozen,
 # $z_\tau = W_\phi(I_\tau)$ (Eq. latent_encoder). No hub weights exist offline, so we pretrain our own on
-# the simulated tactile streams with the recipe of App. D:
+# the simulated tactile streams of both engines — the hybrid dataset of notebook 03, MuJoCo "sim" and
+# PyBullet "real" at the paper's 80 : 20 (`data/<preset>/hybrid.txt`) — with the recipe of App. D:
 #
 # * an **EMA teacher** sees the complete clip and produces target latents; its weights follow the
 #   student, $\bar\theta \leftarrow m\bar\theta + (1-m)\theta$, with $m$ rising from `ema_start` to `ema_end`;
@@ -56,14 +57,16 @@ import numpy as np
 import pandas as pd
 import torch
 
+from dtlib.attentive_probe import AttentiveProbeConfig
 from dtlib.config import get_preset
-from dtlib.generate import ensure_dataset
+from dtlib.hybrid import ensure_hybrid
 from dtlib.jepa_eval import (
     eval_clips,
     forecast_curve,
     frame_bank,
     most_changing_clip,
     pixel_features,
+    probe_gains,
     probe_table,
     representation_drift,
     retrieval_example,
@@ -80,7 +83,7 @@ torch.set_num_threads(2)
 preset = get_preset(PRESET)
 wm = preset.world_model
 FIG = figures_dir(PRESET)
-data = ensure_dataset(PRESET)
+data = ensure_hybrid(PRESET).with_suffix(".txt")  # both engines' episodes (generated when missing)
 out = {m: data_dir(PRESET) / f"world_model_{m}" for m in ("tactile", "rgb")}
 print(preset.model.tactile_image_hw, wm)
 
@@ -124,30 +127,33 @@ fig = draw_mask(clip, sample_mask(wm.clip_len, models["tactile"].grid_hw, wm.hor
 fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
 
 # %% [markdown]
-# ## What the frozen encoder knows: linear probes held out by episode
+# ## What the frozen encoder knows: probes held out by episode
 #
-# Ridge probes from pooled frozen teacher tokens to privileged state never seen in pretraining (tactile:
-# contact position, indentation depth, slip direction, in-hand offset; RGB: target-object position and
-# gripper pose). "random" is the **same network at its initialisation** (snapshot of step 0), so the gap
-# is what pretraining added. R² is on held-out episodes (1 is perfect, 0 is predicting the mean).
+# Probes from frozen teacher tokens to privileged state never seen in pretraining (tactile: contact
+# position, indentation depth, slip direction, in-hand offset; RGB: target-object position and gripper
+# pose). Two kinds: **ridge** on pooled tokens (patch mean + a 2 × 2 grid), and V-JEPA's **attentive**
+# probe, one learned query cross-attending to all patch tokens (`dtlib.attentive_probe`). "random" is the
+# **same network at its initialisation** (snapshot of step 0), so the gap is what pretraining added. R² is
+# on held-out episodes (1 is perfect, 0 is predicting the mean). Whether a gain is *clear* is decided by an
+# episode bootstrap: held-out episodes are resampled with replacement and the 90 % interval of
+# R²(pretrained) − R²(random) must exclude 0. Episodes, not frames, are the unit: the in-hand offset is
+# nearly constant within one, so its probe has only as many independent test points as episodes.
 
 # %%
 initial = {m: model_from_checkpoint(out[m] / "snapshot_000000.pt") for m in out}  # the same nets at step 0
+attentive = AttentiveProbeConfig(steps=600 if PRESET != "smoke" else 5)
 tables = []
 for m in out:
     encoders = {"pretrained": models[m], "random": initial[m]}
-    tables.append(probe_table(encoders, *streams[m], max_frames=3000 if PRESET != "smoke" else 200))
+    tables.append(probe_table(encoders, *streams[m], max_frames=3000 if PRESET != "smoke" else 200,
+                              probes=("ridge", "attentive"), reference="random", attentive=attentive))
 probes = pd.concat(tables, ignore_index=True)
-probes[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes.csv", index=False)
-probes.pivot_table(index=["target", "metric"], columns="encoder", values="value")
-
-# %%
-r2 = probes[probes.metric == "r2"].pivot_table(index="target", columns="encoder", values="value")
-wins = (r2["pretrained"] > r2["random"]).sum()
-print(f"pretrained beats its random initialisation on {wins} of {len(r2)} targets (R², held-out episodes)")
-print(pd.DataFrame({"R² gain": r2["pretrained"] - r2["random"],
-                    "unexplained variance, random / pretrained": (1 - r2["random"]) / (1 - r2["pretrained"])})
-      .round(3).to_string())
+probes[["target", "encoder", "metric", "value", "probe", "n_train", "n_test"]].to_csv(FIG / "05_probes.csv",
+                                                                                    index=False)
+gains = probe_gains(probes)
+gains.to_csv(FIG / "05_probe_gains.csv")
+print(f"clear gains over random init: {int(gains.clear.sum())} of {len(gains)} (target, probe) pairs")
+gains.round(3)
 
 # %% [markdown]
 # Two references put those numbers in context. **Pixels**: the same ridge probe on each patch's mean
