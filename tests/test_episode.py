@@ -353,8 +353,8 @@ def test_delta_coding_any_index(tmp_path):
     with h5py.File(path, "r") as f:
         assert not f["obs/tactile_rgb"][3:6].any() and np.array_equal(f["obs/tactile_rgb"][0], x[0])
     with E.open_episode(path) as ep:
-        for index in (0, 4, -1, slice(None), slice(1, 7, 2), slice(None, None, 3), slice(2, 100, 4), slice(8, 0, -2), slice(5, 2),
-                      np.array([0, 2, 8]),
+        for index in (0, 4, -1, slice(None), slice(1, 7, 2), slice(None, None, 3), slice(2, 100, 4),
+                      slice(8, 0, -2), slice(5, 2), np.array([0, 2, 8]),
                       (5, 1), (slice(0, 3), 0, slice(2, 4)), (np.array([0, 3]), slice(None), 1)):
             np.testing.assert_array_equal(ep.read("obs/tactile_rgb", index), x[index])
 
