@@ -124,7 +124,7 @@ class WorldModelConfig:
     warmup_steps: int = 50  # linear learning-rate warm-up, then cosine decay to 10 %
     grad_clip: float = 1.0  # gradient-norm clip
     rgb_image_hw: tuple[int, int] = (64, 112)  # (H, W) the RGB world model resizes wrist / TPV frames to
-    train_episodes: int = 96  # episodes read for pretraining and probes (evenly over the sorted list); 0 = all
+    train_episodes: int = 200  # episodes read for pretraining and probes (evenly over the sorted list); 0 = all
     holdout_fraction: float = 0.25  # fraction of those episodes held out for probes and forecasting
     log_every: int = 10  # steps between logged losses / collapse-watch statistics
     snapshots: int = 4  # checkpoints kept across training for the embedding heatmaps

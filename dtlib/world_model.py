@@ -554,8 +554,10 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     return summary
 
 
-def split_streams(preset: Preset, out: Path, modality: str) -> tuple[Streams, Streams]:
-    """(train, held-out) streams of the episode split stored in `out/split.json` by a pretraining run."""
+def split_streams(preset: Preset, out: Path, modality: str, engine: str | None = None) -> tuple[Streams, Streams]:
+    """(train, held-out) streams of the episode split stored in `out/split.json` by a pretraining run;
+    with `engine` ("mujoco" / "pybullet"), only that engine's episodes (their `engine` attribute)."""
+    from dtlib.episode import open_episode
     from dtlib.jepa_data import load_streams
 
     path = Path(out) / "split.json"
@@ -563,6 +565,13 @@ def split_streams(preset: Preset, out: Path, modality: str) -> tuple[Streams, St
         raise ValueError(f"{path} does not exist: run pretrain_from_dataset for {out} first")
     split = json.loads(path.read_text())
     files = [Path(out) / f for f in split["files"]]  # relative to `out` (absolute paths stay absolute)
+    if engine is not None:
+        def of_engine(i: int) -> bool:
+            with open_episode(files[i]) as ep:
+                return ep.attrs.get("engine") == engine
+        split = {k: [i for i in split[k] if of_engine(i)] for k in ("train", "holdout")}
+        if not split["train"] or not split["holdout"]:
+            raise ValueError(f"engine={engine!r}: {path} holds no {engine} episodes on both sides of the split")
     kw = encoder_kwargs(preset.model, preset.world_model, modality)
     load = lambda ids: load_streams([files[i] for i in ids], modality, kw["image_hw"],  # noqa: E731
                                     preset.world_model.clip_stride)

@@ -291,8 +291,8 @@ def test_mask_dataclass_validates():
     assert batch.shape == (1, 2, 3, 4, 4) and float(batch.max()) == 1.0
 
 
-def write_synthetic_dataset(folder, n=3, steps=24):
-    """Schema-valid episode files whose tactile / RGB fields are moving-blob sequences."""
+def write_synthetic_dataset(folder, n=3, steps=24, engines=("mujoco",)):
+    """Schema-valid episode files whose tactile / RGB fields are moving-blob sequences (engines in turn)."""
     from test_episode import fake_episode
 
     from dtlib.episode import write_episode
@@ -301,7 +301,7 @@ def write_synthetic_dataset(folder, n=3, steps=24):
     for i in range(n):
         h, w = SMOKE.sim.tactile_hw
         H, W = SMOKE.sim.image_hw
-        arrays, attrs = fake_episode(T=steps, seed=i, H=H, W=W, h=h, w=w, K=1)
+        arrays, attrs = fake_episode(T=steps, seed=i, H=H, W=W, h=h, w=w, K=1, engine=engines[i % len(engines)])
         syn = synthetic_episode(steps, (h, w), (H, W), seed=i)
         arrays.update({k: v for k, v in syn.items() if k in arrays})
         write_episode(folder / f"ep{i}.h5", arrays, attrs)
@@ -355,6 +355,28 @@ def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
     (tmp_path / "data" / "gone.txt").write_text("ep0.h5\nep9.h5\n")
     with pytest.raises(ValueError, match="missing episode file.*ep9.h5"):
         pretrain_from_dataset(p, tmp_path / "data" / "gone.txt", tmp_path / "wm2", progress=False)
+
+
+def test_split_streams_of_one_engine(tmp_path):
+    import json
+
+    from dtlib.world_model import pretrain_from_dataset, split_streams
+
+    write_synthetic_dataset(tmp_path / "data", n=8, engines=("mujoco", "pybullet"))  # ep0 mujoco, ep1 pybullet, …
+    p = tiny_preset(steps=1, holdout_fraction=0.5)
+    pretrain_from_dataset(p, tmp_path / "data", tmp_path / "wm", progress=False)
+    split = json.loads((tmp_path / "wm" / "split.json").read_text())
+    odd = {k: sum(int(Path(split["files"][i]).stem[2:]) % 2 for i in split[k]) for k in ("train", "holdout")}
+    both = split_streams(p, tmp_path / "wm", "tactile")
+    if min(odd.values()) == 0:
+        with pytest.raises(ValueError, match="no pybullet episodes"):
+            split_streams(p, tmp_path / "wm", "tactile", engine="pybullet")
+    else:
+        train, held = split_streams(p, tmp_path / "wm", "tactile", engine="pybullet")
+        assert len(set(train.episode)) == odd["train"] and len(set(held.episode)) == odd["holdout"]
+    train, held = split_streams(p, tmp_path / "wm", "tactile", engine="mujoco")
+    assert len(set(train.episode)) + len(set(held.episode)) + sum(odd.values()) == 8
+    assert len(set(both[0].episode)) + len(set(both[1].episode)) == 8
 
 
 def test_split_survives_moving_the_data_root(tmp_path):
