@@ -3,7 +3,9 @@
 Times `--steps` optimisation steps per modality on synthetic moving-blob streams of the preset's sizes
 (the cost does not depend on the pixels), after 2 warm-up steps, and extrapolates the preset's
 pretraining wall time (tactile + RGB). If a finished pretraining run exists under
-data/<preset>/world_model_<modality>/, its recorded wall time is printed too.
+data/<preset>/world_model_<modality>/, its recorded wall time is printed too. The frozen-token
+latent forecaster (`dtlib.latent_forecast`) is timed the same way on random tokens of the encoder's
+grid and width.
 
     .venv/bin/python bench/world_model.py [--preset cpu] [--steps 10] [--threads 2]
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,6 +40,18 @@ def clips_per_second(preset, modality: str, steps: int) -> float:
     return steps * wm.batch_size / elapsed
 
 
+def forecaster_clips_per_second(preset, modality: str, steps: int) -> float:
+    from dtlib import latent_forecast as lf
+
+    wm, cfg = preset.world_model, preset.latent_forecast
+    model = build(preset, modality)
+    tokens = [torch.randn(4 * wm.clip_len, model.student.num_patches, model.dim) for _ in range(4)]
+    lf.fit(tokens, model.grid_hw, wm, replace(cfg, steps=2), progress=False)  # warm-up
+    t0 = time.perf_counter()
+    lf.fit(tokens, model.grid_hw, wm, replace(cfg, steps=steps), progress=False)
+    return steps * cfg.batch_size / (time.perf_counter() - t0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
@@ -59,6 +74,11 @@ def main() -> None:
         if ck.is_file():
             h = load_checkpoint(ck)["history"]
             print(f"recorded {modality} pretraining: {len(h)} steps in {h[-1]['wall_s']:.0f} s")
+    fc = {m: forecaster_clips_per_second(preset, m, args.steps) for m in ("tactile", "rgb")}
+    cfg = preset.latent_forecast
+    fc_total = sum(cfg.steps * cfg.batch_size / r for r in fc.values())
+    print(f"latent forecaster: tactile {fc['tactile']:.1f} / rgb {fc['rgb']:.1f} clips/s "
+          f"({cfg.batch_size} clips a step) -> {cfg.steps} steps each ≈ {fc_total:.0f} s")
     print(f"tactile_clips_per_s: {rates['tactile']:.2f}")
     print(f"rgb_clips_per_s: {rates['rgb']:.2f}")
     print(f"pretraining_wall_s_estimate: {total:.0f}")

@@ -11,6 +11,9 @@ the pretrained teacher and of the same network at initialisation, and the foreca
 
 `figures/05_recipe_study.csv` holds one row per recipe from such runs on this machine (two recipes at a
 time, one thread each; tactile; probe R² pretrained / random, forecast ratio = predicted ÷ copy error).
+Those rows were measured on the earlier split (64 MuJoCo episodes, probes on all held-out frames); the
+script now uses the current one (200 episodes of both engines, ridge probes on the MuJoCo episodes, with
+the episode-bootstrap interval of the gain), so new rows are not comparable with the old ones.
 
 Last lines `name: value`: per probe target `r2_<target>_pretrained` / `_random`, and `forecast_ratio_N<k>`
 (predicted ÷ copy error; below 1 the forecast beats copying).
@@ -26,7 +29,7 @@ from pathlib import Path
 import torch
 
 from dtlib.config import get_preset
-from dtlib.jepa_eval import eval_clips, forecast_curve, probe_table
+from dtlib.jepa_eval import eval_clips, forecast_curve, probe_gains, probe_table
 from dtlib.paths import data_dir
 from dtlib.world_model import CHECKPOINT, model_from_checkpoint, pretrain_streams, split_streams
 
@@ -54,6 +57,7 @@ RECIPES: dict[str, dict] = {
     "cpu_sg_skip": {"predictor_residual": True, "residual_source": "student_sg"},
     "cpu_sg_skip_norm_targets": {"predictor_residual": True, "residual_source": "student_sg", "norm_targets": True},
     "cpu_ema_end_0.999": {"ema_end": 0.999},
+    "cpu_spatial_mask": {"spatial_mask": True},
 }
 
 
@@ -79,12 +83,13 @@ def main() -> None:
         summary = pretrain_streams(preset, train, Path(tmp), args.modality, progress=True)
         enc = {"pretrained": model_from_checkpoint(Path(tmp) / CHECKPOINT),
                "random": model_from_checkpoint(Path(tmp) / "snapshot_000000.pt")}
-        table = probe_table(enc, train, held, max_frames=3000)
+        table = probe_table(enc, *split_streams(preset, run, args.modality, engine="mujoco"), max_frames=3000,
+                            reference="random")  # probes on MuJoCo episodes, as notebook 05
         curve = forecast_curve(enc["pretrained"], eval_clips(held, preset.world_model.clip_len, 256),
                                range(1, preset.world_model.horizon_max + 1))
     r2 = table[table.metric == "r2"].pivot_table(index="target", columns="encoder", values="value")
     print(f"recipe {args.recipe}: {RECIPES[args.recipe]}; pretraining {summary['wall_s']:.0f} s")
-    print(r2.round(3).to_string())
+    print(probe_gains(table).round(3).to_string())
     print(curve[["horizon", "pred_error", "copy_error", "pred_better_fraction"]].round(4).to_string())
     for target, row in r2.iterrows():
         print(f"r2_{target}_pretrained: {row['pretrained']:.4f}")
