@@ -114,7 +114,7 @@ fig.savefig(FIG / "05_training.png", dpi=120)
 # through the context frames.
 
 # %%
-streams = {m: split_streams(preset, out[m], m) for m in out}
+streams = {m: split_streams(preset, out[m], m) for m in out}  # both engines: forecasting, the frozen forecaster
 models = {m: load_encoder(out[m] / CHECKPOINT) for m in out}
 clips = {m: eval_clips(streams[m][1], wm.clip_len, max_clips=256) for m in out}
 pick = most_changing_clip(models["tactile"], clips["tactile"], wm.horizon_max)
@@ -138,14 +138,20 @@ fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
 # episode bootstrap: held-out episodes are resampled with replacement and the 90 % interval of
 # R²(pretrained) − R²(random) must exclude 0. Episodes, not frames, are the unit: the in-hand offset is
 # nearly constant within one, so its probe has only as many independent test points as episodes.
+#
+# The probes are fitted and scored on the **MuJoCo** episodes of the split only (pretraining saw both
+# engines). PyBullet's contact model relates the same images to other indentation and shear labels, and a
+# single linear map across the two engines mixes both relations: with the probe fitted on both engines,
+# the held-out MuJoCo depth R² of the pretrained encoder fell from 0.99 to 0.90 in our runs.
 
 # %%
+probe_streams = {m: split_streams(preset, out[m], m, engine="mujoco") for m in out}
 initial = {m: model_from_checkpoint(out[m] / "snapshot_000000.pt") for m in out}  # the same nets at step 0
 attentive = AttentiveProbeConfig(steps=600 if PRESET != "smoke" else 5)
 tables = []
 for m in out:
     encoders = {"pretrained": models[m], "random": initial[m]}
-    tables.append(probe_table(encoders, *streams[m], max_frames=3000 if PRESET != "smoke" else 200,
+    tables.append(probe_table(encoders, *probe_streams[m], max_frames=3000 if PRESET != "smoke" else 200,
                               probes=("ridge", "attentive"), reference="random", attentive=attentive))
 probes = pd.concat(tables, ignore_index=True)
 probes[["target", "encoder", "metric", "value", "probe", "n_train", "n_test"]].to_csv(FIG / "05_probes.csv",
@@ -164,7 +170,7 @@ gains.round(3)
 # (what changes with contact) rather than across patches (the static gel).
 
 # %%
-pixels = probe_table({"pixels": lambda f: pixel_features(f, models["tactile"].grid_hw)}, *streams["tactile"],
+pixels = probe_table({"pixels": lambda f: pixel_features(f, models["tactile"].grid_hw)}, *probe_streams["tactile"],
                      max_frames=3000 if PRESET != "smoke" else 200)
 pixels[["target", "encoder", "metric", "value"]].to_csv(FIG / "05_probes_pixels.csv", index=False)
 drift = pd.DataFrame({m: representation_drift(models[m], initial[m], sample_frames(streams[m][1], max_frames=600))
@@ -232,24 +238,27 @@ err_copy = np.abs(ex["copy"].astype(float) - ex["truth"]).mean()
 print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy baseline {err_copy:.1f})")
 
 # %% [markdown]
-# The numbers above are what this run measured. On the cpu preset (1200 steps a modality, 48 training
-# episodes; 379 s of pretraining for both modalities on 2 cores) we saw:
+# The numbers above are what this run measured. On the cpu preset (1200 steps a modality, 200 episodes of
+# both engines read, 150 for training; 317 s of pretraining for both modalities on 2 cores) we saw:
 #
-# * **Probes.** The pretrained tactile encoder beats its random initialisation on contact position
-#   (R² 0.969 vs 0.953, 1.5× less unexplained variance) and indentation depth (0.979 vs 0.938, 3×). It
-#   gains little on slip direction (0.809 vs 0.802) and nothing on the in-hand offset (0.322 vs 0.331);
-#   raw pixels (0.346) do best there. The RGB encoder gains on object position (0.816 vs 0.735) and gripper
-#   pose (0.954 vs 0.919). Against pixels, the encoder adds most where the target is not a linear function
-#   of the image (slip 0.81 vs 0.56, depth 0.98 vs 0.93).
-# * **Forecasting.** ẑ(t+N) beats "nothing changes" at N = 2 and 3 (tactile 8 % and 10 % lower error,
-#   RGB 5 % and 10 %), but **not at N = 1**, two control steps ahead: it is 8 % worse there (RGB 32 %).
-#   The predictor maps the student's tokens into the teacher's space; when the true change is small, the
-#   error of that mapping is larger than the change.
-# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`). Our first recipe
-#   (raw frames, identity skip) forecast better than copying at every N but left the encoder where it
-#   started: probes were within 0.01 R² of random init, and linear CKA with the initialisation was 0.996.
-#   No recipe we tried gave both clearly better probes and a forecast that beats copying at N = 1.
+# * **Probes** (ridge; MuJoCo held-out episodes; 90 % episode-bootstrap interval of the R² gain). Clear
+#   gains over random init on contact position (0.960 vs 0.951, interval +0.006…+0.014), indentation depth
+#   (0.986 vs 0.958, 2.9× less unexplained variance), the in-hand offset (0.552 vs 0.509, +0.023…+0.067;
+#   raw pixels 0.535) and the RGB object position (0.894 vs 0.855). **No clear gain** on slip direction
+#   (0.877 vs 0.871, −0.001…+0.014) or the gripper pose (0.947 vs 0.938, −0.027…+0.042).
+# * **Attentive probes** read more from both encoders but shrink the gaps; on slip direction the random
+#   ViT is *better* (0.933 vs 0.883): pretraining on the difference image keeps the contact patch and
+#   loses some of the fine marker displacement that encodes shear.
+# * **Forecasting.** The frozen-token forecaster beats "nothing changes" at every N, for both modalities
+#   (tactile 8 %, 12 %, 10 % lower error at N = 1, 2, 3; RGB 12 %, 15 %, 13 %). The pretraining predictor
+#   beats copying at N = 2 and 3 and, for tactile, barely at N = 1 (2 %); for RGB it is 3 % worse at N = 1.
+#   Its error includes mapping the student's tokens into the teacher's space, which the frozen
+#   forecaster does not have to do.
+# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`, measured on the
+#   earlier 64-episode MuJoCo split). Our first recipe (raw frames, identity skip) forecast better than
+#   copying at every N but left the encoder where it started: probes were within 0.01 R² of random init,
+#   and linear CKA with the initialisation was 0.996.
 #
 # The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
-# geometry beyond a random ViT, but not the in-hand state, and at cpu scale it does not yet forecast the
-# next frame better than copying it.
+# geometry and some of the in-hand state beyond a random ViT, and its latents are predictable beyond
+# copying; it has not learned slip better than a random ViT.
