@@ -10,10 +10,11 @@ the pretrained teacher and of the same network at initialisation, and the foreca
     .venv/bin/python bench/world_model_recipes.py --recipe v1 [--modality tactile] [--threads 1]
 
 `figures/05_recipe_study.csv` holds one row per recipe from such runs on this machine (two recipes at a
-time, one thread each; tactile; probe R² pretrained / random, forecast ratio = predicted ÷ copy error).
-Those rows were measured on the earlier split (64 MuJoCo episodes, probes on all held-out frames); the
-script now uses the current one (200 episodes of both engines, ridge probes on the MuJoCo episodes, with
-the episode-bootstrap interval of the gain), so new rows are not comparable with the old ones.
+time, one thread each; tactile; probe R² pretrained / random, forecast ratio = predicted ÷ copy error; the
+`split` column says which split). Most rows were measured on the earlier split (64 MuJoCo episodes,
+probes on all held-out frames); the script now uses the current one (200 episodes of both engines,
+ridge probes on the MuJoCo episodes, with the episode-bootstrap interval of the gain), and rows of the
+two splits are not comparable.
 
 Last lines `name: value`: per probe target `r2_<target>_pretrained` / `_random`, and `forecast_ratio_N<k>`
 (predicted ÷ copy error; below 1 the forecast beats copying).

@@ -254,10 +254,12 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 #   beats copying at N = 2 and 3 and, for tactile, barely at N = 1 (2 %); for RGB it is 3 % worse at N = 1.
 #   Its error includes mapping the student's tokens into the teacher's space, which the frozen
 #   forecaster does not have to do.
-# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`, measured on the
+# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`; most rows on the
 #   earlier 64-episode MuJoCo split). Our first recipe (raw frames, identity skip) forecast better than
 #   copying at every N but left the encoder where it started: probes were within 0.01 R² of random init,
-#   and linear CKA with the initialisation was 0.996.
+#   and linear CKA with the initialisation was 0.996. On the current split, V-JEPA's spatial block masks
+#   raised contact position to 0.973 but left slip where it was (0.876) and made the pretraining
+#   predictor 35 % worse than copying at N = 1.
 #
 # The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
 # geometry and some of the in-hand state beyond a random ViT, and its latents are predictable beyond
