@@ -20,12 +20,13 @@ z(t) exactly; training on the training episodes moves it away only where that lo
 `dtlib.jepa_eval.forecast_curve(..., forecaster=...)` measures on held-out episodes whether it did.
 Teacher tokens of the training streams are computed once and cached, so a step costs only the
 predictor. The fitted forecaster is written atomically to `latent_forecaster.pt` beside the world
-model's checkpoint; a file of another recipe (world model, encoder step or `LatentForecastConfig`) is
-refit rather than reused.
+model's checkpoint; a file of another recipe (encoder weights, world-model recipe or
+`LatentForecastConfig`) is refit rather than reused.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import asdict
@@ -125,10 +126,19 @@ def fit(tokens: list[torch.Tensor], grid_hw: tuple[int, int], wm: WorldModelConf
     return net.eval(), history
 
 
-def _recipe(model: WorldModel, preset: Preset, encoder_step: int) -> dict:
+def encoder_digest(model: WorldModel) -> str:
+    """SHA-256 of the frozen teacher's weights and buffers: which encoder a forecaster was fitted on."""
+    h = hashlib.sha256()
+    for name, t in sorted(model.teacher.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _recipe(model: WorldModel, preset: Preset) -> dict:
     norm = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples → lists, as stored)
     return {"modality": model.modality, "world_model": norm(asdict(preset.world_model)),
-            "latent_forecast": norm(asdict(preset.latent_forecast)), "encoder_step": int(encoder_step)}
+            "latent_forecast": norm(asdict(preset.latent_forecast)), "encoder": encoder_digest(model)}
 
 
 def load_forecaster(path: Path) -> LatentForecaster:
@@ -136,35 +146,32 @@ def load_forecaster(path: Path) -> LatentForecaster:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"forecaster file {path} does not exist: run fit_latent_forecaster first")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    return _from_state(torch.load(path, map_location="cpu", weights_only=False))
+
+
+def _from_state(ck: dict) -> LatentForecaster:
     wm = WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["recipe"]["world_model"].items()})
     net = LatentForecaster(ck["dim"], tuple(ck["grid_hw"]), wm)
     net.load_state_dict(ck["state"])
     return net.eval()
 
 
-def fit_latent_forecaster(model: WorldModel, train: Streams, preset: Preset, out: Path, encoder_step: int,
+def fit_latent_forecaster(model: WorldModel, train: Streams, preset: Preset, out: Path,
                           progress: bool = True) -> tuple[LatentForecaster, list[dict]]:
     """Fit (or load, when `out/latent_forecaster.pt` holds the same recipe) the forecaster of a frozen run.
 
-    `model` is the finished world model, `train` its training streams (`split_streams(...)[0]`) and
-    `encoder_step` the checkpoint step it was taken at (so a longer pretraining refits the forecaster).
+    `model` is the finished world model and `train` its training streams (`split_streams(...)[0]`). The
+    file is reused only for the same encoder weights (`encoder_digest`), world-model recipe and
+    `LatentForecastConfig`; anything else (a longer or repeated pretraining included) refits it.
     """
     path = Path(out) / FORECASTER
-    recipe = _recipe(model, preset, encoder_step)
+    recipe = _recipe(model, preset)
     if path.is_file():
         ck = torch.load(path, map_location="cpu", weights_only=False)
         if ck.get("recipe") == recipe:
-            return load_forecaster(path), ck["history"]
+            return _from_state(ck), ck["history"]
     tokens = stream_tokens(model, train)
     net, history = fit(tokens, model.grid_hw, preset.world_model, preset.latent_forecast, progress=progress)
     save_atomic({"state": net.state_dict(), "dim": model.dim, "grid_hw": list(model.grid_hw), "recipe": recipe,
                  "history": history}, path)
     return net, history
-
-
-def forecast_tokens(net: LatentForecaster, z: torch.Tensor, horizon: int) -> torch.Tensor:
-    """ẑ of the last `horizon` frames from teacher tokens z (B, T·n, D) or (B, T, n, D) → (B, horizon·n, D)."""
-    if z.ndim == 3:
-        z = z.reshape(z.shape[0], net.clip_len, -1, z.shape[-1])
-    return net(z, horizon)

@@ -624,8 +624,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if h and not args.skip_forecaster:  # the frozen-token forecaster of notebook 05 (`dtlib.latent_forecast`)
         from dtlib.latent_forecast import FORECASTER, fit_latent_forecaster
 
-        fit_latent_forecaster(summary["model"], split_streams(preset, out, args.modality)[0], preset, out,
-                              h[-1]["step"])
+        fit_latent_forecaster(summary["model"], split_streams(preset, out, args.modality)[0], preset, out)
         print(f"latent forecaster: {out / FORECASTER}")
     return 0
 

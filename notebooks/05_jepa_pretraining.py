@@ -194,8 +194,7 @@ drift.round(3)
 # (`preset.latent_forecast`, teacher tokens cached), and judged here on held-out ones.
 
 # %%
-forecasters = {m: fit_latent_forecaster(models[m], streams[m][0], preset, out[m],
-                                        summaries[m]["history"][-1]["step"])[0] for m in out}
+forecasters = {m: fit_latent_forecaster(models[m], streams[m][0], preset, out[m])[0] for m in out}
 horizons = range(1, wm.horizon_max + 1)  # the N pretraining trained on
 curves = {m: pd.concat([forecast_curve(models[m], clips[m], horizons).assign(predictor="pretraining"),
                         forecast_curve(models[m], clips[m], horizons, forecaster=forecasters[m]).assign(

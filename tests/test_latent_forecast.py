@@ -87,15 +87,19 @@ def test_fitted_forecaster_is_reused_only_for_the_same_recipe(tmp_path, monkeypa
     eps = [synthetic_episode(24, preset.sim.tactile_hw, preset.sim.image_hw, seed=i) for i in range(2)]
     kw = encoder_kwargs(preset.model, preset.world_model, "tactile")
     streams = streams_from_arrays(eps, "tactile", kw["image_hw"], preset.world_model.clip_stride)
-    net, history = lf.fit_latent_forecaster(model, streams, preset, tmp_path, encoder_step=3, progress=False)
+    net, history = lf.fit_latent_forecaster(model, streams, preset, tmp_path, progress=False)
     assert (tmp_path / lf.FORECASTER).is_file() and len(history) == 3
     assert not list(tmp_path.glob("*.tmp*"))
     calls = []
     real_fit = lf.fit
     monkeypatch.setattr(lf, "fit", lambda *a, **k: calls.append(1) or real_fit(*a, **k))
-    again, _ = lf.fit_latent_forecaster(model, streams, preset, tmp_path, encoder_step=3, progress=False)
+    again, _ = lf.fit_latent_forecaster(model, streams, preset, tmp_path, progress=False)
     assert calls == []
     for a, b in zip(net.state_dict().values(), again.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
-    lf.fit_latent_forecaster(model, streams, preset, tmp_path, encoder_step=4, progress=False)  # longer run
+    other = build(preset, "tactile", seed=1).eval()  # the same recipe, other encoder weights
+    lf.fit_latent_forecaster(other, streams, preset, tmp_path, progress=False)
     assert calls == [1]
+    longer = replace(preset, latent_forecast=replace(preset.latent_forecast, steps=4))
+    lf.fit_latent_forecaster(other, streams, longer, tmp_path, progress=False)
+    assert calls == [1, 1]
