@@ -34,9 +34,10 @@ from dtlib.jepa_eval import eval_clips, forecast_curve, probe_gains, probe_table
 from dtlib.paths import data_dir
 from dtlib.world_model import CHECKPOINT, model_from_checkpoint, pretrain_streams, split_streams
 
+SLOW_EMA = dict(ema_start=0.996, ema_end=1.0)  # the EMA of every recipe measured before cpu_fast_ema
 # the cpu recipe until this study (raw frames, identity skip from the student's last context token)
 V1 = dict(predictor_dim=64, predictor_depth=2, lr=3e-4, predictor_residual=True, mask_tokens="learned",
-          input_reference="none")
+          input_reference="none", **SLOW_EMA)
 DIFF = dict(input_reference="no_contact", predictor_residual=False, lr=1e-3)  # difference input, no skip
 RECIPES: dict[str, dict] = {
     "v1": V1,
@@ -54,11 +55,15 @@ RECIPES: dict[str, dict] = {
     "diff_no_skip": {**V1, **DIFF},
     "diff_no_skip_last_context": {**V1, **DIFF, "mask_tokens": "last_context"},
     "diff_no_skip_wide": {**V1, **DIFF, "predictor_dim": 128, "predictor_depth": 3},
-    "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens
-    "cpu_sg_skip": {"predictor_residual": True, "residual_source": "student_sg"},
-    "cpu_sg_skip_norm_targets": {"predictor_residual": True, "residual_source": "student_sg", "norm_targets": True},
-    "cpu_ema_end_0.999": {"ema_end": 0.999},
-    "cpu_spatial_mask": {"spatial_mask": True},
+    "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens + cpu_fast_ema
+    "cpu_sg_skip": {**SLOW_EMA, "predictor_residual": True, "residual_source": "student_sg"},
+    "cpu_sg_skip_norm_targets": {**SLOW_EMA, "predictor_residual": True, "residual_source": "student_sg",
+                                 "norm_targets": True},
+    "cpu_ema_end_0.999": {**SLOW_EMA, "ema_end": 0.999},
+    "cpu_spatial_mask": {**SLOW_EMA, "spatial_mask": True},
+    "cpu_norm_targets": {**SLOW_EMA, "norm_targets": True},
+    "cpu_fast_ema": {"ema_start": 0.99, "ema_end": 0.999},  # adopted: now the cpu preset's EMA
+    "cpu_ema_0.996_1.0": SLOW_EMA,  # the cpu preset before cpu_fast_ema
 }
 
 

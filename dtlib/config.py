@@ -105,8 +105,8 @@ class WorldModelConfig:
     horizon_max: int = 3  # N_max: masked future frames drawn from {1..N_max}
     predictor_dim: int = 128  # narrow predictor width
     predictor_depth: int = 3  # predictor transformer blocks
-    ema_start: float = 0.996  # EMA momentum at the first step
-    ema_end: float = 1.0  # EMA momentum at the last step
+    ema_start: float = 0.99  # EMA momentum at the first step (cpu: faster than V-JEPA, recipe study)
+    ema_end: float = 0.999  # EMA momentum at the last step
     lr: float = 1e-3  # AdamW learning rate
     batch_size: int = 8  # clips per step
     steps: int = 1200  # pretraining steps per modality
@@ -209,6 +209,7 @@ def _paper() -> Preset:
         world_model=WorldModelConfig(clip_len=16, clip_stride=2, horizon_max=8, predictor_dim=384,
                                      predictor_depth=12, predictor_heads=12, predictor_residual=False,
                                      lr=3e-4, mask_tokens="learned", input_reference="none",
+                                     ema_start=0.996, ema_end=1.0,
                                      batch_size=32,
                                      steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
                                      warmup_steps=2000, log_every=100, snapshots=8,

@@ -31,7 +31,7 @@ PRESET = "cpu"
 # * the loss is the squared L2 over the masked indices only (App. D.2):
 #   $\mathcal{L} = \sum_{t\in M}\lVert z_{teacher}(t) - \hat z_{student}(t)\rVert_2^2$ (we average over $M$).
 #
-# Three choices of ours, each measured (recipe study below and `bench/world_model_recipes.py`):
+# Four choices of ours, each measured (recipe study below and `bench/world_model_recipes.py`):
 #
 # * **Difference input** (`input_reference="no_contact"`, tactile only): the encoder sees the frame minus
 #   the simulated sensor's no-contact frame, standardised per channel on the training frames — the
@@ -45,6 +45,8 @@ PRESET = "cpu"
 # * **last-context mask tokens** (`mask_tokens="last_context"`): each hidden patch's mask token also carries
 #   that patch's token from the last context frame, so "nothing changes" is easy to express without
 #   an identity path into the loss; the predictor is 128 wide and 3 blocks deep (V-JEPA's is 384 × 12).
+# * **A faster teacher** (`ema_start=0.99`, `ema_end=0.999`; V-JEPA's rises to 1): at 1200 steps the
+#   slower EMA left the teacher too close to its initialisation (in-hand probe 0.552 vs 0.589, same split).
 #
 # One reading had to be chosen: our encoder attends **within a frame** (`encoder_scope="frame"`), so the
 # frozen encoder is exactly the per-image map $W_\phi(I_\tau)$ that Stage 2 calls on one tactile image, and
@@ -238,28 +240,29 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 
 # %% [markdown]
 # The numbers above are what this run measured. On the cpu preset (1200 steps a modality, 200 episodes of
-# both engines read, 150 for training; 317 s of pretraining for both modalities on 2 cores) we saw:
+# both engines read, 150 for training; 302 s of pretraining for both modalities on 2 cores) we saw:
 #
 # * **Probes** (ridge; MuJoCo held-out episodes; 90 % episode-bootstrap interval of the R² gain). Clear
-#   gains over random init on contact position (0.960 vs 0.951, interval +0.006…+0.014), indentation depth
-#   (0.986 vs 0.958, 2.9× less unexplained variance), the in-hand offset (0.552 vs 0.509, +0.023…+0.067;
-#   raw pixels 0.535) and the RGB object position (0.894 vs 0.855). **No clear gain** on slip direction
-#   (0.877 vs 0.871, −0.001…+0.014) or the gripper pose (0.947 vs 0.938, −0.027…+0.042).
-# * **Attentive probes** read more from both encoders but shrink the gaps; on slip direction the random
-#   ViT is *better* (0.933 vs 0.883): pretraining on the difference image keeps the contact patch and
-#   loses some of the fine marker displacement that encodes shear.
+#   gains over random init on contact position (0.966 vs 0.951, 1.4× less unexplained variance),
+#   indentation depth (0.988 vs 0.958, 3.5×), the in-hand offset (0.589 vs 0.509, 1.2×; raw pixels 0.535),
+#   the RGB object position (0.929 vs 0.855, 2×) and the gripper pose (0.964 vs 0.938, 1.7×). **No clear
+#   gain** on slip direction (0.878 vs 0.871, interval −0.002…+0.017).
+# * **Attentive probes** read more from the random network too and shrink the gaps: only contact position
+#   keeps a clear gain; slip direction is 0.934 vs 0.933. Pretraining on the difference image keeps the
+#   contact patch; it does not make the fine marker displacement that encodes shear easier to read.
 # * **Forecasting.** The frozen-token forecaster beats "nothing changes" at every N, for both modalities
-#   (tactile 8 %, 12 %, 10 % lower error at N = 1, 2, 3; RGB 12 %, 15 %, 13 %). The pretraining predictor
-#   beats copying at N = 2 and 3 and, for tactile, barely at N = 1 (2 %); for RGB it is 3 % worse at N = 1.
-#   Its error includes mapping the student's tokens into the teacher's space, which the frozen
-#   forecaster does not have to do.
-# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`; most rows on the
-#   earlier 64-episode MuJoCo split). Our first recipe (raw frames, identity skip) forecast better than
-#   copying at every N but left the encoder where it started: probes were within 0.01 R² of random init,
-#   and linear CKA with the initialisation was 0.996. On the current split, V-JEPA's spatial block masks
-#   raised contact position to 0.973 but left slip where it was (0.876) and made the pretraining
-#   predictor 35 % worse than copying at N = 1.
+#   (tactile 8 %, 12 %, 11 % lower error at N = 1, 2, 3; RGB 10 %, 13 %, 12 %). The pretraining predictor
+#   beats copying at N = 2 and 3, ties with it one tactile frame ahead (9.561 vs 9.558) and is 12 % worse
+#   one RGB frame ahead. Its error includes mapping the student's tokens into the teacher's space, which
+#   the frozen forecaster does not have to do.
+# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`; the `split` column
+#   says which episodes). Our first recipe (raw frames, identity skip) forecast better than copying at
+#   every N but left the encoder where it started: probes were within 0.01 R² of random init, and linear
+#   CKA with the initialisation was 0.996 (now 0.738). On the current split, the faster EMA we adopted
+#   raised the in-hand probe from 0.552 to 0.589; spatial block masks raised contact position to 0.973
+#   but made the pretraining predictor 35 % worse than copying at N = 1; layer-normed targets changed
+#   nothing (the teacher's output is already layer-normed). None moved slip direction.
 #
 # The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
-# geometry and some of the in-hand state beyond a random ViT, and its latents are predictable beyond
+# geometry and part of the in-hand state beyond a random ViT, and its latents are predictable beyond
 # copying; it has not learned slip better than a random ViT.
