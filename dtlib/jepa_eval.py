@@ -82,7 +82,7 @@ def ridge_predict(params, x: np.ndarray) -> np.ndarray:
     return ((x - mu) / sd) @ w + b
 
 
-def ridge_probe(x_train, y_train, groups, x_test, y_test, alphas=ALPHAS, folds: int = 3) -> dict[str, float]:
+def ridge_probe(x_train, y_train, groups, x_test, y_test, alphas=ALPHAS, folds: int = 3) -> dict:
     """Fit ridge with α chosen by grouped k-fold CV (groups = episodes); R², RMSE and predictions on the test split."""
     y_train = np.asarray(y_train, float).reshape(len(y_train), -1)
     y_test = np.asarray(y_test, float).reshape(len(y_test), -1)
