@@ -32,7 +32,7 @@ import torch
 from dtlib.config import get_preset
 from dtlib.jepa_eval import eval_clips, forecast_curve, probe_gains, probe_table
 from dtlib.paths import data_dir
-from dtlib.world_model import CHECKPOINT, model_from_checkpoint, pretrain_streams, split_streams
+from dtlib.world_model import CHECKPOINT, engine_streams, model_from_checkpoint, pretrain_streams, split_streams
 
 SLOW_EMA = dict(ema_start=0.996, ema_end=1.0)  # the EMA of every recipe measured before cpu_fast_ema
 # the cpu recipe until this study (raw frames, identity skip from the student's last context token)
@@ -89,7 +89,7 @@ def main() -> None:
         summary = pretrain_streams(preset, train, Path(tmp), args.modality, progress=True)
         enc = {"pretrained": model_from_checkpoint(Path(tmp) / CHECKPOINT),
                "random": model_from_checkpoint(Path(tmp) / "snapshot_000000.pt")}
-        table = probe_table(enc, *split_streams(preset, run, args.modality, engine="mujoco"), max_frames=3000,
+        table = probe_table(enc, *engine_streams((train, held), run, "mujoco"), max_frames=3000,
                             reference="random")  # probes on MuJoCo episodes, as notebook 05
         curve = forecast_curve(enc["pretrained"], eval_clips(held, preset.world_model.clip_len, 256),
                                range(1, preset.world_model.horizon_max + 1))

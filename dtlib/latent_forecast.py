@@ -27,8 +27,6 @@ model's checkpoint; a file of another recipe (encoder weights, world-model recip
 from __future__ import annotations
 
 import hashlib
-import json
-import math
 from dataclasses import asdict
 from pathlib import Path
 
@@ -37,8 +35,17 @@ from torch import nn
 
 from dtlib.config import LatentForecastConfig, Preset, WorldModelConfig
 from dtlib.jepa_data import Streams
+from dtlib.jepa_eval import encode_frames
 from dtlib.jepa_masks import future_mask
-from dtlib.world_model import Predictor, WorldModel, save_atomic
+from dtlib.world_model import (
+    Predictor,
+    WorldModel,
+    adamw,
+    as_stored,
+    config_from_stored,
+    save_atomic,
+    warmup_cosine,
+)
 
 FORECASTER = "latent_forecaster.pt"
 
@@ -73,18 +80,8 @@ class LatentForecaster(nn.Module):
 @torch.no_grad()
 def stream_tokens(model: WorldModel, streams: Streams, batch: int = 64) -> list[torch.Tensor]:
     """Frozen teacher tokens of every frame of every stream: a list of (T_i, n, D) float32."""
-    from dtlib.jepa_eval import encode_frames
-
     model.eval()
     return [encode_frames(model, f, batch) for f in streams.frames]
-
-
-def _lr(step: int, cfg: LatentForecastConfig) -> float:
-    warm = max(1, cfg.steps // 20)
-    if step < warm:
-        return cfg.lr * (step + 1) / warm
-    frac = (step - warm) / max(1, cfg.steps - warm)
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
 def fit(tokens: list[torch.Tensor], grid_hw: tuple[int, int], wm: WorldModelConfig, cfg: LatentForecastConfig,
@@ -103,10 +100,7 @@ def fit(tokens: list[torch.Tensor], grid_hw: tuple[int, int], wm: WorldModelConf
         raise ValueError(f"tokens hold {n} patches per frame, grid_hw={tuple(grid_hw)} has {grid_hw[0] * grid_hw[1]}")
     torch.manual_seed(cfg.seed)
     net = LatentForecaster(d, grid_hw, wm)
-    decay = [p for p in net.parameters() if p.ndim >= 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": [p for p in net.parameters() if p.ndim < 2], "weight_decay": 0.0}],
-                            lr=cfg.lr)
+    opt = adamw(net.parameters(), cfg.lr, cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     history = []
     net.train()
@@ -117,7 +111,7 @@ def fit(tokens: list[torch.Tensor], grid_hw: tuple[int, int], wm: WorldModelConf
         true = clip[:, wm.clip_len - horizon:].reshape(cfg.batch_size, -1, d)
         loss = (net(clip, horizon) - true).pow(2).sum(-1).mean()
         for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg)
+            g["lr"] = warmup_cosine(step, cfg.lr, max(1, cfg.steps // 20), cfg.steps)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -136,9 +130,8 @@ def encoder_digest(model: WorldModel) -> str:
 
 
 def _recipe(model: WorldModel, preset: Preset) -> dict:
-    norm = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples → lists, as stored)
-    return {"modality": model.modality, "world_model": norm(asdict(preset.world_model)),
-            "latent_forecast": norm(asdict(preset.latent_forecast)), "encoder": encoder_digest(model)}
+    return {"modality": model.modality, "world_model": as_stored(asdict(preset.world_model)),
+            "latent_forecast": as_stored(asdict(preset.latent_forecast)), "encoder": encoder_digest(model)}
 
 
 def load_forecaster(path: Path) -> LatentForecaster:
@@ -150,8 +143,7 @@ def load_forecaster(path: Path) -> LatentForecaster:
 
 
 def _from_state(ck: dict) -> LatentForecaster:
-    wm = WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["recipe"]["world_model"].items()})
-    net = LatentForecaster(ck["dim"], tuple(ck["grid_hw"]), wm)
+    net = LatentForecaster(ck["dim"], tuple(ck["grid_hw"]), config_from_stored(ck["recipe"]["world_model"]))
     net.load_state_dict(ck["state"])
     return net.eval()
 

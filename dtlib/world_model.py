@@ -342,20 +342,28 @@ def ema_momentum(step: int, wm: WorldModelConfig) -> float:
     return wm.ema_start + (wm.ema_end - wm.ema_start) * frac
 
 
+def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
+    """Linear warm-up over `warmup` steps, then cosine decay to 10 % of `lr` at `steps`."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    frac = (step - warmup) / max(steps - warmup, 1)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0))))
+
+
 def learning_rate(step: int, wm: WorldModelConfig) -> float:
-    """Linear warm-up over `warmup_steps`, then cosine decay to 10 % of `lr`."""
-    if step < wm.warmup_steps:
-        return wm.lr * (step + 1) / wm.warmup_steps
-    frac = (step - wm.warmup_steps) / max(wm.steps - wm.warmup_steps, 1)
-    return wm.lr * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0))))
+    """Pretraining's schedule: `warmup_cosine` over `warmup_steps` and `steps`."""
+    return warmup_cosine(step, wm.lr, wm.warmup_steps, wm.steps)
+
+
+def adamw(params, lr: float, weight_decay: float) -> torch.optim.Optimizer:
+    """AdamW with weight decay on matrices only (biases, norms, embeddings of ndim < 2 undecayed)."""
+    params = [p for p in params if p.requires_grad]
+    return torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": weight_decay},
+                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=lr)
 
 
 def make_optimizer(model: WorldModel, wm: WorldModelConfig) -> torch.optim.Optimizer:
-    params = [p for p in [*model.student.parameters(), *model.predictor.parameters()] if p.requires_grad]
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
-    return torch.optim.AdamW([{"params": decay, "weight_decay": wm.weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}], lr=wm.lr)
+    return adamw([*model.student.parameters(), *model.predictor.parameters()], wm.lr, wm.weight_decay)
 
 
 def save_atomic(obj: dict, path: Path) -> None:
@@ -372,14 +380,23 @@ def _meta(model: WorldModel, preset: Preset) -> dict:
             "world_model": asdict(preset.world_model)}
 
 
+def as_stored(d: dict) -> dict:
+    """A config dict as a checkpoint holds it after a JSON round trip (tuples become lists)."""
+    return json.loads(json.dumps(d))
+
+
+def config_from_stored(d: dict) -> WorldModelConfig:
+    """The `WorldModelConfig` of a stored dict (lists back to tuples)."""
+    return WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
 def check_resumable(ck: dict, preset: Preset, modality: str, path: Path) -> None:
     """Raise ValueError when checkpoint `ck` (at `path`) was trained with another recipe than `preset`'s.
 
     Only `steps` may differ (extending a finished run is allowed); anything else would silently mix recipes.
     """
-    norm = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples → lists, as stored)
-    saved = {**norm(ck["meta"]["world_model"]), "modality": ck["meta"]["modality"]}
-    now = {**norm(asdict(preset.world_model)), "modality": modality}
+    saved = {**as_stored(ck["meta"]["world_model"]), "modality": ck["meta"]["modality"]}
+    now = {**as_stored(asdict(preset.world_model)), "modality": modality}
     diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
     if diff:
         fields = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" for k in diff)
@@ -401,9 +418,8 @@ def model_from_checkpoint(path: Path) -> WorldModel:
 
 def model_from_state(ck: dict) -> WorldModel:
     """Rebuild the world model of an already loaded checkpoint or snapshot (`load_checkpoint`)."""
-    wm = WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v
-                             for k, v in ck["meta"]["world_model"].items()})
-    model = WorldModel(ck["meta"]["encoder_kwargs"], wm, ck["meta"]["modality"])
+    model = WorldModel(ck["meta"]["encoder_kwargs"], config_from_stored(ck["meta"]["world_model"]),
+                       ck["meta"]["modality"])
     model.load_state_dict(ck["model"])
     return model.eval()
 
@@ -519,7 +535,7 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     MuJoCo + PyBullet at the paper's 80 : 20; `dtlib.jepa_data.episode_files`). The episode split
     (train / held-out for probes and forecasting) is seeded and stored in `out/split.json`; a checkpoint
     in `out` trained on another split is refused. The summary holds `history`, `wall_s`, `clips_per_s`,
-    `checkpoint`.
+    `checkpoint`, `model`, `split` and, when it trained, the `train_streams` it loaded.
     """
     from dtlib.jepa_data import episode_files, load_streams, pick_episodes, split_episodes
 
@@ -550,32 +566,55 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     kw = encoder_kwargs(preset.model, wm, modality)
     streams = load_streams([files[i] for i in train], modality, kw["image_hw"], wm.clip_stride)
     summary = pretrain_streams(preset, streams, out, modality, progress=progress, stop_at=stop_at)
-    summary["split"] = split
+    summary["split"], summary["train_streams"] = split, streams
     return summary
+
+
+def _read_split(out: Path) -> tuple[Path, dict, list[Path]]:
+    path = Path(out) / "split.json"
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist: run pretrain_from_dataset for {out} first")
+    split = json.loads(path.read_text())
+    return path, split, [Path(out) / f for f in split["files"]]  # relative to `out` (absolute stay absolute)
+
+
+def _engine_positions(out: Path, engine: str) -> dict[str, list[int]]:
+    """Per side of the split ("train", "holdout"), the positions of its episodes whose `engine` attribute
+    is `engine`; ValueError when a side has none."""
+    from dtlib.episode import open_episode
+
+    path, split, files = _read_split(out)
+
+    def of_engine(i: int) -> bool:
+        with open_episode(files[i]) as ep:
+            return ep.attrs.get("engine") == engine
+
+    pos = {k: [j for j, i in enumerate(split[k]) if of_engine(i)] for k in ("train", "holdout")}
+    if not pos["train"] or not pos["holdout"]:
+        raise ValueError(f"engine={engine!r}: {path} holds no {engine} episodes on both sides of the split")
+    return pos
 
 
 def split_streams(preset: Preset, out: Path, modality: str, engine: str | None = None) -> tuple[Streams, Streams]:
     """(train, held-out) streams of the episode split stored in `out/split.json` by a pretraining run;
     with `engine` ("mujoco" / "pybullet"), only that engine's episodes (their `engine` attribute)."""
-    from dtlib.episode import open_episode
     from dtlib.jepa_data import load_streams
 
-    path = Path(out) / "split.json"
-    if not path.is_file():
-        raise ValueError(f"{path} does not exist: run pretrain_from_dataset for {out} first")
-    split = json.loads(path.read_text())
-    files = [Path(out) / f for f in split["files"]]  # relative to `out` (absolute paths stay absolute)
+    _, split, files = _read_split(out)
     if engine is not None:
-        def of_engine(i: int) -> bool:
-            with open_episode(files[i]) as ep:
-                return ep.attrs.get("engine") == engine
-        split = {k: [i for i in split[k] if of_engine(i)] for k in ("train", "holdout")}
-        if not split["train"] or not split["holdout"]:
-            raise ValueError(f"engine={engine!r}: {path} holds no {engine} episodes on both sides of the split")
+        pos = _engine_positions(out, engine)
+        split = {k: [split[k][j] for j in pos[k]] for k in ("train", "holdout")}
     kw = encoder_kwargs(preset.model, preset.world_model, modality)
     load = lambda ids: load_streams([files[i] for i in ids], modality, kw["image_hw"],  # noqa: E731
                                     preset.world_model.clip_stride)
     return load(split["train"]), load(split["holdout"])
+
+
+def engine_streams(streams: tuple[Streams, Streams], out: Path, engine: str) -> tuple[Streams, Streams]:
+    """The `engine` episodes of already loaded `split_streams(preset, out, modality)` (no second read):
+    the same streams `split_streams(..., engine=engine)` loads."""
+    pos = _engine_positions(out, engine)
+    return streams[0].select(pos["train"]), streams[1].select(pos["holdout"])
 
 
 def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str = "tactile",
@@ -624,7 +663,10 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if h and not args.skip_forecaster:  # the frozen-token forecaster of notebook 05 (`dtlib.latent_forecast`)
         from dtlib.latent_forecast import FORECASTER, fit_latent_forecaster
 
-        fit_latent_forecaster(summary["model"], split_streams(preset, out, args.modality)[0], preset, out)
+        train = summary.get("train_streams")  # the streams pretraining read; a finished run reads them now
+        if train is None:
+            train = split_streams(preset, out, args.modality)[0]
+        fit_latent_forecaster(summary["model"], train, preset, out)
         print(f"latent forecaster: {out / FORECASTER}")
     return 0
 

@@ -79,7 +79,14 @@ from dtlib.jepa_masks import sample_mask
 from dtlib.jepa_plots import draw_mask, plot_forecast, plot_heatmaps, plot_predictions, plot_training
 from dtlib.latent_forecast import fit_latent_forecaster
 from dtlib.paths import data_dir, figures_dir
-from dtlib.world_model import CHECKPOINT, load_encoder, model_from_checkpoint, pretrain_from_dataset, split_streams
+from dtlib.world_model import (
+    CHECKPOINT,
+    engine_streams,
+    load_encoder,
+    model_from_checkpoint,
+    pretrain_from_dataset,
+    split_streams,
+)
 
 torch.set_num_threads(2)
 preset = get_preset(PRESET)
@@ -147,7 +154,7 @@ fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
 # the held-out MuJoCo depth R² of the pretrained encoder fell from 0.99 to 0.90 in our runs.
 
 # %%
-probe_streams = {m: split_streams(preset, out[m], m, engine="mujoco") for m in out}
+probe_streams = {m: engine_streams(streams[m], out[m], "mujoco") for m in out}
 initial = {m: model_from_checkpoint(out[m] / "snapshot_000000.pt") for m in out}  # the same nets at step 0
 attentive = AttentiveProbeConfig(steps=600 if PRESET != "smoke" else 5)
 tables = []

@@ -360,7 +360,7 @@ def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
 def test_split_streams_of_one_engine(tmp_path):
     import json
 
-    from dtlib.world_model import pretrain_from_dataset, split_streams
+    from dtlib.world_model import engine_streams, pretrain_from_dataset, split_streams
 
     write_synthetic_dataset(tmp_path / "data", n=8, engines=("mujoco", "pybullet"))  # ep0 mujoco, ep1 pybullet, …
     p = tiny_preset(steps=1, holdout_fraction=0.5)
@@ -377,6 +377,11 @@ def test_split_streams_of_one_engine(tmp_path):
     train, held = split_streams(p, tmp_path / "wm", "tactile", engine="mujoco")
     assert len(set(train.episode)) + len(set(held.episode)) + sum(odd.values()) == 8
     assert len(set(both[0].episode)) + len(set(both[1].episode)) == 8
+    picked = engine_streams(both, tmp_path / "wm", "mujoco")  # the same streams, without a second read
+    for a, b in zip((train, held), picked, strict=True):
+        assert a.view == b.view and len(a.frames) == len(b.frames)
+        for fa, fb in zip(a.frames, b.frames, strict=True):
+            np.testing.assert_array_equal(fa, fb)
 
 
 def test_split_survives_moving_the_data_root(tmp_path):
