@@ -64,6 +64,8 @@ RECIPES: dict[str, dict] = {
     "cpu_norm_targets": {**SLOW_EMA, "norm_targets": True},
     "cpu_fast_ema": {"ema_start": 0.99, "ema_end": 0.999},  # adopted: now the cpu preset's EMA
     "cpu_ema_0.996_1.0": SLOW_EMA,  # the cpu preset before cpu_fast_ema
+    "cpu_steps_2400": {"steps": 2400},  # twice the pretraining compute
+    "cpu_fast_ema_spatial_mask": {"spatial_mask": True},
 }
 
 

@@ -7,7 +7,8 @@
   architecture at random initialisation is the reference the pretrained encoder must beat; an
   episode-bootstrap interval of the R² gain (`probe_gains`) says whether it beat it by more than the
   choice of held-out episodes explains. `pixel_features` (each patch's mean colour, no encoder at all)
-  shows what the probe reads off the pixels alone.
+  shows what the probe reads off the pixels alone. `dtlib.finetune_probe` (probe "finetune") trains the
+  encoder itself with the head: not a frozen probe, but the ceiling of the architecture on the data.
   Per-finger targets (contact position, indentation depth, slip direction) use one finger's frame;
   per-step targets (in-hand offset; RGB: object position, gripper pose) concatenate both views.
 * Drift from initialisation: linear CKA (Kornblith et al. 2019) between the pretrained and the
@@ -33,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from dtlib.attentive_probe import AttentiveProbeConfig, attentive_probe, episode_bootstrap_gain
+from dtlib.finetune_probe import FinetuneProbeConfig, finetune_probe
 from dtlib.jepa_data import RGB_TARGETS, TACTILE_TARGETS, Streams
 from dtlib.jepa_masks import future_mask
 from dtlib.world_model import WorldModel, model_from_checkpoint
@@ -51,12 +53,17 @@ def encode_frames(model: WorldModel, frames: np.ndarray, batch: int = 64) -> tor
     return torch.cat(out) if out else torch.zeros(0, model.student.num_patches, model.dim)
 
 
-def pooled_features(tokens: torch.Tensor, grid_hw: tuple[int, int], pool: tuple[int, int] = (2, 2)) -> np.ndarray:
-    """(M, n, D) tokens → (M, D·(1 + pool_h·pool_w)) features: patch mean + coarse grid average."""
+def pool_tokens(tokens: torch.Tensor, grid_hw: tuple[int, int], pool: tuple[int, int] = (2, 2)) -> torch.Tensor:
+    """(M, n, D) tokens → (M, D·(1 + pool_h·pool_w)): patch mean + coarse grid average (differentiable)."""
     m, n, d = tokens.shape
     grid = tokens.reshape(m, *grid_hw, d).permute(0, 3, 1, 2)
     coarse = F.adaptive_avg_pool2d(grid, (min(pool[0], grid_hw[0]), min(pool[1], grid_hw[1])))
-    return torch.cat([tokens.mean(1), coarse.flatten(1)], dim=1).double().numpy()
+    return torch.cat([tokens.mean(1), coarse.flatten(1)], dim=1)
+
+
+def pooled_features(tokens: torch.Tensor, grid_hw: tuple[int, int], pool: tuple[int, int] = (2, 2)) -> np.ndarray:
+    """`pool_tokens` as float64 numpy: the ridge probe's features."""
+    return pool_tokens(tokens, grid_hw, pool).double().numpy()
 
 
 def r2_score(y: np.ndarray, pred: np.ndarray) -> float:
@@ -129,16 +136,20 @@ def pixel_features(frames: np.ndarray, grid_hw: tuple[int, int] = (6, 8)) -> np.
 Featurizer = WorldModel | Callable[[np.ndarray], np.ndarray]
 
 
-def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000, tokens: bool = False) -> dict:
+def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000, tokens: bool = False,
+                  frames: bool = False) -> dict:
     """Features and labels of an evenly spaced subset of `streams` (for `probe_table`).
 
     `model` is a world model (frozen teacher tokens → `pooled_features`) or any function of uint8
     frames (M, H, W, 3) → features (M, k), e.g. `pixel_features`. With `tokens`, a world model's
-    patch tokens (M, n, D) are kept too (for `dtlib.attentive_probe`).
+    patch tokens (M, n, D) are kept too (for `dtlib.attentive_probe`); with `frames`, the uint8 frames
+    (for `dtlib.finetune_probe`).
     """
     idx = _subsample(streams, max_frames)
     out = {"idx": idx, "episode": list(streams.episode), "view": list(streams.view),
            "labels": {k: [v[i] for v, i in zip(vals, idx, strict=True)] for k, vals in streams.labels.items()}}
+    if frames:
+        out["frames"] = [f[i] for f, i in zip(streams.frames, idx, strict=True)]
     if isinstance(model, WorldModel):
         toks = [encode_frames(model, f[i]) for f, i in zip(streams.frames, idx, strict=True)]
         out["feats"] = [pooled_features(t, model.grid_hw) for t in toks]
@@ -150,12 +161,14 @@ def probe_dataset(model: Featurizer, streams: Streams, max_frames: int = 2000, t
 
 
 def _design(ds: dict, target: str, key: str = "feats") -> tuple:
-    """(x, y, episode) rows of `target`: x from `ds[key]` — pooled features (rows, k), or with
-    key="tokens" patch tokens (rows, views, n, D); per-step targets join the views of an episode."""
+    """(x, y, episode) rows of `target`: x from `ds[key]` — pooled features (rows, k), with
+    key="tokens" patch tokens (rows, views, n, D), with key="frames" uint8 frames (rows, views, h, w, 3);
+    per-step targets join the views of an episode."""
     xs, ys, gs = [], [], []
+    stacked = key in ("tokens", "frames")
     if target in PER_VIEW_TARGETS:
         for f, y, e in zip(ds[key], ds["labels"][target], ds["episode"], strict=True):
-            xs.append(f[:, None] if key == "tokens" else f)
+            xs.append(f[:, None] if stacked else f)
             ys.append(y)
             gs.append(np.full(len(f), e))
     else:  # one row per step: concatenate the views of the episode
@@ -165,7 +178,8 @@ def _design(ds: dict, target: str, key: str = "feats") -> tuple:
         for e, ss in by_ep.items():
             ss = sorted(ss, key=lambda s: ds["view"][s])
             views = [ds[key][s] for s in ss]
-            xs.append(torch.stack(views, 1) if key == "tokens" else np.concatenate(views, axis=1))
+            xs.append(torch.stack(views, 1) if key == "tokens" else np.stack(views, 1) if key == "frames"
+                      else np.concatenate(views, axis=1))
             ys.append(ds["labels"][target][ss[0]])
             gs.append(np.full(len(xs[-1]), e))
     x = torch.cat(xs) if key == "tokens" else np.concatenate(xs)
@@ -175,19 +189,22 @@ def _design(ds: dict, target: str, key: str = "feats") -> tuple:
     return x[torch.from_numpy(ok)] if key == "tokens" else x[ok], y[ok], g[ok]
 
 
-PROBES = ("ridge", "attentive")
+PROBES = ("ridge", "attentive", "finetune")
 
 
 def probe_table(encoders: dict[str, Featurizer], train: Streams, test: Streams,
                 targets: tuple[str, ...] | None = None, max_frames: int = 2000,
                 probes: tuple[str, ...] = ("ridge",), reference: str | None = None,
-                attentive: AttentiveProbeConfig | None = None) -> pd.DataFrame:
+                attentive: AttentiveProbeConfig | None = None,
+                finetune: FinetuneProbeConfig | None = None) -> pd.DataFrame:
     """Rows (target, encoder, metric, value, probe, n_train, n_test) for each encoder, target and probe kind.
 
-    `probes` ⊆ ("ridge", "attentive"); the attentive probe (`dtlib.attentive_probe`) needs patch tokens,
-    so it runs for world models only. With `reference` (an encoder name, e.g. "random"), every other
-    encoder also gets rows `r2_gain_lo` / `r2_gain_hi`: the 90 % episode-bootstrap interval of its R²
-    minus the reference's on the same held-out rows (`episode_bootstrap_gain`).
+    `probes` ⊆ ("ridge", "attentive", "finetune"); the attentive probe (`dtlib.attentive_probe`) needs
+    patch tokens and the fine-tuned one (`dtlib.finetune_probe`, not frozen: it trains a copy of the
+    encoder) needs the network, so both run for world models only. With `reference` (an encoder name,
+    e.g. "random"), every other encoder also gets rows `r2_gain_lo` / `r2_gain_hi`: the 90 %
+    episode-bootstrap interval of its R² minus the reference's on the same held-out rows
+    (`episode_bootstrap_gain`).
     """
     bad = set(probes) - set(PROBES)
     if bad or not probes:
@@ -198,9 +215,10 @@ def probe_table(encoders: dict[str, Featurizer], train: Streams, test: Streams,
         targets = TACTILE_TARGETS if train.modality == "tactile" else RGB_TARGETS
     rows, preds = [], {}
     for name, model in encoders.items():
-        keep = "attentive" in probes and isinstance(model, WorldModel)
-        tr = probe_dataset(model, train, max_frames, tokens=keep)
-        te = probe_dataset(model, test, max_frames // 2, tokens=keep)
+        net = isinstance(model, WorldModel)
+        keep, tune = net and "attentive" in probes, net and "finetune" in probes
+        tr = probe_dataset(model, train, max_frames, tokens=keep, frames=tune)
+        te = probe_dataset(model, test, max_frames // 2, tokens=keep, frames=tune)
         for target in targets:
             xtr, ytr, gtr = _design(tr, target)
             xte, yte, gte = _design(te, target)
@@ -209,9 +227,12 @@ def probe_table(encoders: dict[str, Featurizer], train: Streams, test: Streams,
             for kind in probes:
                 if kind == "ridge":
                     pred = ridge_probe(xtr, ytr, gtr, xte, yte)["pred"]
-                elif keep:
+                elif kind == "attentive" and keep:
                     pred = attentive_probe(_design(tr, target, "tokens")[0], ytr, _design(te, target, "tokens")[0],
                                            attentive or AttentiveProbeConfig())
+                elif kind == "finetune" and tune:
+                    pred = finetune_probe(model, _design(tr, target, "frames")[0], ytr,
+                                          _design(te, target, "frames")[0], finetune or FinetuneProbeConfig())[0]
                 else:
                     continue
                 preds[name, target, kind] = (yte, pred, gte)
