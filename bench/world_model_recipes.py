@@ -65,6 +65,7 @@ RECIPES: dict[str, dict] = {
     "cpu_fast_ema": {"ema_start": 0.99, "ema_end": 0.999},  # adopted: now the cpu preset's EMA
     "cpu_ema_0.996_1.0": SLOW_EMA,  # the cpu preset before cpu_fast_ema
     "cpu_steps_2400": {"steps": 2400},  # twice the pretraining compute
+    "cpu_steps_4800": {"steps": 4800},  # four times
     "cpu_fast_ema_spatial_mask": {"spatial_mask": True},
 }
 

@@ -61,6 +61,7 @@ import torch
 
 from dtlib.attentive_probe import AttentiveProbeConfig
 from dtlib.config import get_preset
+from dtlib.finetune_probe import FinetuneProbeConfig
 from dtlib.hybrid import ensure_hybrid
 from dtlib.jepa_eval import (
     eval_clips,
@@ -189,6 +190,26 @@ print(pixels[pixels.metric == "r2"].set_index("target")["value"].round(3).rename
 drift.round(3)
 
 # %% [markdown]
+# ## Frozen or fine-tuned: is a missing gain missing from the images, or only from the frozen tokens?
+#
+# A frozen probe shows what the tokens expose *linearly* (ridge) or through one attention query. Where it
+# finds no gain — slip direction, in our runs — it cannot say whether the target is absent from the
+# images or only not exposed. `dtlib.finetune_probe` answers that: a copy of the encoder and the ridge
+# probe's pooled linear head are trained **end to end** on the target, from each start, with the same
+# frames, steps, batches and seed. From the random init it is the supervised ceiling of this architecture
+# on these episodes; the gap between the two starts is what pretraining made easier to learn. The paper
+# keeps W_φ frozen (§3.1.3): this is a diagnostic, not a change to Stage 2. (About 2.5 minutes on the cpu
+# preset, so only for slip direction.)
+
+# %%
+finetune = FinetuneProbeConfig(steps=600 if PRESET != "smoke" else 3)
+tuned = probe_table({"pretrained": models["tactile"], "random": initial["tactile"]}, *probe_streams["tactile"],
+                    targets=("slip_direction",), max_frames=3000 if PRESET != "smoke" else 200,
+                    probes=("finetune",), reference="random", finetune=finetune)
+tuned.to_csv(FIG / "05_probes_finetune.csv", index=False)
+probe_gains(tuned).round(3)
+
+# %% [markdown]
 # ## Forecasting: is ẑ(t+N) closer to the teacher's z(t+N) than "nothing changes", z(t)?
 #
 # On held-out clips the last N frames are hidden; we compare the predicted latent of the last frame with
@@ -257,6 +278,10 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 # * **Attentive probes** read more from the random network too and shrink the gaps: only contact position
 #   keeps a clear gain; slip direction is 0.934 vs 0.933. Pretraining on the difference image keeps the
 #   contact patch; it does not make the fine marker displacement that encodes shear easier to read.
+# * **Fine-tuned** on slip direction, the same network does learn it, and learns it better from the
+#   pretrained weights: R² 0.972 vs 0.937 from random init (gain interval +0.021…+0.049, 2.2× less
+#   unexplained variance). The shear direction is in the images and pretraining moved the encoder towards
+#   it, but not into the span of its frozen tokens that a linear or attentive probe reads.
 # * **Forecasting.** The frozen-token forecaster beats "nothing changes" at every N, for both modalities
 #   (tactile 8 %, 12 %, 11 % lower error at N = 1, 2, 3; RGB 10 %, 13 %, 12 %). The pretraining predictor
 #   beats copying at N = 2 and 3, ties with it one tactile frame ahead (9.561 vs 9.558) and is 12 % worse
@@ -268,8 +293,12 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 #   CKA with the initialisation was 0.996 (now 0.738). On the current split, the faster EMA we adopted
 #   raised the in-hand probe from 0.552 to 0.589; spatial block masks raised contact position to 0.973
 #   but made the pretraining predictor 35 % worse than copying at N = 1; layer-normed targets changed
-#   nothing (the teacher's output is already layer-normed). None moved slip direction.
+#   nothing (the teacher's output is already layer-normed). Twice the pretraining steps (2400, 696 s for
+#   tactile alone, over the 10-minute budget with RGB) raised the in-hand probe to 0.635 and slip direction
+#   to 0.882 vs 0.871, still without a clear gain (interval −0.004…+0.027). None moved slip direction
+#   clearly.
 #
 # The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
 # geometry and part of the in-hand state beyond a random ViT, and its latents are predictable beyond
-# copying; it has not learned slip better than a random ViT.
+# copying; its frozen tokens do not expose slip better than a random ViT's, though fine-tuning from it
+# learns slip better than fine-tuning from random init.
