@@ -57,6 +57,16 @@ class AttentivePooler(nn.Module):
         return self.head(pooled.reshape(b, v * d))
 
 
+def standardised_targets(y_train: np.ndarray, rows: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """Probe targets `y_train` (rows, k) → (float32 (y − mean) / std, mean, std), the form a trained probe fits
+    (MSE on standardised targets); predictions map back as pred · std + mean."""
+    y = np.asarray(y_train, np.float64).reshape(rows, -1)
+    if len(y) < 2 or not np.isfinite(y).all():
+        raise ValueError("y_train must hold at least two finite rows")
+    mu, sd = y.mean(0), y.std(0) + 1e-12
+    return torch.tensor((y - mu) / sd, dtype=torch.float32), mu, sd
+
+
 def attentive_probe(x_train: torch.Tensor, y_train: np.ndarray, x_test: torch.Tensor,
                     cfg: AttentiveProbeConfig | None = None) -> np.ndarray:
     """Fit on tokens `x_train` (M, V, n, D) → targets (M, k); return predictions (M_test, k) for `x_test`."""
@@ -64,13 +74,9 @@ def attentive_probe(x_train: torch.Tensor, y_train: np.ndarray, x_test: torch.Te
         raise ValueError(f"x_train and x_test must be (M, V, n, D) tokens of the same views, got "
                          f"{tuple(x_train.shape)} and {tuple(x_test.shape)}")
     cfg = cfg or AttentiveProbeConfig()
-    y = np.asarray(y_train, np.float64).reshape(len(x_train), -1)
-    if len(y) < 2 or not np.isfinite(y).all():
-        raise ValueError("y_train must hold at least two finite rows")
-    mu, sd = y.mean(0), y.std(0) + 1e-12
-    target = torch.tensor((y - mu) / sd, dtype=torch.float32)
+    target, mu, sd = standardised_targets(y_train, len(x_train))
     torch.manual_seed(cfg.seed)
-    net = AttentivePooler(x_train.shape[-1], x_train.shape[2], x_train.shape[1], y.shape[1], cfg.heads)
+    net = AttentivePooler(x_train.shape[-1], x_train.shape[2], x_train.shape[1], target.shape[1], cfg.heads)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     x_train = x_train.float()
@@ -83,7 +89,7 @@ def attentive_probe(x_train: torch.Tensor, y_train: np.ndarray, x_test: torch.Te
     net.eval()
     with torch.no_grad():
         pred = torch.cat([net(x_test[i:i + 256].float()) for i in range(0, len(x_test), 256)]) if len(x_test) else \
-            torch.zeros(0, y.shape[1])
+            torch.zeros(0, target.shape[1])
     return pred.double().numpy() * sd + mu
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dtlib.attentive_probe import standardised_targets
 from dtlib.vit import to_input
 
 
@@ -52,17 +53,13 @@ def finetune_probe(model, x_train: np.ndarray, y_train: np.ndarray, x_test: np.n
         raise ValueError(f"x_train and x_test must be uint8 frames (M, V, h, w, 3) of the same views, got "
                          f"{x_train.shape} {x_train.dtype} and {x_test.shape} {x_test.dtype}")
     cfg = cfg or FinetuneProbeConfig()
-    y = np.asarray(y_train, np.float64).reshape(len(x_train), -1)
-    if len(y) < 2 or not np.isfinite(y).all():
-        raise ValueError("y_train must hold at least two finite rows")
-    mu, sd = y.mean(0), y.std(0) + 1e-12
-    target = torch.tensor((y - mu) / sd, dtype=torch.float32)
-    views = x_train.shape[1]
+    target, mu, sd = standardised_targets(y_train, len(x_train))
+    views, k = x_train.shape[1], target.shape[1]
     torch.manual_seed(cfg.seed)
     vit = copy.deepcopy(model.teacher).train()
     for p in vit.parameters():
         p.requires_grad_(True)
-    head = torch.nn.Linear(views * vit.dim * 5, y.shape[1])
+    head = torch.nn.Linear(views * vit.dim * 5, k)
 
     def forward(frames: np.ndarray) -> torch.Tensor:
         x = to_input(frames, model.image_hw)  # (M·V, 3, H, W)
@@ -82,5 +79,5 @@ def finetune_probe(model, x_train: np.ndarray, y_train: np.ndarray, x_test: np.n
     vit.eval()
     with torch.no_grad():
         pred = torch.cat([forward(x_test[i:i + 128]) for i in range(0, len(x_test), 128)]) if len(x_test) else \
-            torch.zeros(0, y.shape[1])
+            torch.zeros(0, k)
     return pred.double().numpy() * sd + mu, losses
