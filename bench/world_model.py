@@ -23,16 +23,18 @@ import torch
 from dtlib.config import get_preset
 from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
 from dtlib.paths import data_root
-from dtlib.world_model import CHECKPOINT, build, encoder_kwargs, load_checkpoint, pretrain
+from dtlib.world_model import CHECKPOINT, build, encoder_kwargs, load_checkpoint, modality_recipe, pretrain
 
 
 def clips_per_second(preset, modality: str, steps: int) -> float:
-    wm = preset.world_model
+    wm = modality_recipe(preset.world_model, modality)
     eps = [synthetic_episode(4 * wm.clip_len * wm.clip_stride, preset.sim.tactile_hw, preset.sim.image_hw, i)
            for i in range(4)]
     kw = encoder_kwargs(preset.model, wm, modality)
     frames = streams_from_arrays(eps, modality, kw["image_hw"], wm.clip_stride).frames
-    p = replace(preset, world_model=replace(wm, steps=steps + 2, snapshots=2, log_every=10**6))
+    # wm is this modality's resolved recipe: clearing the RGB overrides keeps its batch size
+    p = replace(preset, world_model=replace(wm, steps=steps + 2, rgb_steps=0, rgb_batch_size=0, snapshots=2,
+                                            log_every=10**6))
     with tempfile.TemporaryDirectory() as d:
         hist = pretrain(build(p, modality), ClipSampler(frames, wm.clip_len, 0), p, Path(d), progress=False,
                         checkpoint_every=10**6)
@@ -60,10 +62,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     preset = get_preset(args.preset)
-    wm = preset.world_model
     total = 0.0
     rates = {}
     for modality in ("tactile", "rgb"):
+        wm = modality_recipe(preset.world_model, modality)
         rates[modality] = clips_per_second(preset, modality, args.steps)
         est = wm.steps * wm.batch_size / rates[modality]
         total += est

@@ -4,7 +4,9 @@ Each recipe overrides fields of the cpu preset's `WorldModelConfig`, pretrains t
 model on the episode split of an existing cpu run (`data/cpu/world_model_<modality>/split.json`, written
 by notebook 05 or `python -m dtlib pretrain-world-model`), then prints the held-out linear-probe R² of
 the pretrained teacher and of the same network at initialisation, and the forecast errors against the
-"nothing changes" baseline. One recipe takes about 5 minutes on one core of this machine.
+"nothing changes" baseline. A recipe of 1200 steps of 8 clips takes about 5 minutes on one core of this
+machine; the current cpu recipe (4800 tactile steps of 4 clips) about 11 (plus 3–4 for loading the
+streams).
 
     .venv/bin/python bench/world_model_recipes.py --list
     .venv/bin/python bench/world_model_recipes.py --recipe v1 [--modality tactile] [--threads 1]
@@ -39,7 +41,9 @@ SLOW_EMA = dict(ema_start=0.996, ema_end=1.0)  # the EMA of every recipe measure
 V1 = dict(predictor_dim=64, predictor_depth=2, lr=3e-4, predictor_residual=True, mask_tokens="learned",
           input_reference="none", **SLOW_EMA)
 DIFF = dict(input_reference="no_contact", predictor_residual=False, lr=1e-3)  # difference input, no skip
-RECIPES: dict[str, dict] = {
+# the tactile steps and batch of every recipe measured before cpu_steps_4800_batch4 was adopted
+STEPS_1200 = dict(steps=1200, batch_size=8)
+_EARLIER: dict[str, dict] = {
     "v1": V1,
     "v1_norm_targets_lr1e-3": {**V1, "lr": 1e-3, "norm_targets": True},
     "v1_spatial_mask": {**V1, "norm_targets": True, "spatial_mask": True, "spatial_mask_scale": 0.5},
@@ -55,18 +59,23 @@ RECIPES: dict[str, dict] = {
     "diff_no_skip": {**V1, **DIFF},
     "diff_no_skip_last_context": {**V1, **DIFF, "mask_tokens": "last_context"},
     "diff_no_skip_wide": {**V1, **DIFF, "predictor_dim": 128, "predictor_depth": 3},
-    "cpu": {},  # the current cpu preset: diff_no_skip_wide + last-context mask tokens + cpu_fast_ema
+    "cpu_1200": {},  # diff_no_skip_wide + last-context mask tokens + cpu_fast_ema, 1200 steps of 8 clips
     "cpu_sg_skip": {**SLOW_EMA, "predictor_residual": True, "residual_source": "student_sg"},
     "cpu_sg_skip_norm_targets": {**SLOW_EMA, "predictor_residual": True, "residual_source": "student_sg",
                                  "norm_targets": True},
     "cpu_ema_end_0.999": {**SLOW_EMA, "ema_end": 0.999},
     "cpu_spatial_mask": {**SLOW_EMA, "spatial_mask": True},
     "cpu_norm_targets": {**SLOW_EMA, "norm_targets": True},
-    "cpu_fast_ema": {"ema_start": 0.99, "ema_end": 0.999},  # adopted: now the cpu preset's EMA
+    "cpu_fast_ema": {"ema_start": 0.99, "ema_end": 0.999},  # adopted: the cpu preset's EMA
     "cpu_ema_0.996_1.0": SLOW_EMA,  # the cpu preset before cpu_fast_ema
     "cpu_steps_2400": {"steps": 2400},  # twice the pretraining compute
     "cpu_steps_4800": {"steps": 4800},  # four times
     "cpu_fast_ema_spatial_mask": {"spatial_mask": True},
+}
+RECIPES: dict[str, dict] = {
+    **{name: {**STEPS_1200, **over} for name, over in _EARLIER.items()},
+    "cpu": {},  # the current cpu preset: cpu_1200 with 4800 tactile steps of 4 clips (cpu_steps_4800_batch4)
+    "cpu_steps_4800_batch4": {"steps": 4800, "batch_size": 4},  # adopted: twice the steps, the compute of 2400
 }
 
 

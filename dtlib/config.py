@@ -108,8 +108,10 @@ class WorldModelConfig:
     ema_start: float = 0.99  # EMA momentum at the first step (cpu: faster than V-JEPA, recipe study)
     ema_end: float = 0.999  # EMA momentum at the last step
     lr: float = 1e-3  # AdamW learning rate
-    batch_size: int = 8  # clips per step
-    steps: int = 1200  # pretraining steps per modality
+    batch_size: int = 4  # clips per step
+    steps: int = 4800  # pretraining steps (tactile; RGB too unless rgb_steps is set)
+    rgb_steps: int = 1200  # pretraining steps of the RGB world model; 0 = steps
+    rgb_batch_size: int = 8  # clips per step of the RGB world model; 0 = batch_size
     predictor_heads: int = 4  # attention heads of the predictor
     predictor_residual: bool = False  # predict last context frame's token + a learned change (not V-JEPA)
     residual_source: str = "student"  # that residual's token: "student", "student_sg" (no gradient), "teacher"
@@ -179,7 +181,8 @@ def _smoke() -> Preset:
         ),
         train=TrainConfig(batch_size=4, stage1_steps=3, stage2_steps=3),
         world_model=WorldModelConfig(clip_len=4, horizon_max=2, predictor_dim=16, predictor_depth=1,
-                                     predictor_heads=2, batch_size=4, steps=3, rgb_image_hw=(32, 48),
+                                     predictor_heads=2, batch_size=4, steps=3, rgb_steps=0, rgb_batch_size=0,
+                                     rgb_image_hw=(32, 48),
                                      train_episodes=0, warmup_steps=1, log_every=1, snapshots=2,
                                      collapse_after=1000),
         latent_forecast=LatentForecastConfig(steps=4, batch_size=4),
@@ -210,8 +213,8 @@ def _paper() -> Preset:
                                      predictor_depth=12, predictor_heads=12, predictor_residual=False,
                                      lr=3e-4, mask_tokens="learned", input_reference="none",
                                      ema_start=0.996, ema_end=1.0,
-                                     batch_size=32,
-                                     steps=100_000, rgb_image_hw=(224, 224), train_episodes=0,
+                                     batch_size=32, rgb_batch_size=0,
+                                     steps=100_000, rgb_steps=0, rgb_image_hw=(224, 224), train_episodes=0,
                                      warmup_steps=2000, log_every=100, snapshots=8,
                                      collapse_after=2000),
         latent_forecast=LatentForecastConfig(steps=20_000, batch_size=64, lr=3e-4),

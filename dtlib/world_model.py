@@ -26,6 +26,8 @@
   is that last-context token plus the predictor's output. With `residual_source="student"` this pulls
   z(t) towards z(t+N) (a slow-feature objective that kept the encoder at its initialisation, CKA
   0.996); `"student_sg"` stops that gradient, `"teacher"` adds z̄(t) instead.
+* Per-modality steps (ours): the RGB world model takes `rgb_steps` / `rgb_batch_size` where set
+  (`modality_recipe`); the cpu preset pretrains touch for 4800 steps of 4 clips and RGB for 1200 of 8.
 * Loss (App. D.2): squared L2 over masked indices only (averaged over them); V-JEPA's L1 and
   layer-normed targets are options (`loss`, `norm_targets`).
 * Collapse watch (vjepa2#56, #74): every `log_every` steps the teacher targets' mean per-dimension std
@@ -49,7 +51,7 @@ import copy
 import json
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +68,7 @@ ENCODER_SCOPES = ("frame", "clip")
 RESIDUAL_SOURCES = ("student", "student_sg", "teacher")
 MASK_TOKENS = ("learned", "last_context")
 INPUT_REFERENCES = ("none", "no_contact")
+STEP_FIELDS = ("steps", "rgb_steps")  # may differ between a checkpoint and the preset resuming it
 LOSSES = ("l2", "l1")
 CHECKPOINT = "checkpoint.pt"
 ENCODER = "encoder.pt"  # the frozen W_φ: teacher ViT state dict, loadable by `dtlib.vit.ViT.load_state_dict`
@@ -390,14 +393,23 @@ def config_from_stored(d: dict) -> WorldModelConfig:
     return WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
+def modality_recipe(wm: WorldModelConfig, modality: str) -> WorldModelConfig:
+    """`wm` as the `modality`'s run uses it: the RGB world model takes `rgb_steps` / `rgb_batch_size`
+    where they are set (non-zero)."""
+    if modality != "rgb":
+        return wm
+    return replace(wm, steps=wm.rgb_steps or wm.steps, batch_size=wm.rgb_batch_size or wm.batch_size)
+
+
 def check_resumable(ck: dict, preset: Preset, modality: str, path: Path) -> None:
     """Raise ValueError when checkpoint `ck` (at `path`) was trained with another recipe than `preset`'s.
 
-    Only `steps` may differ (extending a finished run is allowed); anything else would silently mix recipes.
+    Only the step counts may differ (extending a finished run is allowed); anything else would silently mix
+    recipes.
     """
     saved = {**as_stored(ck["meta"]["world_model"]), "modality": ck["meta"]["modality"]}
     now = {**as_stored(asdict(preset.world_model)), "modality": modality}
-    diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
+    diff = sorted(k for k in set(saved) | set(now) if k not in STEP_FIELDS and saved.get(k) != now.get(k))
     if diff:
         fields = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" for k in diff)
         raise ValueError(f"checkpoint {path} was trained with another world-model recipe ({fields}); "
@@ -455,7 +467,7 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
     """
     from tqdm.auto import tqdm
 
-    wm = preset.world_model
+    wm = modality_recipe(preset.world_model, model.modality)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     opt = make_optimizer(model, wm)
@@ -539,7 +551,7 @@ def pretrain_from_dataset(preset: Preset, data: Path, out: Path, modality: str =
     """
     from dtlib.jepa_data import episode_files, load_streams, pick_episodes, split_episodes
 
-    wm = preset.world_model
+    wm = modality_recipe(preset.world_model, modality)
     files = pick_episodes(episode_files(data), wm.train_episodes)
     train, held = split_episodes(len(files), wm.holdout_fraction, wm.seed)
     out = Path(out)
@@ -620,7 +632,7 @@ def engine_streams(streams: tuple[Streams, Streams], out: Path, engine: str) -> 
 def pretrain_streams(preset: Preset, streams: Streams, out: Path, modality: str = "tactile",
                      progress: bool = True, stop_at: int | None = None) -> dict:
     """Pretrain on already loaded streams (see `pretrain_from_dataset`)."""
-    wm = preset.world_model
+    wm = modality_recipe(preset.world_model, modality)
     model = build(preset, modality)
     if model.input_reference != "none":  # standardise the difference input on (a subset of) the training frames
         every = max(1, streams.num_frames // 2000)
@@ -644,9 +656,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
     preset = get_preset(args.preset)
     if args.steps is not None:
-        from dataclasses import replace
-
-        preset = replace(preset, world_model=replace(preset.world_model, steps=args.steps))
+        preset = replace(preset, world_model=replace(preset.world_model, steps=args.steps, rgb_steps=args.steps))
     data = Path(args.data) if args.data else data_dir(args.preset)
     out = Path(args.out) if args.out else data_dir(args.preset) / f"world_model_{args.modality}"
     if args.fresh and (out / CHECKPOINT).is_file():
@@ -678,7 +688,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="episode folder or manifest .txt (default data/<preset>/: every episode, both engines)")
     p.add_argument("--out", default=None, help="output folder (default data/<preset>/world_model_<modality>)")
     p.add_argument("--modality", default="tactile", choices=list(MODALITIES))
-    p.add_argument("--steps", type=int, default=None, help="override the preset's step count")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's step count (either modality)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--skip-forecaster", action="store_true",
                    help="do not fit the frozen-token latent forecaster (dtlib.latent_forecast) afterwards")

@@ -341,6 +341,20 @@ def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
     assert longer["history"][-1]["step"] == 2
 
 
+def test_the_rgb_world_model_takes_its_own_steps_and_batch_size(tmp_path):
+    from dtlib.world_model import modality_recipe, pretrain_streams
+
+    p = tiny_preset(steps=3, batch_size=2, rgb_steps=2, rgb_batch_size=3)
+    assert modality_recipe(p.world_model, "tactile") == p.world_model
+    rgb = modality_recipe(p.world_model, "rgb")
+    assert (rgb.steps, rgb.batch_size) == (2, 3)
+    assert modality_recipe(tiny_preset(steps=3).world_model, "rgb").steps == 3  # 0 = the shared value
+    runs = {m: pretrain_streams(p, smoke_streams(modality=m), tmp_path / m, m, progress=False)
+            for m in ("tactile", "rgb")}
+    assert [runs[m]["history"][-1]["step"] for m in ("tactile", "rgb")] == [3, 2]
+    assert (tmp_path / "rgb" / ENCODER).is_file()  # finished at its own step count
+
+
 def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
     from dtlib.world_model import pretrain_from_dataset
 
