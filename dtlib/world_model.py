@@ -68,7 +68,7 @@ ENCODER_SCOPES = ("frame", "clip")
 RESIDUAL_SOURCES = ("student", "student_sg", "teacher")
 MASK_TOKENS = ("learned", "last_context")
 INPUT_REFERENCES = ("none", "no_contact")
-STEP_FIELDS = ("steps", "rgb_steps")  # may differ between a checkpoint and the preset resuming it
+RGB_OVERRIDES = ("rgb_steps", "rgb_batch_size")  # WorldModelConfig fields that only the RGB run reads
 LOSSES = ("l2", "l1")
 CHECKPOINT = "checkpoint.pt"
 ENCODER = "encoder.pt"  # the frozen W_φ: teacher ViT state dict, loadable by `dtlib.vit.ViT.load_state_dict`
@@ -401,15 +401,25 @@ def modality_recipe(wm: WorldModelConfig, modality: str) -> WorldModelConfig:
     return replace(wm, steps=wm.rgb_steps or wm.steps, batch_size=wm.rgb_batch_size or wm.batch_size)
 
 
+def _run_recipe(stored: dict, modality: str) -> dict:
+    """A stored `WorldModelConfig` dict as the `modality`'s run used it (`modality_recipe`), without the
+    RGB override fields; a checkpoint from before those fields existed had none (RGB used the shared ones)."""
+    d = {"rgb_steps": 0, "rgb_batch_size": 0, **stored}
+    if modality == "rgb":
+        d["steps"], d["batch_size"] = d["rgb_steps"] or d["steps"], d["rgb_batch_size"] or d["batch_size"]
+    return {k: v for k, v in d.items() if k not in RGB_OVERRIDES}
+
+
 def check_resumable(ck: dict, preset: Preset, modality: str, path: Path) -> None:
     """Raise ValueError when checkpoint `ck` (at `path`) was trained with another recipe than `preset`'s.
 
-    Only the step counts may differ (extending a finished run is allowed); anything else would silently mix
-    recipes.
+    The recipes compared are the ones the run of that modality uses (`modality_recipe`). Only the step
+    count may differ (extending a finished run is allowed); anything else would silently mix recipes.
     """
-    saved = {**as_stored(ck["meta"]["world_model"]), "modality": ck["meta"]["modality"]}
-    now = {**as_stored(asdict(preset.world_model)), "modality": modality}
-    diff = sorted(k for k in set(saved) | set(now) if k not in STEP_FIELDS and saved.get(k) != now.get(k))
+    saved = {**_run_recipe(as_stored(ck["meta"]["world_model"]), ck["meta"]["modality"]),
+             "modality": ck["meta"]["modality"]}
+    now = {**_run_recipe(as_stored(asdict(preset.world_model)), modality), "modality": modality}
+    diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
     if diff:
         fields = ", ".join(f"{k}: {saved.get(k)!r} → {now.get(k)!r}" for k in diff)
         raise ValueError(f"checkpoint {path} was trained with another world-model recipe ({fields}); "

@@ -342,7 +342,7 @@ def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
 
 
 def test_the_rgb_world_model_takes_its_own_steps_and_batch_size(tmp_path):
-    from dtlib.world_model import modality_recipe, pretrain_streams
+    from dtlib.world_model import check_resumable, load_checkpoint, modality_recipe, pretrain_streams
 
     p = tiny_preset(steps=3, batch_size=2, rgb_steps=2, rgb_batch_size=3)
     assert modality_recipe(p.world_model, "tactile") == p.world_model
@@ -353,6 +353,13 @@ def test_the_rgb_world_model_takes_its_own_steps_and_batch_size(tmp_path):
             for m in ("tactile", "rgb")}
     assert [runs[m]["history"][-1]["step"] for m in ("tactile", "rgb")] == [3, 2]
     assert (tmp_path / "rgb" / ENCODER).is_file()  # finished at its own step count
+    # each run is checked against its own recipe: the RGB batch size is no concern of the tactile run
+    other = replace(p, world_model=replace(p.world_model, rgb_batch_size=2))
+    ck = {m: load_checkpoint(tmp_path / m / CHECKPOINT) for m in ("tactile", "rgb")}
+    check_resumable(ck["tactile"], other, "tactile", tmp_path)
+    with pytest.raises(ValueError, match="batch_size: 3 → 2"):
+        check_resumable(ck["rgb"], other, "rgb", tmp_path)
+    check_resumable(ck["rgb"], replace(p, world_model=replace(p.world_model, rgb_steps=5)), "rgb", tmp_path)
 
 
 def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
