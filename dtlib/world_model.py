@@ -393,20 +393,25 @@ def config_from_stored(d: dict) -> WorldModelConfig:
     return WorldModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def modality_recipe(wm: WorldModelConfig, modality: str) -> WorldModelConfig:
-    """`wm` as the `modality`'s run uses it: the RGB world model takes `rgb_steps` / `rgb_batch_size`
-    where they are set (non-zero)."""
+def _run_steps(fields: dict, modality: str) -> dict:
+    """The steps and batch size a `modality` run takes from WorldModelConfig `fields`: RGB takes
+    `rgb_steps` / `rgb_batch_size` where they are set (non-zero)."""
     if modality != "rgb":
-        return wm
-    return replace(wm, steps=wm.rgb_steps or wm.steps, batch_size=wm.rgb_batch_size or wm.batch_size)
+        return {"steps": fields["steps"], "batch_size": fields["batch_size"]}
+    return {"steps": fields["rgb_steps"] or fields["steps"],
+            "batch_size": fields["rgb_batch_size"] or fields["batch_size"]}
+
+
+def modality_recipe(wm: WorldModelConfig, modality: str) -> WorldModelConfig:
+    """`wm` as the `modality`'s run uses it (`_run_steps`)."""
+    return replace(wm, **_run_steps(asdict(wm), modality))
 
 
 def _run_recipe(stored: dict, modality: str) -> dict:
-    """A stored `WorldModelConfig` dict as the `modality`'s run used it (`modality_recipe`), without the
-    RGB override fields; a checkpoint from before those fields existed had none (RGB used the shared ones)."""
+    """A stored `WorldModelConfig` dict as the `modality`'s run used it (`_run_steps`), without the RGB
+    override fields; a checkpoint from before those fields existed had none (RGB used the shared ones)."""
     d = {"rgb_steps": 0, "rgb_batch_size": 0, **stored}
-    if modality == "rgb":
-        d["steps"], d["batch_size"] = d["rgb_steps"] or d["steps"], d["rgb_batch_size"] or d["batch_size"]
+    d.update(_run_steps(d, modality))
     return {k: v for k, v in d.items() if k not in RGB_OVERRIDES}
 
 
