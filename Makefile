@@ -36,6 +36,7 @@ viewer: setup
 
 lint: setup
 	.venv/bin/ruff check .
+	.venv/bin/lint-imports
 
 # Regenerate each notebooks/*.ipynb (without outputs) from its jupytext py:percent pair.
 sync: setup

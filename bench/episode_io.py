@@ -3,8 +3,8 @@
     .venv/bin/python bench/episode_io.py [FOLDER_OR_FILES ...] [--episodes-per-task N]
 
 Without arguments it generates one cpu-preset episode per task with the real expert
-(`dtlib.rollout`) into a temporary folder; with a folder it re-writes the episodes found there.
-Each episode is written 3 times (median kept) with `dtlib.episode.write_episode` on one core.
+(`dtlib.sim.rollout`) into a temporary folder; with a folder it re-writes the episodes found there.
+Each episode is written 3 times (median kept) with `dtlib.data.episode.write_episode` on one core.
 Extrapolates to the cpu dataset (preset.sim.episodes_per_task per task) and to the paper's
 4 × 1000 demonstrations (scaled by pixel counts of the paper preset).
 """
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import h5py
 
-from dtlib.config import get_preset
-from dtlib.episode import SCHEMA, list_episodes, read_episode, write_episode
-from dtlib.generate import generate, task_names
+from dtlib.core.config import get_preset
+from dtlib.data.episode import SCHEMA, list_episodes, read_episode, write_episode
+from dtlib.data.generate import generate, task_names
 
 
 def main() -> None:

@@ -4,7 +4,7 @@
 
 One synchronized step = 30 Hz control step of the expert: physics (8 MuJoCo steps of 1/240 s), IK,
 TPV + wrist RGB, two indentation maps + shear fields, the tactile RGB of both fingers
-(`dtlib.tactile`) and writing the episode (`dtlib.episode.write_episode`). Costs are process CPU
+(`dtlib.tactile`) and writing the episode (`dtlib.data.episode.write_episode`). Costs are process CPU
 time on one core (Mesa's llvmpipe renders in the calling thread: ``LP_NUM_THREADS=0``), so they do
 not depend on how busy the other core is; wall time on a shared machine is longer.
 
@@ -27,18 +27,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from dtlib import rollout  # noqa: E402
-from dtlib.config import get_preset  # noqa: E402
-from dtlib.tasks import TASKS  # noqa: E402
+from dtlib.core.config import get_preset  # noqa: E402
+from dtlib.sim import rollout  # noqa: E402
+from dtlib.sim.tasks import TASKS  # noqa: E402
 
 
 def measure(engine: str, episodes: int, attempts: int) -> dict[str, float]:
     preset = get_preset("cpu")
     if engine not in rollout.ENGINES:
-        print(f"{engine}: not available (dtlib.rollout offers {rollout.ENGINES})")
+        print(f"{engine}: not available (dtlib.sim.rollout offers {rollout.ENGINES})")
         return {}
     try:
-        from dtlib.episode import write_episode
+        from dtlib.data.episode import write_episode
     except ImportError:
         write_episode = None
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))

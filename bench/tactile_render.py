@@ -25,8 +25,8 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dtlib.shapes import TASK_OBJECTS, indentation_map  # noqa: E402
 from dtlib.tactile import TactileRenderer, contact_shear, reference_renderer  # noqa: E402
+from dtlib.tactile.shapes import TASK_OBJECTS, indentation_map  # noqa: E402
 
 cv2.setNumThreads(1)
 try:

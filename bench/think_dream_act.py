@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from dtlib.config import get_preset
+from dtlib.core.config import get_preset
 from dtlib.models import ThinkDreamAct
 
 

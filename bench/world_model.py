@@ -4,7 +4,7 @@ Times `--steps` optimisation steps per modality on synthetic moving-blob streams
 (the cost does not depend on the pixels), after 2 warm-up steps, and extrapolates the preset's
 pretraining wall time (tactile + RGB). If a finished pretraining run exists under
 data/<preset>/world_model_<modality>/, its recorded wall time is printed too. The frozen-token
-latent forecaster (`dtlib.latent_forecast`) is timed the same way on random tokens of the encoder's
+latent forecaster (`dtlib.train.latent_forecast`) is timed the same way on random tokens of the encoder's
 grid and width.
 
     .venv/bin/python bench/world_model.py [--preset cpu] [--steps 10] [--threads 2]
@@ -20,10 +20,11 @@ from pathlib import Path
 
 import torch
 
-from dtlib.config import get_preset
-from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
-from dtlib.paths import data_root
-from dtlib.world_model import CHECKPOINT, build, encoder_kwargs, load_checkpoint, modality_recipe, pretrain
+from dtlib.core.config import get_preset
+from dtlib.core.paths import data_root
+from dtlib.data.clips import ClipSampler, streams_from_arrays, synthetic_episode
+from dtlib.models.world_model import CHECKPOINT, build, encoder_kwargs, load_checkpoint
+from dtlib.train.world_model import modality_recipe, pretrain
 
 
 def clips_per_second(preset, modality: str, steps: int) -> float:
@@ -43,7 +44,7 @@ def clips_per_second(preset, modality: str, steps: int) -> float:
 
 
 def forecaster_clips_per_second(preset, modality: str, steps: int) -> float:
-    from dtlib import latent_forecast as lf
+    from dtlib.train import latent_forecast as lf
 
     wm, cfg = preset.world_model, preset.latent_forecast
     model = build(preset, modality)

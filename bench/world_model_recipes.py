@@ -31,10 +31,11 @@ from pathlib import Path
 
 import torch
 
-from dtlib.config import get_preset
-from dtlib.jepa_eval import eval_clips, forecast_curve, probe_gains, probe_table
-from dtlib.paths import data_dir
-from dtlib.world_model import CHECKPOINT, engine_streams, model_from_checkpoint, pretrain_streams, split_streams
+from dtlib.core.config import get_preset
+from dtlib.core.paths import data_dir
+from dtlib.eval.world_model import eval_clips, forecast_curve, probe_gains, probe_table
+from dtlib.models.world_model import CHECKPOINT, model_from_checkpoint
+from dtlib.train.world_model import engine_streams, pretrain_streams, split_streams
 
 SLOW_EMA = dict(ema_start=0.996, ema_end=1.0)  # the EMA of every recipe measured before cpu_fast_ema
 # the cpu recipe until this study (raw frames, identity skip from the student's last context token)

@@ -12,7 +12,7 @@ import os
 import time
 from pathlib import Path
 
-from dtlib.paths import BUILD, NOTEBOOKS, ROOT
+from dtlib.core.paths import BUILD, NOTEBOOKS, ROOT
 
 
 def list_notebooks(folder: Path = NOTEBOOKS) -> list[Path]:

@@ -32,12 +32,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from dtlib import camera as cam
-from dtlib import kinematics as kin
-from dtlib import plots
-from dtlib.config import get_preset
-from dtlib.paths import figures_dir
-from dtlib.verify import fk_vs_mujoco, projection_vs_opencv
+from dtlib.core import camera as cam
+from dtlib.core import kinematics as kin
+from dtlib.core.config import get_preset
+from dtlib.core.paths import figures_dir
+from dtlib.eval.verify import fk_vs_mujoco, projection_vs_opencv
+from dtlib.figures import calibration as plots
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)

@@ -24,13 +24,13 @@
 # We do the same on a CPU, in MuJoCo:
 #
 # 1. the digital twin — a model generated from the Nova 2 DH table, a parallel-jaw gripper with two
-#    gel pads, the TPV and wrist cameras with the paper's intrinsics (`dtlib.mjcf`, `dtlib.sim_mujoco`);
+#    gel pads, the TPV and wrist cameras with the paper's intrinsics (`dtlib.sim.mjcf`, `dtlib.sim.mujoco_twin`);
 # 2. four tasks with nine object variants, randomized poses, frictions, pushes and — what makes touch
-#    worth having — a random in-hand grasp (`dtlib.tasks`);
-# 3. the privileged expert (`dtlib.expert`) and the rollout that records every modality
-#    (`dtlib.rollout`), generated into HDF5 episodes by `dtlib.generate`;
+#    worth having — a random in-hand grasp (`dtlib.sim.tasks`);
+# 3. the privileged expert (`dtlib.sim.expert`) and the rollout that records every modality
+#    (`dtlib.sim.rollout`), generated into HDF5 episodes by `dtlib.data.generate`;
 # 4. the "touch matters" probe: how well the indentation maps vs the cameras reveal the in-hand pose
-#    (`dtlib.probes`).
+#    (`dtlib.eval.touch_probe`).
 
 # %% tags=["parameters"]
 PRESET = "cpu"
@@ -40,15 +40,16 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from dtlib import mjcf, sim_figures
-from dtlib.config import get_preset
-from dtlib.episode import list_episodes, read_episode
-from dtlib.generate import ATTEMPTS_CSV, ensure_dataset, read_attempts
-from dtlib.paths import figures_dir
-from dtlib.probes import dataset_statistics, probe_dataset
-from dtlib.rollout import run_expert_episode
-from dtlib.sim_mujoco import twin_vs_dh
-from dtlib.tasks import TASKS, all_variants
+from dtlib.core.config import get_preset
+from dtlib.core.paths import figures_dir
+from dtlib.data.episode import list_episodes, read_episode
+from dtlib.data.generate import ATTEMPTS_CSV, ensure_dataset, read_attempts
+from dtlib.eval.touch_probe import dataset_statistics, probe_dataset
+from dtlib.figures import sim as sim_figures
+from dtlib.sim import mjcf
+from dtlib.sim.mujoco_twin import twin_vs_dh
+from dtlib.sim.rollout import run_expert_episode
+from dtlib.sim.tasks import TASKS, all_variants
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
@@ -60,7 +61,7 @@ sim = preset.sim
 # The arm is six bodies, each with a hinge about its own z axis, the next one placed at the standard-DH
 # transform $R_z(\theta_{\text{off}})\,T_z(d)\,T_x(a)\,R_x(\alpha)$ of the table — so MuJoCo's joint
 # angles *are* the paper's $q$. Each finger slides along the flange's y axis and carries a gel site at
-# exactly `dtlib.kinematics.sensor_pose(q, side, opening)`. MuJoCo's own poses are compared with our DH
+# exactly `dtlib.core.kinematics.sensor_pose(q, side, opening)`. MuJoCo's own poses are compared with our DH
 # kinematics at random joint vectors and openings:
 
 # %%
@@ -145,7 +146,7 @@ print("blind expert failure found:", blind is not None)
 #
 # HSA (§3.1.1, App. C.2) aligns the tactile tokens with the image tokens inside each sensor's
 # projected box: global (TPV), local (wrist), micro (tactile). The boxes are stored per step
-# (`obs/box_tpv`, `obs/box_wrist`) from the measured sensor poses via `dtlib.camera.sensor_box`.
+# (`obs/box_tpv`, `obs/box_wrist`) from the measured sensor poses via `dtlib.core.camera.sensor_box`.
 
 # %%
 t = frames["usb_insert"]

@@ -27,9 +27,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from dtlib.config import get_preset
-from dtlib.paths import figures_dir
-from dtlib.shapes import TASK_OBJECTS, indentation_map
+from dtlib.core.config import get_preset
+from dtlib.core.paths import figures_dir
 from dtlib.tactile import SensorNoise, contact_shear, get_renderer, load_calibration, reference_renderer, render_rgb
 from dtlib.tactile.diagnostics import (
     REFERENCE_SHAPES,
@@ -38,6 +37,7 @@ from dtlib.tactile.diagnostics import (
     reference_darkening,
     shadow_panel,
 )
+from dtlib.tactile.shapes import TASK_OBJECTS, indentation_map
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
@@ -111,7 +111,7 @@ print(f"max indentation {ind.max():.2f} mm → deepest deformed gel {-st['deform
 # %% [markdown]
 # ## 1.3 The nine task objects pressed into the gel
 #
-# `dtlib.shapes` holds the height maps the tests, notebooks and simulators share: three pegs held across their
+# `dtlib.tactile.shapes` holds the height maps the tests, notebooks and simulators share: three pegs held across their
 # side (round = a lying cylinder, square = a flat face, hex = a 120° ridge), the USB-A shell with its latch windows,
 # the tooth tips of two gears, and the tool-stabilization cube on a face, an edge and a vertex.
 
@@ -260,13 +260,13 @@ print(pd.DataFrame(rows).to_string(index=False))
 # on each finger. Transfer MuJoCo → PyBullet is our measurable stand-in for the sim-to-real gap.
 #
 # What is shared, so that the gap is the engines' and not ours: the four tasks and nine objects come from the
-# same engine-agnostic definitions (`dtlib.tasks`: geometry, randomization, success tests, instructions);
-# the robot is a URDF generated in code from the same DH table (`dtlib.urdf`; PyBullet's link poses equal
-# `dtlib.kinematics` to 10⁻⁷ m, tested); the cameras use the same $K$ and extrinsics (the OpenGL projection
+# same engine-agnostic definitions (`dtlib.sim.tasks`: geometry, randomization, success tests, instructions);
+# the robot is a URDF generated in code from the same DH table (`dtlib.sim.urdf`; PyBullet's link poses equal
+# `dtlib.core.kinematics` to 10⁻⁷ m, tested); the cameras use the same $K$ and extrinsics (the OpenGL projection
 # matrix is built from $K$ so that a base-frame point lands on the pixel $u \sim K\,{}^cT_b X_b$ predicts,
 # tested to 0.6 px); the indentation maps have the same units, pixel frame and definition
-# $\delta(i,j) = \mathrm{clip}(-z_\text{object}, 0, 4\,\text{mm})$; and the privileged expert (`dtlib.expert`)
-# is the same code talking to `dtlib.sim_pybullet.PybulletBackend` through the `SimBackend` interface.
+# $\delta(i,j) = \mathrm{clip}(-z_\text{object}, 0, 4\,\text{mm})$; and the privileged expert (`dtlib.sim.expert`)
+# is the same code talking to `dtlib.sim.pybullet_twin.PybulletBackend` through the `SimBackend` interface.
 # Grasps follow DESIGN §9: high lateral friction, `frictionAnchor` and torsional friction on the pads, and
 # the two fingers geared together like a real parallel gripper.
 #
@@ -274,12 +274,12 @@ print(pd.DataFrame(rows).to_string(index=False))
 # fixture pose, start pose, in-hand grasp, frictions and pushes in both engines.
 
 # %%
-from dtlib import cross_engine as ce
-from dtlib import hybrid
-from dtlib.episode import read_episode
-from dtlib.generate import ATTEMPTS_CSV, read_attempts
-from dtlib.paths import data_dir
-from dtlib.tasks import TASKS
+from dtlib.core.paths import data_dir
+from dtlib.data import hybrid
+from dtlib.data.episode import read_episode
+from dtlib.data.generate import ATTEMPTS_CSV, read_attempts
+from dtlib.eval import cross_engine as ce
+from dtlib.sim.tasks import TASKS
 
 manifest_path = hybrid.ensure_hybrid(PRESET)  # both engines' datasets (generated when missing) + the manifest
 DATA = data_dir(PRESET)
@@ -323,7 +323,7 @@ print(success.to_string())
 # %% [markdown]
 # ## 2.3 The gap between the engines
 #
-# For every seed present in both datasets (`dtlib.cross_engine.pair_gap`): the flange trajectories (RMS over
+# For every seed present in both datasets (`dtlib.eval.cross_engine.pair_gap`): the flange trajectories (RMS over
 # the common steps, and before the first contact with the fixture — until then both engines follow the same
 # plan), the contact onset (the step the held object meets the fixture), the contact depth (peak indentation,
 # contact area, pad force), and the tactile images: the mean absolute per-pixel difference (0–255) between the
@@ -340,7 +340,7 @@ cols = ["task", "pairs", "steps_mujoco", "steps_pybullet", "ee_rmse_precontact_m
 print(gap[cols].round(3).to_string(index=False))
 
 # %% [markdown]
-# The touch probe of notebook 02 (`dtlib.probes`: ridge regression from 11 imprint moments per finger — or
+# The touch probe of notebook 02 (`dtlib.eval.touch_probe`: ridge regression from 11 imprint moments per finger — or
 # from the wrist image's pixels — to the in-hand offset) trained on one engine's episodes and tested on the
 # other's, beside its held-out error within the test engine and the error of predicting the mean. A probe
 # that transfers is a first sign that a policy trained mostly in MuJoCo can read PyBullet's gels.
@@ -379,10 +379,10 @@ for task in TASKS:
 # %% [markdown]
 # ## 2.4 The hybrid dataset
 #
-# `dtlib.hybrid.build_manifest` selects, per task, the largest set with 80 % MuJoCo and 20 % PyBullet episodes
+# `dtlib.data.hybrid.build_manifest` selects, per task, the largest set with 80 % MuJoCo and 20 % PyBullet episodes
 # the folders hold (first episodes in generation order, so smaller sets nest in larger ones). It reads every
 # file's attributes first and refuses to mix different schema versions, presets or tactile resolutions, naming
-# the files. The manifest is JSON; a sibling `.txt` lists the files for `dtlib.data.EpisodeDataset`. The paper's
+# the files. The manifest is JSON; a sibling `.txt` lists the files for `dtlib.data.dataset.EpisodeDataset`. The paper's
 # data-composition figure, for our data:
 
 # %%

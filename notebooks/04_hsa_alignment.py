@@ -44,11 +44,11 @@ PRESET = "cpu"
 import pandas as pd
 import torch
 
-from dtlib.config import get_preset
-from dtlib.models import hsa_probe as hp
+from dtlib.core.config import get_preset
+from dtlib.core.paths import figures_dir
+from dtlib.train import hsa_alignment as hp
 from dtlib.models.act import ACTPolicy
 from dtlib.models.encoders import TactileHead
-from dtlib.paths import figures_dir
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)

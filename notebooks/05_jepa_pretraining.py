@@ -57,18 +57,19 @@ PRESET = "cpu"
 # frozen encoder is exactly the per-image map $W_\phi(I_\tau)$ that Stage 2 calls on one tactile image, and
 # the temporal structure lives in the predictor (V-JEPA's encoder also attends across frames: option
 # `encoder_scope="clip"`). The same recipe pretrains an RGB encoder on the wrist and third-person streams
-# (the world-model-target ablation of §4.3). The cpu preset is far smaller than ViT-L (see `dtlib.config`).
+# (the world-model-target ablation of §4.3). The cpu preset is far smaller than ViT-L (see `dtlib.core.config`).
 
 # %%
 import numpy as np
 import pandas as pd
 import torch
 
-from dtlib.attentive_probe import AttentiveProbeConfig
-from dtlib.config import get_preset
-from dtlib.finetune_probe import FinetuneProbeConfig
-from dtlib.hybrid import ensure_hybrid
-from dtlib.jepa_eval import (
+from dtlib.core.config import get_preset
+from dtlib.core.paths import data_dir, figures_dir
+from dtlib.data.hybrid import ensure_hybrid
+from dtlib.eval.attentive_probe import AttentiveProbeConfig
+from dtlib.eval.finetune_probe import FinetuneProbeConfig
+from dtlib.eval.world_model import (
     eval_clips,
     forecast_curve,
     frame_bank,
@@ -81,18 +82,11 @@ from dtlib.jepa_eval import (
     sample_frames,
     similarity_maps,
 )
-from dtlib.jepa_masks import sample_mask
-from dtlib.jepa_plots import draw_mask, plot_forecast, plot_heatmaps, plot_predictions, plot_training
-from dtlib.latent_forecast import fit_latent_forecaster
-from dtlib.paths import data_dir, figures_dir
-from dtlib.world_model import (
-    CHECKPOINT,
-    engine_streams,
-    load_encoder,
-    model_from_checkpoint,
-    pretrain_from_dataset,
-    split_streams,
-)
+from dtlib.figures.world_model import draw_mask, plot_forecast, plot_heatmaps, plot_predictions, plot_training
+from dtlib.models.masks import sample_mask
+from dtlib.models.world_model import CHECKPOINT, load_encoder, model_from_checkpoint
+from dtlib.train.latent_forecast import fit_latent_forecaster
+from dtlib.train.world_model import engine_streams, pretrain_from_dataset, split_streams
 
 torch.set_num_threads(2)
 preset = get_preset(PRESET)
@@ -147,7 +141,7 @@ fig.savefig(FIG / "05_mask_spatial.png", dpi=120)
 # Probes from frozen teacher tokens to privileged state never seen in pretraining (tactile: contact
 # position, indentation depth, slip direction, in-hand offset; RGB: target-object position and gripper
 # pose). Two kinds: **ridge** on pooled tokens (patch mean + a 2 × 2 grid), and V-JEPA's **attentive**
-# probe, one learned query cross-attending to all patch tokens (`dtlib.attentive_probe`). "random" is the
+# probe, one learned query cross-attending to all patch tokens (`dtlib.eval.attentive_probe`). "random" is the
 # **same network at its initialisation** (snapshot of step 0), so the gap is what pretraining added. R² is
 # on held-out episodes (1 is perfect, 0 is predicting the mean). Whether a gain is *clear* is decided by an
 # episode bootstrap: held-out episodes are resampled with replacement and the 90 % interval of
@@ -200,7 +194,7 @@ drift.round(3)
 # A frozen probe shows what the tokens expose *linearly* (ridge) or through one attention query. Where it
 # finds a small gain or none — slip direction, in our runs (the narrowest ridge gain; none under the
 # attentive probe) — it cannot say whether the target is absent from the images or only not exposed.
-# `dtlib.finetune_probe` answers that: a copy of the encoder and the ridge probe's pooled linear head are
+# `dtlib.eval.finetune_probe` answers that: a copy of the encoder and the ridge probe's pooled linear head are
 # trained **end to end** on the target, from each start, with the same frames, steps, batches and seed.
 # From the random init it is the supervised ceiling of this architecture on these episodes; the gap
 # between the two starts is what pretraining made easier to learn. The paper keeps W_φ frozen (§3.1.3):
@@ -223,7 +217,7 @@ probe_gains(tuned).round(3)
 #
 # Two predictors answer. **pretraining** is the predictor trained jointly with the encoder: it reads the
 # *student's* context tokens and chased a teacher that moved at every step, so part of its error is the
-# student→teacher mapping. **frozen** is `dtlib.latent_forecast`: V-JEPA 2's second phase (freeze the
+# student→teacher mapping. **frozen** is `dtlib.train.latent_forecast`: V-JEPA 2's second phase (freeze the
 # encoder, train a predictor on its own tokens), without actions. It predicts the change,
 # $\hat z(t+k) = \bar z(t) + \Delta(\bar z_{\text{context}})$, with Δ's output layer zero-initialised,
 # so before training it *is* the copy baseline; it is fitted on the training episodes only

@@ -31,8 +31,8 @@ PRESET = "cpu"
 import matplotlib.pyplot as plt
 import numpy as np
 
-from dtlib.config import get_preset
-from dtlib.paths import figures_dir
+from dtlib.core.config import get_preset
+from dtlib.core.paths import figures_dir
 from dtlib.viewer import (
     camera_url,
     demo_episode,
@@ -56,7 +56,7 @@ print(f"episode: {what}; {episode.steps} steps, task {attrs['task']}, variant {a
 #
 # Each layer is a checkbox in the viewer's *Layers* panel.
 #
-# - **scene** — every visual geom of the simulator's own MuJoCo model (`dtlib.sim_mujoco`; the
+# - **scene** — every visual geom of the simulator's own MuJoCo model (`dtlib.sim.mujoco_twin`; the
 #   converter `dtlib.viewer.mjscene` turns boxes, spheres, capsules, cylinders, ellipsoids, planes
 #   and meshes into viser meshes and poses them from `MjData.geom_xpos / geom_xmat`). A step is
 #   posed from the episode alone: `obs/joint_pos`, `obs/gripper`, `privileged/object_pose`.

@@ -1,4 +1,4 @@
-"""dtlib.attentive_probe: the attentive probe reads where a token is (a mean-pooled linear probe cannot),
+"""dtlib.eval.attentive_probe: the attentive probe reads where a token is (a mean-pooled linear probe cannot),
 is seeded, and the episode bootstrap brackets R² gains; probe_table's probe kinds and gain rows."""
 
 import numpy as np
@@ -6,9 +6,10 @@ import pytest
 import torch
 from test_jepa_eval import SMOKE, streams
 
-from dtlib.attentive_probe import AttentiveProbeConfig, attentive_probe, episode_bootstrap_gain
-from dtlib.jepa_eval import probe_gains, probe_table, r2_score, ridge_probe
-from dtlib.world_model import build
+from dtlib.eval.attentive_probe import AttentiveProbeConfig, attentive_probe
+from dtlib.eval.metrics import episode_bootstrap_gain, r2_score, ridge_probe
+from dtlib.eval.world_model import probe_gains, probe_table
+from dtlib.models.world_model import build
 
 
 def hot_token_data(m, n=12, d=8, seed=0):

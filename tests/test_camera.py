@@ -1,4 +1,4 @@
-"""dtlib.camera against OpenCV's projectPoints, and the sensor box / patch mask rules."""
+"""dtlib.core.camera against OpenCV's projectPoints, and the sensor box / patch mask rules."""
 
 import math
 
@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from dtlib import camera as cam
-from dtlib import kinematics as kin
-from dtlib.verify import projection_vs_opencv
+from dtlib.core import camera as cam
+from dtlib.core import kinematics as kin
+from dtlib.eval.verify import projection_vs_opencv
 
 
 def _cv2_project(camera: cam.Camera, X: np.ndarray) -> np.ndarray:

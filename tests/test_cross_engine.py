@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from test_episode import fake_episode
 
-from dtlib import cross_engine as ce
-from dtlib.episode import write_episode
-from dtlib.generate import episode_name
-from dtlib.mjcf import mat_to_quat
-from dtlib.rollout import tactile_rgb
-from dtlib.tasks import fixture_transform, sample_episode
+from dtlib.data.episode import write_episode
+from dtlib.data.generate import episode_name
+from dtlib.eval import cross_engine as ce
+from dtlib.sim.mjcf import mat_to_quat
+from dtlib.sim.rollout import tactile_rgb
+from dtlib.sim.tasks import fixture_transform, sample_episode
 
 
 def _descending(task: str, seed: int, T: int = 30, meet: int = 17):
@@ -83,7 +83,7 @@ def test_paired_files_match_seeds_present_in_both(tmp_path):
             write_episode(folder / episode_name("peg_in_hole", 0, i), arrays, attrs)
     pairs = ce.paired_files(tmp_path, tmp_path, "peg_in_hole")
     assert [(a.parent.parent.name, b.parent.parent.name) for a, b in pairs] == [("mujoco", "pybullet")] * 2
-    from dtlib.hybrid import read_attrs
+    from dtlib.data.hybrid import read_attrs
 
     assert [read_attrs(a)["seed"] for a, _ in pairs] == [7, 9] == [read_attrs(b)["seed"] for _, b in pairs]
     assert len(ce.paired_files(tmp_path, tmp_path, "peg_in_hole", max_pairs=1)) == 1

@@ -1,4 +1,4 @@
-"""Training samples (dtlib.data): shapes, padding, future frame, normalization, split, bad files."""
+"""Training samples (dtlib.data.dataset): shapes, padding, future frame, normalization, split, bad files."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from test_episode import fake_episode, h5_frame
 from torch.utils.data import DataLoader
 
-from dtlib import data as D
-from dtlib.config import get_preset
-from dtlib.episode import write_episode
+from dtlib.core.config import get_preset
+from dtlib.data import dataset as D
+from dtlib.data.episode import write_episode
 
 CHUNK, HORIZON = 4, 3
 

@@ -1,4 +1,4 @@
-"""dtlib.egl: importing torchvision after a MuJoCo EGL context no longer crashes the process."""
+"""dtlib.core.egl: importing torchvision after a MuJoCo EGL context no longer crashes the process."""
 
 import subprocess
 import sys
@@ -7,7 +7,7 @@ import textwrap
 
 def test_torchvision_after_an_egl_context_survives():
     code = textwrap.dedent("""
-        from dtlib import egl
+        from dtlib.core import egl
         egl.preload()
         import mujoco
         m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom type="box" size=".1 .1 .1"/></worldbody></mujoco>')

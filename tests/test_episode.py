@@ -1,4 +1,4 @@
-"""Episode files (dtlib.episode): schema validation, atomic writes, validated reads, determinism."""
+"""Episode files (dtlib.data.episode): schema validation, atomic writes, validated reads, determinism."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dtlib import episode as E
-from dtlib.paths import ROOT
+from dtlib.core.paths import ROOT
+from dtlib.data import episode as E
 
 
 def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6, w: int = 8, K: int = 2,
@@ -222,7 +222,7 @@ def test_hard_kill_mid_write_leaves_only_a_hidden_tmp(tmp_path):
 import os, sys, h5py
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 from test_episode import fake_episode
-from dtlib.episode import write_episode
+from dtlib.data.episode import write_episode
 orig = h5py.Group.create_dataset
 n = [0]
 def dying(self, *a, **k):
@@ -314,7 +314,7 @@ def test_list_episodes_skips_temporary_and_hidden(tmp_path):
 
 def test_data_readme_documents_the_schema():
     readme = (ROOT / "data" / "README.md").read_text()
-    assert E.schema_markdown() in readme, "data/README.md is out of date: paste dtlib.episode.schema_markdown()"
+    assert E.schema_markdown() in readme, "data/README.md is out of date: paste dtlib.data.episode.schema_markdown()"
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib import kinematics as kin
-from dtlib.config import get_preset
-from dtlib.expert import (
+from dtlib.core import kinematics as kin
+from dtlib.core.config import get_preset
+from dtlib.sim.expert import (
     N_WAYPOINTS,
     action_from,
     exp_rot,
@@ -22,8 +22,8 @@ from dtlib.expert import (
     solve_ik,
     target_from_action,
 )
-from dtlib.rollout import get_backend, run_expert_episode
-from dtlib.tasks import TASKS, sample_episode, tilt_of, transform
+from dtlib.sim.rollout import get_backend, run_expert_episode
+from dtlib.sim.tasks import TASKS, sample_episode, tilt_of, transform
 
 vectors = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 

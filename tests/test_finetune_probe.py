@@ -1,4 +1,4 @@
-"""dtlib.finetune_probe: fine-tuning the encoder with the head learns what a frozen probe on the same
+"""dtlib.eval.finetune_probe: fine-tuning the encoder with the head learns what a frozen probe on the same
 random network cannot read, leaves the world model unchanged, is seeded, and names bad input."""
 
 import numpy as np
@@ -6,9 +6,10 @@ import pytest
 import torch
 from test_jepa_eval import SMOKE, streams
 
-from dtlib.finetune_probe import FinetuneProbeConfig, finetune_probe
-from dtlib.jepa_eval import pooled_features, probe_table, r2_score, ridge_probe
-from dtlib.world_model import build
+from dtlib.eval.finetune_probe import FinetuneProbeConfig, finetune_probe
+from dtlib.eval.metrics import pooled_features, r2_score, ridge_probe
+from dtlib.eval.world_model import probe_table
+from dtlib.models.world_model import build
 
 
 def blob_frames(m, hw=(48, 64), seed=0):

@@ -1,4 +1,4 @@
-"""Dataset generation (dtlib.generate): determinism, resumability, attempts log, bad input.
+"""Dataset generation (dtlib.data.generate): determinism, resumability, attempts log, bad input.
 
 A fake expert (a pure function of the seed, failing one attempt in four) stands in for the
 simulator so these tests are fast and independent of it.
@@ -19,15 +19,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_episode import fake_episode
 
-from dtlib import generate as G
-from dtlib.episode import list_episodes, read_episode
-from dtlib.paths import ROOT
+from dtlib.core.paths import ROOT
+from dtlib.data import generate as G
+from dtlib.data.episode import list_episodes, read_episode
 
 TASKS = ["peg_in_hole", "usb_insert"]
 
 
 def fake_rollout(task, seed, preset, engine="mujoco"):
-    """Deterministic stand-in for dtlib.rollout.run_expert_episode."""
+    """Deterministic stand-in for dtlib.sim.rollout.run_expert_episode."""
     steps = 4 + seed % 5
     if seed % 4 == 0:
         return None, {"success": False, "failure_reason": "fake: seed divisible by 4", "steps": steps}
@@ -110,7 +110,7 @@ KILL_SCRIPT = """
 import os, sys, h5py
 sys.path.insert(0, {tests!r})
 from test_generate import fake_rollout
-from dtlib.generate import generate
+from dtlib.data.generate import generate
 orig = h5py.Group.create_dataset
 n = [0]
 def dying(self, *a, **k):
@@ -250,7 +250,7 @@ def test_ensure_dataset_builds_once(tmp_path, monkeypatch):
 
 def test_real_simulator_smoke_end_to_end(tmp_path):
     """One smoke-preset episode per task with the real MuJoCo expert, read back through the Dataset."""
-    from dtlib.data import EpisodeDataset
+    from dtlib.data.dataset import EpisodeDataset
 
     smoke = G.get_preset("smoke")
     counts = G.generate("mujoco", "all", 1, 0, smoke, tmp_path / "a", progress=False)

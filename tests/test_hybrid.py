@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_episode import fake_episode
 
-from dtlib import hybrid
-from dtlib.episode import write_episode
-from dtlib.generate import episode_name
+from dtlib.data import hybrid
+from dtlib.data.episode import write_episode
+from dtlib.data.generate import episode_name
 
 
 def _make(root, engine, task, n, start=0):
@@ -45,7 +45,7 @@ def test_default_ratio_is_80_20_per_task_and_loader_reads_it(folders, tmp_path):
     assert len(files) == 14 and all(f.is_file() for f in files)
     assert [f.name for f in files[:8]] == [episode_name("peg_in_hole", 0, i) for i in range(8)]
     assert [f.name for f in files[8:10]] == [episode_name("peg_in_hole", 0, i) for i in range(2)]  # first in order
-    from dtlib.data import resolve_files
+    from dtlib.data.dataset import resolve_files
 
     assert [p.resolve() for p in resolve_files(out.with_suffix(".txt"))] == files
 

@@ -1,4 +1,4 @@
-"""dtlib.jepa_eval: probes, forecasting against the copy baseline, retrieval, heatmaps."""
+"""dtlib.eval.world_model: probes, forecasting against the copy baseline, retrieval, heatmaps."""
 
 from dataclasses import replace
 
@@ -6,24 +6,23 @@ import numpy as np
 import pytest
 import torch
 
-from dtlib.config import get_preset
-from dtlib.jepa_data import ClipSampler, streams_from_arrays, synthetic_episode
-from dtlib.jepa_eval import (
+from dtlib.core.config import get_preset
+from dtlib.data.clips import ClipSampler, streams_from_arrays, synthetic_episode
+from dtlib.eval.metrics import pooled_features, r2_score, ridge_probe
+from dtlib.eval.world_model import (
     eval_clips,
     forecast_curve,
     frame_bank,
     linear_cka,
     nearest,
     pixel_features,
-    pooled_features,
     probe_table,
-    r2_score,
     representation_drift,
-    ridge_probe,
     sample_frames,
     similarity_maps,
 )
-from dtlib.world_model import build, encoder_kwargs, pretrain
+from dtlib.models.world_model import build, encoder_kwargs
+from dtlib.train.world_model import pretrain
 
 SMOKE = get_preset("smoke")
 
@@ -72,7 +71,7 @@ def test_forecast_copy_baseline_is_zero_on_static_clips_and_matches_hand_computa
     x = torch.from_numpy(moving).permute(0, 1, 4, 2, 3).float() / 255
     z = model.targets(x)  # independent reference from the full clip
     n = model.student.num_patches
-    from dtlib.jepa_masks import future_mask
+    from dtlib.models.masks import future_mask
     with torch.no_grad():
         pred = model.predict(x, future_mask(4, model.grid_hw, 2))[:, -n:]
     assert row.pred_error == pytest.approx(float((pred - z[:, -n:]).pow(2).sum(-1).mean()), rel=1e-5)

@@ -1,4 +1,4 @@
-"""dtlib.kinematics against MuJoCo's own kinematics and across numpy / torch."""
+"""dtlib.core.kinematics against MuJoCo's own kinematics and across numpy / torch."""
 
 import math
 
@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from dtlib import kinematics as kin
-from dtlib.verify import fk_vs_mujoco, mujoco_dh_chain_xml
+from dtlib.core import kinematics as kin
+from dtlib.eval.verify import fk_vs_mujoco, mujoco_dh_chain_xml
 
 joints = arrays(np.float64, (6,), elements=st.floats(-math.pi, math.pi, allow_nan=False))
 

@@ -1,4 +1,4 @@
-"""dtlib.latent_forecast: the frozen-token forecaster starts at "nothing changes", reads only the context,
+"""dtlib.train.latent_forecast: the frozen-token forecaster starts at "nothing changes", reads only the context,
 learns a predictable drift that copying cannot, is seeded, and is refit only when its recipe changes."""
 
 from dataclasses import replace
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from dtlib import latent_forecast as lf
-from dtlib.config import LatentForecastConfig, WorldModelConfig, get_preset
-from dtlib.jepa_data import streams_from_arrays, synthetic_episode
-from dtlib.jepa_eval import eval_clips, forecast_curve
-from dtlib.world_model import build, encoder_kwargs
+from dtlib.core.config import LatentForecastConfig, WorldModelConfig, get_preset
+from dtlib.data.clips import streams_from_arrays, synthetic_episode
+from dtlib.eval.world_model import eval_clips, forecast_curve
+from dtlib.models.world_model import build, encoder_kwargs
+from dtlib.train import latent_forecast as lf
 
 SMOKE = get_preset("smoke")
 WM = WorldModelConfig(clip_len=3, horizon_max=1, predictor_dim=16, predictor_depth=1, predictor_heads=2)

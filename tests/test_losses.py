@@ -1,4 +1,4 @@
-"""dtlib.losses against independent references (F.cross_entropy, torch.distributions, hand sums)."""
+"""dtlib.models.losses against independent references (F.cross_entropy, torch.distributions, hand sums)."""
 
 import math
 
@@ -9,8 +9,8 @@ import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib import losses
-from dtlib.config import get_preset
+from dtlib.core.config import get_preset
+from dtlib.models import losses
 
 
 def ce_reference(anchor, positive, negatives, temperature):

@@ -6,7 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib.config import get_preset
+from dtlib.core.config import get_preset
 from dtlib.models import TemporalEnsembler, ThinkDreamAct, offline_ensemble, trainable_parameters
 from dtlib.models.encoders import RGBEncoder, TactileHead, box_token_masks, rgb_grid_hw
 from dtlib.models.token_cache import TokenCache, build_token_cache
@@ -107,7 +107,7 @@ def test_no_gradient_reaches_the_draft_or_the_frozen_world_model(smoke):
     out = model(batch, stage=2)
     assert not out.draft.requires_grad and not out.target.requires_grad
     # L_W alone trains F_η only: nothing flows back into the policy through the (stop-gradient) draft
-    from dtlib import losses
+    from dtlib.models import losses
 
     losses.world_model_loss(out.dream, out.target).backward()
     assert all(p.grad is None for p in model.policy.parameters())
@@ -213,7 +213,7 @@ def test_bad_batch_names_the_key(smoke, key, bad, match):
 
 
 def test_box_token_masks_follow_box_to_patch_mask():
-    from dtlib.camera import Box, box_to_patch_mask
+    from dtlib.core.camera import Box, box_to_patch_mask
 
     boxes = np.array([[[4.0, 2.0, 30.0, 20.0, 0.7], [0, 0, 0, 0, 0]]], np.float32)
     masks, alpha = box_token_masks(boxes, (5, 8), (36, 64), "overlap")
@@ -256,7 +256,7 @@ def test_ensembling_weights_by_age_hand_example():
 
 
 def test_token_cache_roundtrip(tmp_path, smoke):
-    from dtlib.episode import open_episode
+    from dtlib.data.episode import open_episode
 
     h5py = pytest.importorskip("h5py")
     preset, model = smoke
@@ -280,16 +280,16 @@ def test_token_cache_roundtrip(tmp_path, smoke):
         def read(self, key, index=slice(None), check=True):
             return frames[key][index]
 
-    import dtlib.episode
+    import dtlib.data.episode
 
     with h5py.File(path, "w"):
         pass
-    saved = dtlib.episode.open_episode
-    dtlib.episode.open_episode = lambda p: FakeEpisode()
+    saved = dtlib.data.episode.open_episode
+    dtlib.data.episode.open_episode = lambda p: FakeEpisode()
     try:
         folder = build_token_cache([path], model.policy, root=tmp_path / "cache", batch_size=3, progress=False)
     finally:
-        dtlib.episode.open_episode = saved
+        dtlib.data.episode.open_episode = saved
     assert open_episode is saved
     cache = TokenCache(folder)
     batch = {"episode": torch.tensor([0, 0]), "t": torch.tensor([1, 3]), "obs/joint_pos": torch.zeros(2, 6)}
@@ -347,7 +347,7 @@ def test_paper_preset_one_optimisation_step_batch_2():
 
 
 def test_hsa_probe_on_the_synthetic_stand_in_learns_alignment():
-    from dtlib.models import hsa_probe as hp
+    from dtlib.train import hsa_alignment as hp
     from dtlib.models.act import ACTPolicy
 
     preset = get_preset("smoke")
@@ -369,7 +369,7 @@ def test_hsa_probe_on_the_synthetic_stand_in_learns_alignment():
 
 
 def test_hit_rate_and_chance():
-    from dtlib.models.hsa_probe import chance_rate, hit_rate
+    from dtlib.train.hsa_alignment import chance_rate, hit_rate
 
     mask = torch.tensor([[[True, False, False, False]], [[False, False, False, False]]])
     sim = torch.tensor([[[0.9, 0.1, 0.0, 0.0]], [[0.0, 1.0, 0.0, 0.0]]])

@@ -2,8 +2,8 @@
 
 import pytest
 
+from dtlib.core.paths import BUILD
 from dtlib.notebooks import list_notebooks, pair_problems, run_notebook
-from dtlib.paths import BUILD
 
 NOTEBOOKS = list_notebooks()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dtlib.probes import ProbeData, grouped_cv, imprint_moments, ridge_predict, touch_probe
+from dtlib.eval.touch_probe import ProbeData, grouped_cv, imprint_moments, ridge_predict, touch_probe
 
 
 def test_ridge_matches_the_primal_closed_form():

@@ -10,12 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib import kinematics as kin
-from dtlib import mjcf
-from dtlib.camera import tpv_camera, wrist_camera
-from dtlib.config import get_preset
-from dtlib.rollout import get_backend
-from dtlib.tasks import inv, sample_episode
+from dtlib.core import kinematics as kin
+from dtlib.core.camera import tpv_camera, wrist_camera
+from dtlib.core.config import get_preset
+from dtlib.sim import mjcf
+from dtlib.sim.rollout import get_backend
+from dtlib.sim.tasks import inv, sample_episode
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +148,7 @@ def test_indentation_map_puts_a_pressed_peg_at_its_sensor_line(backend):
 
 def test_grasp_holds_through_an_insertion():
     """DESIGN §9: elliptic cones + impratio + noslip keep the in-hand pose through the whole insertion."""
-    from dtlib.expert import Expert, solve_ik
+    from dtlib.sim.expert import Expert, solve_ik
 
     be = get_backend("mujoco", get_preset("smoke"))
     be.render_enabled = False
@@ -176,7 +176,7 @@ def test_grasp_holds_through_an_insertion():
 
 
 def test_remove_spikes_keeps_smooth_imprints():
-    from dtlib.sim_mujoco import remove_spikes
+    from dtlib.sim.mujoco_twin import remove_spikes
 
     y, x = np.mgrid[0:60, 0:80]
     smooth = np.clip(1.0 - ((x - 40) ** 2 + (y - 30) ** 2) / 200.0, 0, None).astype(np.float32)

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib import kinematics as kin
-from dtlib.camera import tpv_camera, wrist_camera
-from dtlib.config import get_preset
-from dtlib.episode import read_episode, validate_episode
-from dtlib.rollout import get_backend, run_expert_episode
-from dtlib.sim_pybullet import PybulletBackend, linear_depth, projection_matrix
-from dtlib.tasks import TASKS, inv, sample_episode, transform
-from dtlib.urdf import mat_to_rpy
+from dtlib.core import kinematics as kin
+from dtlib.core.camera import tpv_camera, wrist_camera
+from dtlib.core.config import get_preset
+from dtlib.data.episode import read_episode, validate_episode
+from dtlib.sim.pybullet_twin import PybulletBackend, linear_depth, projection_matrix
+from dtlib.sim.rollout import get_backend, run_expert_episode
+from dtlib.sim.tasks import TASKS, inv, sample_episode, transform
+from dtlib.sim.urdf import mat_to_rpy
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_pybullet_link_poses_match_dh_kinematics(backend, q, opening):
 
 
 def test_jacobian_matches_finite_differences_of_the_flange_pose(backend):
-    from dtlib.expert import rotvec
+    from dtlib.sim.expert import rotvec
 
     q = np.random.default_rng(1).uniform(-2, 2, 6)
     T, J = backend.jacobian(q)
@@ -61,7 +61,7 @@ def test_jacobian_matches_finite_differences_of_the_flange_pose(backend):
 
 def test_rpy_of_urdf_origins_round_trips():
     rng = np.random.default_rng(0)
-    from dtlib.urdf import quat_to_mat
+    from dtlib.sim.urdf import quat_to_mat
 
     for _ in range(20):
         qv = rng.normal(size=4)
@@ -183,7 +183,7 @@ def test_one_smoke_episode_per_task_succeeds_in_the_schema(episodes, task):
 
 
 def test_real_sensor_noise_is_on_and_seeded(episodes):
-    from dtlib.rollout import tactile_rgb
+    from dtlib.sim.rollout import tactile_rgb
 
     a, meta = episodes["usb_insert"]
     depth, shear = a["obs/tactile_depth"][:3], a["obs/tactile_shear"][:3]

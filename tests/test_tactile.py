@@ -1,4 +1,4 @@
-"""dtlib.tactile and dtlib.shapes: against a plain re-implementation of Taxim, the taxim package's own JAX
+"""dtlib.tactile and dtlib.tactile.shapes: against a plain re-implementation of Taxim, the taxim package's own JAX
 backend (optional extra), and properties that hold whatever the calibration (background exactness, depth
 monotonicity, marker motion along the shear, seeds, input shapes, bad input)."""
 
@@ -10,7 +10,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dtlib.shapes import PRIMITIVES, TASK_OBJECTS, indentation_map
 from dtlib.tactile import (
     MarkerConfig,
     SensorNoise,
@@ -23,6 +22,7 @@ from dtlib.tactile import (
 )
 from dtlib.tactile.calibration import kernel_size, resize, resize_matrix
 from dtlib.tactile.diagnostics import REFERENCE_SHAPES, compare_with_reference, pipeline_stages
+from dtlib.tactile.shapes import PRIMITIVES, TASK_OBJECTS, indentation_map
 
 HW = (120, 160)
 QUIET = SensorNoise(read_std=0.0, drift_std=0.0, blur_sigma_px=0.0, marker_loss=0.0, wear_strength=0.0)

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib.camera import tpv_camera
-from dtlib.tasks import (
+from dtlib.core.camera import tpv_camera
+from dtlib.sim.tasks import (
     SUCCESS_WINDOW,
     TASKS,
     all_variants,

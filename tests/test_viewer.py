@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from dtlib import kinematics as kin
-from dtlib.camera import wrist_camera
-from dtlib.config import get_preset
+from dtlib.core import kinematics as kin
+from dtlib.core.camera import wrist_camera
+from dtlib.core.config import get_preset
 from dtlib.viewer import (
     TDAChunks,
     coloured_fraction,
@@ -252,7 +252,7 @@ def test_play_advances_the_timeline_and_pause_holds_it(episode):
 
 def test_gel_geoms_sit_at_the_recorded_sensor_poses(episode):
     arrays, attrs = episode
-    from dtlib.viewer.scenes import scene_model_for
+    from dtlib.viewer.standin import scene_model_for
 
     scene, _ = scene_model_for(arrays, attrs)
     t = 9

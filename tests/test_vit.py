@@ -1,4 +1,4 @@
-"""dtlib.vit: shapes, grids, positional embeddings, determinism, bad input."""
+"""dtlib.models.vit: shapes, grids, positional embeddings, determinism, bad input."""
 
 import math
 
@@ -7,8 +7,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib.config import PRESET_NAMES, get_preset
-from dtlib.vit import ViT, from_config, parameter_count, sincos_1d, sincos_2d, to_input
+from dtlib.core.config import PRESET_NAMES, get_preset
+from dtlib.models.vit import ViT, from_config, parameter_count, sincos_1d, sincos_2d, to_input
 
 
 def test_sincos_1d_matches_formula():

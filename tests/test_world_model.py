@@ -1,4 +1,4 @@
-"""dtlib.world_model / jepa_masks / jepa_data: masks, loss over masked indices, EMA, collapse watch,
+"""dtlib.models.world_model / jepa_masks / jepa_data: masks, loss over masked indices, EMA, collapse watch,
 checkpoint resume, the frozen-encoder contract, the CLI."""
 
 from dataclasses import replace
@@ -10,8 +10,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dtlib.config import get_preset
-from dtlib.jepa_data import (
+from dtlib.core.config import get_preset
+from dtlib.data.clips import (
     ClipSampler,
     clips_to_float,
     split_episodes,
@@ -19,23 +19,21 @@ from dtlib.jepa_data import (
     synthetic_episode,
     tactile_labels,
 )
-from dtlib.jepa_masks import ClipMask, block_mask, future_mask, sample_mask
-from dtlib.vit import ViT
-from dtlib.world_model import (
+from dtlib.models.masks import ClipMask, block_mask, future_mask, sample_mask
+from dtlib.models.vit import ViT
+from dtlib.models.world_model import (
     CHECKPOINT,
     ENCODER,
     CollapseError,
     WorldModel,
     build,
-    check_collapse,
-    ema_momentum,
     embedding_stats,
     encoder_kwargs,
     load_encoder,
     model_from_checkpoint,
-    pretrain,
     sincos_3d,
 )
+from dtlib.train.world_model import check_collapse, ema_momentum, pretrain
 
 SMOKE = get_preset("smoke")
 
@@ -295,7 +293,7 @@ def write_synthetic_dataset(folder, n=3, steps=24, engines=("mujoco",)):
     """Schema-valid episode files whose tactile / RGB fields are moving-blob sequences (engines in turn)."""
     from test_episode import fake_episode
 
-    from dtlib.episode import write_episode
+    from dtlib.data.episode import write_episode
 
     folder.mkdir(parents=True, exist_ok=True)
     for i in range(n):
@@ -328,7 +326,7 @@ def test_cli_pretrains_from_episode_files(tmp_path, modality, capsys):
 
 
 def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
-    from dtlib.world_model import pretrain_from_dataset
+    from dtlib.train.world_model import pretrain_from_dataset
 
     write_synthetic_dataset(tmp_path / "data", n=3)
     p = tiny_preset(steps=1)
@@ -342,7 +340,8 @@ def test_a_checkpoint_of_another_recipe_is_refused(tmp_path):
 
 
 def test_the_rgb_world_model_takes_its_own_steps_and_batch_size(tmp_path):
-    from dtlib.world_model import check_resumable, load_checkpoint, modality_recipe, pretrain_streams
+    from dtlib.models.world_model import load_checkpoint
+    from dtlib.train.world_model import check_resumable, modality_recipe, pretrain_streams
 
     p = tiny_preset(steps=3, batch_size=2, rgb_steps=2, rgb_batch_size=3)
     assert modality_recipe(p.world_model, "tactile") == p.world_model
@@ -363,11 +362,11 @@ def test_the_rgb_world_model_takes_its_own_steps_and_batch_size(tmp_path):
 
 
 def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
-    from dtlib.world_model import pretrain_from_dataset
+    from dtlib.train.world_model import pretrain_from_dataset
 
     write_synthetic_dataset(tmp_path / "data", n=4)
     two = tmp_path / "data" / "two.txt"
-    two.write_text("# a manifest, as dtlib.hybrid writes it\nep0.h5\nep2.h5\n")
+    two.write_text("# a manifest, as dtlib.data.hybrid writes it\nep0.h5\nep2.h5\n")
     p = tiny_preset(steps=1, holdout_fraction=0.5)
     s = pretrain_from_dataset(p, two, tmp_path / "wm", progress=False)
     assert sorted(Path(f).name for f in s["split"]["files"]) == ["ep0.h5", "ep2.h5"]
@@ -381,7 +380,7 @@ def test_a_manifest_selects_episodes_and_another_split_is_refused(tmp_path):
 def test_split_streams_of_one_engine(tmp_path):
     import json
 
-    from dtlib.world_model import engine_streams, pretrain_from_dataset, split_streams
+    from dtlib.train.world_model import engine_streams, pretrain_from_dataset, split_streams
 
     write_synthetic_dataset(tmp_path / "data", n=8, engines=("mujoco", "pybullet"))  # ep0 mujoco, ep1 pybullet, …
     p = tiny_preset(steps=1, holdout_fraction=0.5)
@@ -406,7 +405,7 @@ def test_split_streams_of_one_engine(tmp_path):
 
 
 def test_split_survives_moving_the_data_root(tmp_path):
-    from dtlib.world_model import pretrain_from_dataset, split_streams
+    from dtlib.train.world_model import pretrain_from_dataset, split_streams
 
     root = tmp_path / "root"
     write_synthetic_dataset(root / "episodes", n=3)
@@ -449,7 +448,7 @@ def test_teacher_residual_adds_the_teachers_last_context_token(spatial):
 
 
 def test_no_contact_reference_makes_the_blank_gel_embed_as_nothing(tmp_path):
-    from dtlib.world_model import no_contact_frame
+    from dtlib.models.world_model import no_contact_frame
 
     p = tiny_preset(input_reference="no_contact")
     model = build(p)

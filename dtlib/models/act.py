@@ -34,9 +34,9 @@ from dtlib.models.encoders import (
     TactileEncoder,
     lang_dim,
 )
-from dtlib.vit import ViT, sincos_1d, sincos_2d
+from dtlib.models.vit import ViT, sincos_1d, sincos_2d
 
-SENSORS = 2  # ("left", "right"), dtlib.kinematics.SENSOR_SIDES
+SENSORS = 2  # ("left", "right"), dtlib.core.kinematics.SENSOR_SIDES
 
 
 @dataclass
@@ -117,7 +117,7 @@ class ACTPolicy(nn.Module):
     def language(self) -> LanguageEncoder:
         """The frozen instruction encoder of this config (loaded on first use)."""
         if self._language is None:
-            from dtlib.paths import data_root
+            from dtlib.core.paths import data_root
 
             self._language = LanguageEncoder(self.cfg.lang_encoder, self.cfg.clip_text_path,
                                              data_root() / "cache" / "lang")

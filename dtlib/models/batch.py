@@ -20,7 +20,7 @@ modality by which key is present (the tactile ViT is always frozen; RGB only whe
 | `future/tactile_rgb` / `tokens/future_tactile_rgb` | like the t versions | frame t+N for L_W (Stage 2) |
 | `future/is_pad` | (B,) bool | optional: t+N ran past the episode end (masked out of L_W) |
 
-These are the keys of `dtlib.data.EpisodeDataset` (plus the cached-token keys).
+These are the keys of `dtlib.data.dataset.EpisodeDataset` (plus the cached-token keys).
 
 `check_batch` raises a ValueError naming the first missing, mis-shaped or non-finite key.
 """

@@ -4,9 +4,9 @@
   ``weights=None`` (ImageNet or other weights only from a local file, `ModelConfig.rgb_weights`),
   cut after stage `rgb_layers` (token stride ``2^(rgb_layers+1)``: 8 after layer2, 32 after layer4 as
   in ACT), then a 1×1 projection to the transformer width. `rgb_grid_hw` gives the token grid, so a
-  camera box maps onto tokens with `dtlib.camera.box_to_patch_mask` (`box_token_masks`). Tokens of
+  camera box maps onto tokens with `dtlib.core.camera.box_to_patch_mask` (`box_token_masks`). Tokens of
   both cameras get the fixed 2-D sin-cos position of ACT's width-wise concatenation of the cameras.
-- Tactile (App. B "Residual Adapter"): a frozen patch-token ViT (`dtlib.vit.ViT`, the world model's
+- Tactile (App. B "Residual Adapter"): a frozen patch-token ViT (`dtlib.models.vit.ViT`, the world model's
   encoder W_φ), then per sensor ``z' = z + α·MLP(LN(z))`` on all patch tokens (3 layers, hidden 512,
   GELU, dropout 0.1, α learnable, α₀ = 0.1) and attention pooling with one learned query and 8 heads
   → one D-dimensional token per sensor. At D = 1024 adapter + pooling hold ≈ 5.5 M parameters per
@@ -37,8 +37,8 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from dtlib.camera import Box, box_to_patch_mask
-from dtlib.vit import ViT, from_config
+from dtlib.core.camera import Box, box_to_patch_mask
+from dtlib.models.vit import ViT, from_config
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

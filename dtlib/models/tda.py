@@ -4,14 +4,14 @@
  THINK   a_draft = sg( π(H_align, H_null) )               H_null: zeros, or learned (`learned_null`)
  DREAM   H_dream = F_η( z_τ(t), a_draft[:N] )              z_τ(t) = W_φ(I_τ(t)), W_φ frozen
  ACT     a_final = π(H_align, H_dream)
- loss    L_W = ‖H_dream − sg(W_φ(I_τ(t+N)))‖²              (Stage 2; `dtlib.losses.world_model_loss`)
+ loss    L_W = ‖H_dream − sg(W_φ(I_τ(t+N)))‖²              (Stage 2; `dtlib.models.losses.world_model_loss`)
 ```
 
 The backbones and the transformer encoder run ONCE per control step (H_align and z_τ are shared);
 the second pass re-runs only the action expert with the dream token in place of H_null. The
 draft is computed under `torch.no_grad` (the stop-gradient of Alg. 1), so neither L_W nor the
 final action loss reaches the policy through the draft. W_φ is the frozen tactile ViT the tactile
-encoder already runs (V-JEPA-style, `dtlib.vit.ViT`): z_τ is its mean patch token per sensor,
+encoder already runs (V-JEPA-style, `dtlib.models.vit.ViT`): z_τ is its mean patch token per sensor,
 concatenated over the two sensors. F_η is a residual MLP, ``H_dream = z_τ + MLP([z_τ, a_draft[:N]])``,
 whose last layer starts at zero (the dream starts as "nothing changes").
 """
@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from dtlib import losses
+from dtlib.models import losses
 from dtlib.models.act import ACTPolicy, Encoded
 from dtlib.models.encoders import box_token_masks
-from dtlib.vit import ViT
+from dtlib.models.vit import ViT
 
 
 class Forecaster(nn.Module):

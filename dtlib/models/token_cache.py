@@ -12,7 +12,7 @@ into ``data/cache/tokens/<key>/``, each file written atomically (temporary file 
 ``manifest.json`` last. The key is a SHA-256 over the encoders' fingerprint (every frozen weight,
 the input sizes) and the episode files (name, size, modification time), so another dataset or
 another encoder checkpoint gets another folder, and an interrupted build resumes where it stopped.
-`TokenCache.attach(batch, files)` adds the ``tokens/…`` keys to a batch of `dtlib.data.EpisodeDataset`
+`TokenCache.attach(batch, files)` adds the ``tokens/…`` keys to a batch of `dtlib.data.dataset.EpisodeDataset`
 (using its ``episode`` and ``t`` entries; the future frame is ``min(t+N, T−1)`` like the dataset's).
 """
 
@@ -58,7 +58,7 @@ def dataset_fingerprint(files: Sequence[str | os.PathLike]) -> str:
 
 def cache_dir_for(files: Sequence[str | os.PathLike], policy, root: Path | None = None) -> Path:
     """The cache folder of (these episode files, these encoders)."""
-    from dtlib.paths import data_root
+    from dtlib.core.paths import data_root
 
     root = Path(root) if root is not None else data_root() / "cache" / "tokens"
     key = hashlib.sha256((encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()).hexdigest()[:24]
@@ -80,7 +80,7 @@ def _stem(path: str | os.PathLike) -> str:
 @torch.no_grad()
 def episode_tokens(policy, path: str | os.PathLike, batch_size: int = 32) -> dict[str, np.ndarray]:
     """Frozen features of every frame of one episode file: {stream: float16 array}."""
-    from dtlib.episode import open_episode
+    from dtlib.data.episode import open_episode
 
     out: dict[str, list[np.ndarray]] = {s: [] for s in STREAMS}
     with open_episode(path) as ep:
@@ -164,10 +164,10 @@ class TokenCache:
 
 
 def _cmd_token_cache(args) -> int:
-    from dtlib.config import get_preset
-    from dtlib.episode import list_episodes
+    from dtlib.core.config import get_preset
+    from dtlib.core.paths import data_dir
+    from dtlib.data.episode import list_episodes
     from dtlib.models.act import ACTPolicy
-    from dtlib.paths import data_dir
 
     preset = get_preset(args.preset)
     folder = Path(args.data) if args.data else data_dir(preset.name) / "mujoco"

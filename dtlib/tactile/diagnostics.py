@@ -64,7 +64,7 @@ REFERENCE_SHAPES = {
 
 def reference_case(name: str, hw: tuple[int, int] = REFERENCE_HW) -> np.ndarray:
     """The indentation map (mm) of one agreement shape."""
-    from dtlib.shapes import indentation_map
+    from dtlib.tactile.shapes import indentation_map
 
     if name not in REFERENCE_SHAPES:
         raise ValueError(f"name must be one of {sorted(REFERENCE_SHAPES)}, got {name!r}")

@@ -4,7 +4,7 @@ Layers (each a checkbox in the GUI):
 
 - **scene** — every visual geom of the MuJoCo model (robot, gripper, table, task objects) posed
   from the episode's `obs/joint_pos`, `obs/gripper` and `privileged/object_pose` (`mjscene`).
-- **cameras** — the TPV and wrist frusta (`dtlib.camera`, App. C.2) with the step's RGB frame on
+- **cameras** — the TPV and wrist frusta (`dtlib.core.camera`, App. C.2) with the step's RGB frame on
   them; **sensor boxes** draws the episode's `obs/box_tpv` / `obs/box_wrist` (u0 v0 u1 v1, drawn
   when visibility > 0) on those frames (left sensor orange, right purple), as HSA selects tokens.
 - **tactile** — both tactile images (`obs/tactile_rgb`) at the fingertips, in the sensor frame
@@ -34,11 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from dtlib import kinematics as kin
-from dtlib.camera import tpv_camera, wrist_camera
+from dtlib.core import kinematics as kin
+from dtlib.core.camera import tpv_camera, wrist_camera
 from dtlib.viewer.chunks import TDAChunks, integrate_chunk, polyline_segments, pose_to_matrix
 from dtlib.viewer.mjscene import MujocoLayer, mat_to_wxyz
-from dtlib.viewer.scenes import scene_model_for
+from dtlib.viewer.standin import scene_model_for
 
 SIDE_RGB = {"left": (255, 140, 0), "right": (150, 60, 200)}  # sensor-box colours per side
 PATH_RGB = {"action": (30, 170, 60), "recorded": (120, 120, 120), "draft": (240, 170, 0), "final": (30, 110, 230)}
@@ -70,11 +70,11 @@ class ViewerEpisode:
 
 
 def load_episode(source: Any) -> ViewerEpisode:
-    """An episode from a file path, a `dtlib.episode.Episode`, or ``(arrays, attrs)`` (validated).
+    """An episode from a file path, a `dtlib.data.episode.Episode`, or ``(arrays, attrs)`` (validated).
 
     A bad file raises ValueError naming it.
     """
-    from dtlib import episode as ep
+    from dtlib.data import episode as ep
 
     if isinstance(source, ViewerEpisode):
         return source
@@ -91,7 +91,7 @@ def load_episode(source: Any) -> ViewerEpisode:
         attrs = {k: v for k, v in dict(attrs).items() if k in ep.ATTRS or isinstance(v, (str, int, float, bool))}
         arrays, attrs, _ = ep.validate_episode(arrays, attrs)
         return ViewerEpisode(arrays, attrs)
-    raise ValueError(f"episode must be a '*.h5' path, a dtlib.episode.Episode or (arrays, attrs), "
+    raise ValueError(f"episode must be a '*.h5' path, a dtlib.data.episode.Episode or (arrays, attrs), "
                      f"got {type(source).__name__}")
 
 
@@ -182,7 +182,7 @@ def start_viewer(
     """
     import viser
 
-    from dtlib.config import get_preset
+    from dtlib.core.config import get_preset
 
     ep = load_episode(episode)
     T = ep.steps
@@ -377,16 +377,16 @@ def camera_url(url: str, position: tuple[float, float, float], look_at: tuple[fl
 
 
 def demo_episode(preset, task: str = "peg_in_hole", seed: int = 0) -> tuple[tuple[dict, dict], str]:
-    """An episode to show: the expert's rollout when `dtlib.rollout` exists, else the synthetic one.
+    """An episode to show: the expert's rollout when `dtlib.sim.rollout` exists, else the synthetic one.
 
     Returns ``((arrays, attrs), what)`` with `what` saying which of the two it is.
     """
     try:
-        from dtlib.rollout import run_expert_episode
+        from dtlib.sim.rollout import run_expert_episode
     except ImportError:
         from dtlib.viewer.standin import synthetic_episode
 
-        return synthetic_episode(preset, steps=48, seed=seed, task=task), "synthetic (dtlib.rollout missing)"
+        return synthetic_episode(preset, steps=48, seed=seed, task=task), "synthetic (dtlib.sim.rollout missing)"
     for attempt in range(seed, seed + 10):
         arrays, meta = run_expert_episode(task, attempt, preset, engine="mujoco")
         if arrays is not None:

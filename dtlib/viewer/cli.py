@@ -6,7 +6,7 @@ import argparse
 
 
 def _episode_source(args: argparse.Namespace):
-    from dtlib.config import get_preset
+    from dtlib.core.config import get_preset
 
     if args.episode is not None:
         return args.episode
@@ -15,9 +15,9 @@ def _episode_source(args: argparse.Namespace):
 
         return synthetic_episode(get_preset(args.preset), steps=args.steps, seed=args.seed or 0)
     try:
-        from dtlib.rollout import run_expert_episode
+        from dtlib.sim.rollout import run_expert_episode
     except ImportError as err:
-        raise SystemExit(f"--task needs dtlib.rollout (the MuJoCo twin, issue 3), which this checkout "
+        raise SystemExit(f"--task needs dtlib.sim.rollout (the MuJoCo twin, issue 3), which this checkout "
                          f"lacks ({err}); use --episode FILE or --synthetic") from err
     arrays, meta = run_expert_episode(args.task, args.seed or 0, get_preset(args.preset), engine="mujoco")
     if arrays is None:
@@ -49,7 +49,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_cli(subparsers) -> None:
     """Register `view`."""
-    from dtlib.episode import TASK_NAMES
+    from dtlib.data.episode import TASK_NAMES
 
     p = subparsers.add_parser("view", help="inspect an episode's scene in the browser (viser)")
     p.add_argument("--episode", help="an episode file (*.h5)")

@@ -1,11 +1,11 @@
 """Which MuJoCo model the viewer draws for an episode, and how an episode step poses it.
 
-`scene_model_for(episode)` prefers the simulator's own model: `dtlib.sim_mujoco.MujocoBackend`
+`scene_model_for(episode)` prefers the simulator's own model: `dtlib.sim.mujoco_twin.MujocoBackend`
 builds it from the episode's task and variant attributes (`model_for(variant)`, the same MJCF the
 rollout stepped). A step is posed from the episode alone: arm ``qpos[:6] = obs/joint_pos`` (the
 twin's ``qpos = q`` convention), each finger slide at half of `obs/gripper`, and the task objects
 from `privileged/object_pose` in the order (held, fixture) — free bodies through their free
-joint, fixtures through their mocap pose; the TPV occluder from `dtlib.tasks.occluder_pose` of the
+joint, fixtures through their mocap pose; the TPV occluder from `dtlib.sim.tasks.occluder_pose` of the
 episode's seed. Where the twin is missing or the variant unknown, the stand-in model of
 `dtlib.viewer.standin` is drawn instead and the GUI says why.
 """
@@ -34,8 +34,8 @@ def sim_scene(task: str, variant: str, seed: int | None, image_hw: tuple[int, in
     """The simulator's model of (`task`, `variant`) with a state setter (module docstring)."""
     import mujoco
 
-    from dtlib import tasks
-    from dtlib.sim_mujoco import MujocoBackend
+    from dtlib.sim import tasks
+    from dtlib.sim.mujoco_twin import MujocoBackend
 
     found = [v for v in tasks.variants(task) if v.name == variant]
     if not found:
@@ -63,28 +63,7 @@ def sim_scene(task: str, variant: str, seed: int | None, image_hw: tuple[int, in
         mujoco.mj_kinematics(model, data)
         mujoco.mj_camlight(model, data)  # camera poses, for renders of the synthetic episode
 
-    return SceneModel(model, data, set_state, f"the MuJoCo twin's model (dtlib.sim_mujoco, variant {variant})",
+    return SceneModel(model, data, set_state, f"the MuJoCo twin's model (dtlib.sim.mujoco_twin, variant {variant})",
                       groups=(0, 1, 2, 5))
-
-
-def scene_model_for(arrays: dict, attrs: dict) -> tuple[SceneModel, str | None]:
-    """The twin's model for this episode, else the stand-in; second item: why the stand-in (or None)."""
-    from dtlib.viewer.standin import standin_scene
-
-    H, W = arrays["obs/tpv_rgb"].shape[1:3]
-    h, w = arrays["obs/tactile_rgb"].shape[2:4]
-    reason = None
-    if attrs.get("variant") == "standin":
-        reason = "a synthetic stand-in episode"
-    else:
-        try:
-            return sim_scene(str(attrs.get("task")), str(attrs.get("variant")), attrs.get("seed"),
-                             (int(H), int(W)), (int(h), int(w))), None
-        except ImportError as err:
-            reason = f"the MuJoCo twin is not importable ({err})"
-        except (ValueError, KeyError) as err:
-            reason = f"the twin has no model for this episode ({err})"
-    n_objects = int(arrays["privileged/object_pose"].shape[1])
-    return standin_scene(n_objects, (int(H), int(W))), reason
 
 

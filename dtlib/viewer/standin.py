@@ -1,17 +1,17 @@
 """A stand-in scene and a synthetic episode, for the viewer while the MuJoCo twin is not in the tree.
 
-`standin_scene(n_objects)` builds a small MuJoCo model from `dtlib.kinematics` alone: the Nova 2
+`standin_scene(n_objects)` builds a small MuJoCo model from `dtlib.core.kinematics` alone: the Nova 2
 DH chain (hinge about the parent z, offset (a, 0, d), twist Rx(α), as in
-`dtlib.verify.mujoco_dh_chain_xml`) with capsule links, our parallel-jaw gripper with the two gel
+`dtlib.eval.verify.mujoco_dh_chain_xml`) with capsule links, our parallel-jaw gripper with the two gel
 pads at the sensor mounts, a table whose top is the base plane z = 0, `n_objects` free boxes,
-and the TPV and wrist cameras of `dtlib.camera` (MuJoCo looks along −z with +y up; OpenCV along
+and the TPV and wrist cameras of `dtlib.core.camera` (MuJoCo looks along −z with +y up; OpenCV along
 +z with +y down: ``R_mj = R_cv · diag(1, −1, −1)``; MuJoCo takes a vertical fov and no principal
 point offset, a sub-pixel shift at the preset sizes). It is *not* the simulator's model; the
-viewer draws it only where `dtlib.sim_mujoco` cannot be imported.
+viewer draws it only where `dtlib.sim.mujoco_twin` cannot be imported.
 
-`synthetic_episode(preset, steps, seed)` is an episode dict that passes `dtlib.episode`'s
+`synthetic_episode(preset, steps, seed)` is an episode dict that passes `dtlib.data.episode`'s
 validation and is geometrically consistent (flange and sensor poses from the forward kinematics,
-boxes from `dtlib.camera.sensor_box`, RGB rendered from the twin's model — or the stand-in's where
+boxes from `dtlib.core.camera.sensor_box`, RGB rendered from the twin's model — or the stand-in's where
 the twin is missing, variant ``"standin"`` — with the held object posed in the gripper and the
 fixture where the seed puts it, actions = the Δ-poses between consecutive flange poses) but with
 no physics: the arm follows a smooth joint-space motion and the tactile images are a drawn blob.
@@ -24,10 +24,10 @@ import math
 
 import numpy as np
 
-from dtlib import camera as cam
-from dtlib import kinematics as kin
+from dtlib.core import camera as cam
+from dtlib.core import kinematics as kin
 from dtlib.viewer.mjscene import mat_to_wxyz
-from dtlib.viewer.scenes import SceneModel
+from dtlib.viewer.scenes import SceneModel, sim_scene
 
 TABLE_HALF = (0.6, 0.6, 0.02)  # m, half-extents of the stand-in table (top at z = 0)
 TABLE_CENTRE = (0.45, -0.35)  # m, table centre in the base x, y plane
@@ -129,8 +129,8 @@ def _synthetic_scene(task: str, seed: int, image_hw, tactile_hw, T_ee: np.ndarra
     """The twin's model of `task` (first variant) with its objects posed, else the stand-in."""
     steps = len(T_ee)
     try:
-        from dtlib import tasks
-        from dtlib.viewer.scenes import sim_scene
+        from dtlib.sim import tasks
+
 
         variant = tasks.variants(task)[0]
         spec = tasks.sample_episode(task, int(seed))
@@ -214,3 +214,22 @@ def synthetic_episode(preset, steps: int = 24, seed: int = 0, task: str = "peg_i
              "variant": variant, "control_hz": float(preset.sim.control_hz),
              "physics_dt": float(preset.sim.physics_dt), "synthetic": True}
     return arrays, attrs
+
+
+def scene_model_for(arrays: dict, attrs: dict) -> tuple[SceneModel, str | None]:
+    """The twin's model for this episode, else the stand-in; second item: why the stand-in (or None)."""
+    H, W = arrays["obs/tpv_rgb"].shape[1:3]
+    h, w = arrays["obs/tactile_rgb"].shape[2:4]
+    reason = None
+    if attrs.get("variant") == "standin":
+        reason = "a synthetic stand-in episode"
+    else:
+        try:
+            return sim_scene(str(attrs.get("task")), str(attrs.get("variant")), attrs.get("seed"),
+                             (int(H), int(W)), (int(h), int(w))), None
+        except ImportError as err:
+            reason = f"the MuJoCo twin is not importable ({err})"
+        except (ValueError, KeyError) as err:
+            reason = f"the twin has no model for this episode ({err})"
+    n_objects = int(arrays["privileged/object_pose"].shape[1])
+    return standin_scene(n_objects, (int(H), int(W))), reason

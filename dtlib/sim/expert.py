@@ -1,0 +1,306 @@
+"""The privileged expert: task-space minimum-jerk segments, DLS IK, compliant contact phases (App. A.2).
+
+The paper's expert is cuRobo with "32 waypoints (minimum-jerk)", collision checking of robot,
+objects and table, "IK tolerance 2 mm position / 2° rotation", actions "6D EE delta pose + gripper"
+resampled at 30 Hz. Ours, engine-agnostic (it talks to a `dtlib.sim.tasks.SimBackend`):
+
+- `min_jerk_waypoints(A, B)`: 32 poses along ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵`` (position lerp, rotation
+  slerp); `resample` turns them into one flange target per control step.
+- `solve_ik`: damped least squares ``Δq = Jᵀ(JJᵀ + λ²I)⁻¹ e`` on the backend's Jacobian (MuJoCo's
+  `mj_jacSite`), iterated to convergence; a solution is accepted when within 2 mm / 2°.
+- Collision awareness: a transport segment whose swept held object would pass lower than the
+  fixture's top plus a margin inside the fixture's footprint gets a via point at a safe height.
+- `Expert.plan()`: a generator of ``(T_base_flange_target, gripper_opening_target)`` per control
+  step. It is privileged: it re-reads the true object poses and the in-hand pose at every phase
+  (and every step in contact phases), so it compensates the random grasp, slip and pushes.
+  Insertion: transport above the fit, descend, insert with a lateral servo and a compliant search
+  (back off and spiral when the depth stalls), release, retreat. Stabilization: orient the cube so
+  one vertex is lowest, put it on the pen's top, press with a force servo, keep the pen's top over
+  its base while pushes act.
+
+Actions (`action_from`): ``[p* − p, log(R* Rᵀ), opening*]`` in the base frame, where ``p, R`` is the
+measured flange pose at the step and ``p*, R*`` the commanded target.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+
+from dtlib.core import kinematics as kin
+from dtlib.sim.tasks import EpisodeSpec, SimBackend, TaskVariant, grasp_transform, inv, rot_z, transform
+
+N_WAYPOINTS = 32  # minimum-jerk waypoints per segment (App. A table)
+IK_POS_TOL = 0.002  # m (App. A table)
+IK_ROT_TOL = math.radians(2.0)  # rad (App. A table)
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis · angle) of a rotation matrix."""
+    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * w
+    if math.pi - angle < 1e-6:  # near π: axis from the symmetric part
+        M = (R + np.eye(3)) / 2
+        axis = M[int(np.argmax(np.diag(M)))]
+        return axis / np.linalg.norm(axis) * angle
+    return w * (angle / (2 * math.sin(angle)))
+
+
+def exp_rot(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.asarray(v) / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def pose_error(T_target: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """6-D error ``[p* − p, log(R* Rᵀ)]`` (base frame)."""
+    return np.r_[T_target[:3, 3] - T[:3, 3], rotvec(T_target[:3, :3] @ T[:3, :3].T)]
+
+
+def solve_ik(backend: SimBackend, T_target: np.ndarray, q0: np.ndarray, iters: int = 40,
+             damping: float = 0.02) -> tuple[np.ndarray, bool, tuple[float, float]]:
+    """Damped-least-squares IK from `q0`; returns (q, within 2 mm / 2°, (position error m, angle rad))."""
+    q = np.array(q0, dtype=float)
+    lam2 = damping**2
+    err = np.zeros(6)
+    for _ in range(iters):
+        T, J = backend.jacobian(q)
+        err = pose_error(T_target, T)
+        if np.linalg.norm(err[:3]) < 1e-6 and np.linalg.norm(err[3:]) < 1e-5:
+            break
+        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), err)
+        step = float(np.abs(dq).max())
+        if step > 0.3:
+            dq *= 0.3 / step
+        q = q + dq
+    T, _ = backend.jacobian(q)
+    err = pose_error(T_target, T)
+    pe, re = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+    return q, bool(pe <= IK_POS_TOL and re <= IK_ROT_TOL), (pe, re)
+
+
+def min_jerk(tau: np.ndarray) -> np.ndarray:
+    """Minimum-jerk time scaling ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵`` on τ ∈ [0, 1]."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+def interpolate_pose(A: np.ndarray, B: np.ndarray, s: float) -> np.ndarray:
+    """Pose at fraction `s` from A to B (position lerp, rotation slerp)."""
+    R = A[:3, :3] @ exp_rot(s * rotvec(A[:3, :3].T @ B[:3, :3]))
+    return transform(R, A[:3, 3] + s * (B[:3, 3] - A[:3, 3]))
+
+
+def min_jerk_waypoints(A: np.ndarray, B: np.ndarray, n: int = N_WAYPOINTS) -> list[np.ndarray]:
+    """`n` poses from A to B along the minimum-jerk profile (equally spaced in time)."""
+    return [interpolate_pose(A, B, float(s)) for s in min_jerk(np.linspace(0.0, 1.0, n))]
+
+
+def resample(waypoints: list[np.ndarray], steps: int) -> list[np.ndarray]:
+    """One pose per control step (steps ≥ 1) from waypoints equally spaced in time; ends at the last."""
+    if steps < 1:
+        raise ValueError(f"steps must be ≥ 1, got {steps}")
+    out = []
+    n = len(waypoints) - 1
+    for i in range(1, steps + 1):
+        x = i / steps * n
+        k = min(int(x), n - 1)
+        out.append(interpolate_pose(waypoints[k], waypoints[k + 1], x - k))
+    return out
+
+
+def action_from(T_target: np.ndarray, T_measured: np.ndarray, opening: float) -> np.ndarray:
+    """The 7-D action: flange Δ-pose (base frame) + gripper target opening."""
+    return np.r_[pose_error(T_target, T_measured), opening].astype(np.float32)
+
+
+def target_from_action(action: np.ndarray, T_measured: np.ndarray) -> tuple[np.ndarray, float]:
+    """Inverse of `action_from`: the flange target and gripper opening an action commands."""
+    a = np.asarray(action, dtype=float)
+    if a.shape != (7,) or not np.isfinite(a).all():
+        raise ValueError(f"action must be 7 finite numbers (dx dy dz rx ry rz opening), got {a}")
+    R = exp_rot(a[3:6]) @ T_measured[:3, :3]
+    return transform(R, T_measured[:3, 3] + a[:3]), float(a[6])
+
+
+def fixture_top_margin(variant: TaskVariant) -> float:
+    """Height (m) of the fixture's highest point above its origin (0 for holes/ports/shafts)."""
+    tops = [s.pos[2] + (s.size[2] if s.kind == "box" else s.size[1]) for s in variant.fixture.shapes]
+    return max(tops)
+
+
+class Expert:
+    """Privileged scripted expert for one episode (see module docstring)."""
+
+    def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
+                 in_hand_aware: bool = True):
+        """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
+        offset): what a policy without touch would do if it only knew where the object should be."""
+        self.b, self.spec, self.v = backend, spec, spec.variant
+        self.hz = control_hz
+        self.in_hand_aware = in_hand_aware
+        self.T_cmd = backend.flange_pose()
+        self.opening = 0.0
+        self.failure: str | None = None
+        self.phase = "start"
+
+    # ---------------------------------------------------------------- helpers
+    def steps(self, seconds: float) -> int:
+        return max(1, int(round(seconds * self.hz)))
+
+    def T_flange_obj(self) -> np.ndarray:
+        """The held object in the flange frame: measured (privileged) or, blind, the nominal grasp."""
+        if not self.in_hand_aware:
+            return grasp_transform(self.v, (0.0, 0.0, 0.0))
+        return inv(self.b.flange_pose()) @ self.b.object_pose(self.v.held.name)
+
+    def _segment(self, T_goal: np.ndarray, seconds: float, phase: str) -> Iterator[tuple[np.ndarray, float]]:
+        self.phase = phase
+        for T in resample(min_jerk_waypoints(self.T_cmd, T_goal), self.steps(seconds)):
+            self.T_cmd = T
+            yield T, self.opening
+
+    def _hold(self, seconds: float, phase: str) -> Iterator[tuple[np.ndarray, float]]:
+        self.phase = phase
+        for _ in range(self.steps(seconds)):
+            yield self.T_cmd, self.opening
+
+    def aligned_yaw(self, T_obj: np.ndarray, T_fix: np.ndarray) -> np.ndarray:
+        """Rotation (about z) of the fixture frame the held object should take, nearest to its yaw."""
+        sym = self.v.yaw_symmetry
+        yaw_obj = math.atan2(T_obj[1, 0], T_obj[0, 0])
+        yaw_fix = math.atan2(T_fix[1, 0], T_fix[0, 0])
+        if sym <= 0:
+            return rot_z(yaw_obj - yaw_fix)
+        k = round((yaw_obj - yaw_fix) / sym)
+        return rot_z(k * sym)
+
+    def obj_goal(self, height: float, offset_xy=(0.0, 0.0)) -> np.ndarray:
+        """Desired held-object pose: upright on the fit's axis, `height` above the fixture origin."""
+        T_fix = self.b.object_pose(self.v.fixture.name)
+        T_obj = self.b.object_pose(self.v.held.name)
+        R = T_fix[:3, :3] @ self.aligned_yaw(T_obj, T_fix)
+        p = T_fix[:3, 3] + T_fix[:3, :3] @ np.array([offset_xy[0], offset_xy[1], height])
+        return transform(R, p)
+
+    def flange_for(self, T_obj_goal: np.ndarray) -> np.ndarray:
+        return T_obj_goal @ inv(self.T_flange_obj())
+
+    def _safe_via(self, T_goal: np.ndarray) -> np.ndarray | None:
+        """A via pose at a safe height when the straight path would sweep the object into the fixture."""
+        T_fix = self.b.object_pose(self.v.fixture.name)
+        top = T_fix[2, 3] + fixture_top_margin(self.v) + 0.02
+        T_fo = self.T_flange_obj()
+        for s in np.linspace(0, 1, 12):
+            T = interpolate_pose(self.T_cmd, T_goal, float(s))
+            tip = (T @ T_fo)[:3, 3]
+            if np.hypot(*(tip[:2] - T_fix[:2, 3])) < 0.06 and tip[2] < top and s < 0.9:
+                via = T_goal.copy()
+                via[2, 3] = max(T_goal[2, 3], self.T_cmd[2, 3], top + 0.05)
+                return via
+        return None
+
+    # ---------------------------------------------------------------- plans
+    def plan(self) -> Iterator[tuple[np.ndarray, float]]:
+        """Per control step: (flange target, gripper opening target)."""
+        yield from self._hold(0.1, "settle")
+        if self.v.task == "tool_stabilization":
+            yield from self._stabilize()
+        else:
+            yield from self._insert()
+
+    def _insert(self) -> Iterator[tuple[np.ndarray, float]]:
+        v = self.v
+        goal = self.flange_for(self.obj_goal(0.03))
+        via = self._safe_via(goal)
+        if via is not None:
+            yield from self._segment(via, 0.5, "lift")
+        yield from self._segment(goal, 1.0, "transport")
+        yield from self._segment(self.flange_for(self.obj_goal(0.003)), 0.5, "approach")
+        # insertion: descend along the axis, servoing the object's true position onto the axis
+        self.phase = "insert"
+        target_depth = -(v.insert_depth + 0.003)
+        z_cmd, correction = 0.003, np.zeros(2)
+        best, stall, spiral = 0.003, 0, 0
+        speed = 0.012 / self.hz
+        for _ in range(self.steps(2.5)):
+            T_fix = self.b.object_pose(v.fixture.name)
+            rel = inv(T_fix) @ self.b.object_pose(v.held.name)
+            z_obj, err = rel[2, 3], -rel[:2, 3]
+            if z_obj <= target_depth + 0.0005:
+                break
+            correction += 0.5 * err
+            if z_obj < best - 0.0002:
+                best, stall = z_obj, 0
+            else:
+                stall += 1
+            offset = correction.copy()
+            if stall > 6:  # compliant search: back off a little and spiral around the axis
+                spiral += 1
+                z_cmd = max(z_cmd, z_obj + 0.001)
+                r, a = min(0.0002 * spiral, 0.0015), 2.4 * spiral
+                offset = offset + r * np.array([math.cos(a), math.sin(a)])
+                stall = 3
+            z_cmd = max(min(z_cmd - speed, z_obj - 0.0005), z_obj - 0.003, target_depth)
+            self.T_cmd = self.flange_for(self.obj_goal(z_cmd, offset))
+            yield self.T_cmd, self.opening
+        self.opening = min(v.grip_width + 0.012, kin.GRIPPER_MAX_OPENING)
+        yield from self._hold(0.3, "release")
+        up = self.T_cmd.copy()
+        up[2, 3] += 0.04
+        yield from self._segment(up, 0.4, "retreat")
+
+    def vertex_in_flange(self) -> np.ndarray:
+        """The cube vertex used for support, in the flange frame (the one at flange −x +y +z)."""
+        T_fo = self.T_flange_obj()
+        h = self.v.held.shapes[0].size[0]
+        corners = np.array([[sx, sy, sz] for sx in (-h, h) for sy in (-h, h) for sz in (-h, h)])
+        pts = corners @ T_fo[:3, :3].T + T_fo[:3, 3]
+        score = pts @ np.array([-1.0, 1.0, 1.0])
+        return pts[int(np.argmax(score))]
+
+    def _stabilize(self) -> Iterator[tuple[np.ndarray, float]]:
+        pen_len = 2 * self.v.fixture.shapes[0].size[1]
+        d_f = np.array([-0.8, 0.15, 1.0])  # flange axis turned straight down: the vertex is lowest
+        d_f /= np.linalg.norm(d_f)
+        R0 = self.T_cmd[:3, :3]
+        u = R0 @ d_f  # current direction of the chosen "down" axis
+        target = np.array([0.0, 0.0, -1.0])
+        axis = np.cross(u, target)
+        angle = math.atan2(np.linalg.norm(axis), float(u @ target))
+        R_goal = exp_rot(axis / max(np.linalg.norm(axis), 1e-12) * angle) @ R0
+
+        def flange_at(vertex_goal: np.ndarray) -> np.ndarray:
+            return transform(R_goal, vertex_goal - R_goal @ self.vertex_in_flange())
+
+        def pen_top() -> np.ndarray:
+            return (self.b.object_pose(self.v.fixture.name) @ np.array([0, 0, pen_len, 1.0]))[:3]
+
+        yield from self._segment(flange_at(pen_top() + np.array([0, 0, 0.03])), 1.0, "transport")
+        yield from self._segment(flange_at(pen_top() + np.array([0, 0, 0.004])), 0.5, "approach")
+        self.phase = "press"
+        force_goal, gain = 1.0, 0.00002
+        vz = pen_top()[2] + 0.004
+        vxy = pen_top()[:2].copy()
+        total = self.steps(4.6) - self.steps(1.6)
+        for _ in range(total):
+            f = self.b.support_force()
+            if f <= 0.05:
+                vz -= 0.0008
+            else:
+                vz += float(np.clip(gain * (f - force_goal), -0.0003, 0.0003))
+            T_pen = self.b.object_pose(self.v.fixture.name)
+            base_xy, top = T_pen[:2, 3], pen_top()
+            vxy = vxy + 0.3 * (base_xy - top[:2])
+            self.T_cmd = flange_at(np.r_[vxy, vz])
+            self.phase = "stabilize" if f > 0.05 else "press"
+            yield self.T_cmd, self.opening
