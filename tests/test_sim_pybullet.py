@@ -183,13 +183,13 @@ def test_one_smoke_episode_per_task_succeeds_in_the_schema(episodes, task):
 
 
 def test_real_sensor_noise_is_on_and_seeded(episodes):
-    from dtlib.sim.rollout import tactile_rgb
+    from dtlib.sim.observer import tactile_rgb
 
     a, meta = episodes["usb_insert"]
     depth, shear = a["obs/tactile_depth"][:3], a["obs/tactile_shear"][:3]
-    clean, _ = tactile_rgb(depth, shear)
-    noisy, _ = tactile_rgb(depth, shear, get_backend("pybullet", get_preset("smoke")).tactile_noise, 1)
-    again, _ = tactile_rgb(depth, shear, get_backend("pybullet", get_preset("smoke")).tactile_noise, 1)
+    clean = tactile_rgb(depth, shear)
+    noisy = tactile_rgb(depth, shear, get_backend("pybullet", get_preset("smoke")).tactile_noise, 1)
+    again = tactile_rgb(depth, shear, get_backend("pybullet", get_preset("smoke")).tactile_noise, 1)
     assert np.array_equal(noisy, again)
     assert np.abs(noisy.astype(int) - clean.astype(int)).mean() > 1.0
     np.testing.assert_array_equal(a["obs/tactile_rgb"][:3], noisy)

@@ -89,7 +89,7 @@ def contact_onset(arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) ->
 def pair_gap(sim_arrays: Mapping[str, np.ndarray], sim_attrs: Mapping[str, Any],
              real_arrays: Mapping[str, np.ndarray], real_attrs: Mapping[str, Any]) -> dict[str, Any]:
     """The gap measures of one seed run in both engines (module docstring)."""
-    from dtlib.sim.rollout import tactile_rgb
+    from dtlib.sim.observer import tactile_rgb
 
     if sim_attrs["seed"] != real_attrs["seed"] or sim_attrs["task"] != real_attrs["task"]:
         raise ValueError(f"episodes must share task and seed, got {sim_attrs['task']}/{sim_attrs['seed']} and "
@@ -102,7 +102,7 @@ def pair_gap(sim_arrays: Mapping[str, np.ndarray], sim_attrs: Mapping[str, Any],
     idx = np.arange(0, n, GAP_STRIDE)
     rgb_a = a["obs/tactile_rgb"][idx].astype(np.int16)
     rgb_b = b["obs/tactile_rgb"][idx].astype(np.int16)
-    clean_b, _ = tactile_rgb(np.asarray(b["obs/tactile_depth"][idx]), np.asarray(b["obs/tactile_shear"][idx]))
+    clean_b = tactile_rgb(np.asarray(b["obs/tactile_depth"][idx]), np.asarray(b["obs/tactile_shear"][idx]))
     row = {
         "task": sim_attrs["task"], "seed": int(sim_attrs["seed"]), "variant": sim_attrs.get("variant", ""),
         "steps_mujoco": int(len(a["obs/ee_pose"])), "steps_pybullet": int(len(b["obs/ee_pose"])),

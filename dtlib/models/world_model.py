@@ -278,10 +278,10 @@ def no_contact_frame(preset: Preset, image_hw: tuple[int, int]) -> torch.Tensor:
     """The simulated sensors' no-contact frame (`dtlib.sim.rollout.tactile_rgb` of a zero indentation at the
     dataset's tactile size, resized like the training streams) as float (1, 3, H, W) in [0, 1]."""
     from dtlib.data.clips import resize_frames
-    from dtlib.sim.rollout import tactile_rgb
+    from dtlib.sim.observer import tactile_rgb
 
     h, w = preset.sim.tactile_hw
-    frame, _ = tactile_rgb(np.zeros((1, 1, h, w)), np.zeros((1, 1, h, w, 2)))
+    frame = tactile_rgb(np.zeros((1, 1, h, w)), np.zeros((1, 1, h, w, 2)))
     small = resize_frames(frame[:, 0], tuple(image_hw))[0]
     return torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255.0
 

@@ -4,19 +4,19 @@
 `dtlib.data.generate` builds the dataset on (docs/CONTRACTS.md): `arrays` are keyed by the HDF5 paths of
 `dtlib.data.episode.SCHEMA`; `meta` holds the file attributes plus ``failure_reason`` and ``steps``.
 
-Per control step ``t`` (30 Hz): observe (TPV + wrist RGB, both indentation maps and shear fields,
-pad forces), compute the sensor boxes in both images (`dtlib.core.camera.sensor_box` on the measured
-sensor poses, margin 8 px at 640 px width, scaled with the image), ask the expert for the next flange
-target and gripper opening, record the action (`dtlib.sim.expert.action_from`), solve IK and step the
-physics. The episode ends when the expert's plan
-ends or at ``preset.sim.max_steps``. Only successful episodes return arrays: the task's geometric
-test (`dtlib.sim.tasks.step_ok`) must hold over its final window (`dtlib.sim.tasks.success_window`); an
-IK failure, a non-finite value or a missing modality at any step discards the episode (App. A.4).
+Per control step ``t`` (30 Hz): the observer (`dtlib.sim.observer.Observer`, shared with closed-loop
+evaluation) turns the twin's state into what a policy sees — TPV + wrist RGB, both indentation maps and
+shear fields, both tactile images rendered now, the sensor boxes, proprioception — then the expert gives
+the next flange target and gripper opening, the action is recorded (`dtlib.sim.expert.action_from`), IK is
+solved and the physics stepped. The episode ends when the expert's plan ends or at
+``preset.sim.max_steps``. Only successful episodes return arrays: the task's geometric test
+(`dtlib.sim.tasks.step_ok`) must hold over its final window (`dtlib.sim.tasks.success_window`); an IK
+failure, a non-finite value or a missing modality at any step discards the episode (App. A.4).
 
-Tactile RGB: rendered from the stored indentation map and shear by `dtlib.tactile` (Taxim-style
-optics over our gel field); if that package is missing, `placeholder_tactile_rgb` (a grey gel shaded
-by the indentation) fills the field and ``meta["tactile_optics"]`` says ``"placeholder"``. Either
-way the RGB is a pure function of the stored maps: it can be re-rendered without re-simulating.
+The tactile RGB is rendered at each step by `dtlib.tactile` (Taxim-style optics over our gel field); a
+broken optics module raises instead of writing placeholder images. They are a pure function of the
+float32 maps the twin measured (`dtlib.sim.observer.tactile_rgb` renders a whole sequence the same way);
+the files store the maps as float16, so stored maps re-render to the same images up to that rounding.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.camera import WRIST_T_EE_CAM, sensor_box, tpv_camera
 from dtlib.core.config import Preset, get_preset
-from dtlib.core.kinematics import GEL_FIELD, sensor_surface_points
+from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
 from dtlib.sim.expert import Expert, action_from, solve_ik
+from dtlib.sim.observer import Observer
 from dtlib.sim.tasks import check_task, in_hand_offset, inv, sample_episode, step_ok, success_window
 
 ENGINES = ("mujoco", "pybullet")
@@ -55,55 +55,6 @@ def get_backend(engine: str, preset: Preset):
         opts = mjcf.MjcfOptions(timestep=preset.sim.mujoco_dt)
         _BACKENDS[key] = MujocoBackend(preset.sim.image_hw, preset.sim.tactile_hw, preset.sim.control_hz, opts)
     return _BACKENDS[key]
-
-
-def placeholder_tactile_rgb(depth_mm: np.ndarray) -> np.ndarray:
-    """Stand-in GelSight image until `dtlib.tactile.render_rgb` exists: grey gel shaded by the indentation."""
-    d = np.maximum(np.asarray(depth_mm, dtype=np.float32), 0.0)
-    gy, gx = np.gradient(d, axis=(-2, -1))
-    shade = np.stack([gx, gy, -0.5 * (gx + gy)], -1) * 60.0 - 20.0 * d[..., None]
-    return np.minimum(np.maximum(shade + np.float32(150.0), 0.0), 255.0).astype(np.uint8)
-
-
-_TACTILE: dict[tuple[int, int], Any] = {}
-
-
-def tactile_rgb(depth_mm: np.ndarray, shear_mm: np.ndarray, noise: tuple | None = None,
-                seed: int = 0) -> tuple[np.ndarray, str]:
-    """Tactile RGB for (T, 2, h, w) maps and which optics produced it ("dtlib.tactile" or "placeholder").
-
-    Uses `dtlib.tactile.TactileRenderer` over our gel field (`GEL_FIELD`, 18 × 24 mm) with markers and
-    no sensor noise (noise belongs to the "real" PyBullet domain); one time sequence per finger.
-    """
-    try:
-        from dtlib.tactile import TactileRenderer
-    except ImportError:
-        return placeholder_tactile_rgb(depth_mm), "placeholder"
-    hw = (int(depth_mm.shape[-2]), int(depth_mm.shape[-1]))
-    if hw not in _TACTILE:
-        _TACTILE[hw] = TactileRenderer(hw, field_mm=tuple(1000.0 * x for x in GEL_FIELD))
-    renderer = _TACTILE[hw]
-    out = np.empty(depth_mm.shape + (3,), dtype=np.uint8)
-    for k in range(depth_mm.shape[1]):
-        renderer.reset()
-        if noise is None:
-            out[:, k] = renderer.render(depth_mm[:, k], shear_mm[:, k], markers=True)
-        else:  # the "real" twin's worn, noisy sensors (one SensorNoise per finger; dtlib.sim.pybullet_twin)
-            out[:, k] = renderer.render(depth_mm[:, k], shear_mm[:, k], markers=True, noise=noise[k],
-                                        rng=np.random.default_rng([int(seed), k]))
-    return out, "dtlib.tactile"
-
-
-BOX_MARGIN_640 = 8.0  # px of box margin at 640 px image width (App. C.2: 5–15 px), scaled with the width
-
-
-def _box(camera, T_sensor: np.ndarray, points: np.ndarray) -> np.ndarray:
-    box = sensor_box(camera, T_sensor, points, margin=BOX_MARGIN_640 * camera.width / 640)
-    return np.zeros(5, dtype=np.float32) if box is None else box.as_array()
-
-
-def _pose7(T: np.ndarray) -> np.ndarray:
-    return np.r_[T[:3, 3], mjcf.mat_to_quat(T[:3, :3])].astype(np.float32)
 
 
 def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str = "mujoco",
@@ -135,7 +86,8 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         meta["failure_reason"] = f"reset: {err}"
         return None, meta
     H, W = preset.sim.image_hw
-    tpv = tpv_camera(W, H)
+    observer = Observer(backend, preset)
+    observer.reset(spec, seed)
     expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware)
     plan = expert.plan()
     h, w = preset.sim.tactile_hw
@@ -146,42 +98,31 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     }
     if render:
         shapes.update({"obs/tpv_rgb": (H, W, 3), "obs/wrist_rgb": (H, W, 3), "obs/tactile_depth": (2, h, w),
-                       "obs/tactile_shear": (2, h, w, 2), "obs/box_wrist": (2, 5), "obs/box_tpv": (2, 5)})
+                       "obs/tactile_shear": (2, h, w, 2), "obs/tactile_rgb": (2, h, w, 3),
+                       "obs/box_wrist": (2, 5), "obs/box_tpv": (2, 5)})
     n_max = preset.sim.max_steps
     rec = {k: np.zeros((n_max,) + shape, dtype=np.uint8 if k.endswith("rgb") else np.float32)
            for k, shape in shapes.items()}
-    points = sensor_surface_points()
     oks: list[bool] = []
     phases: list[str] = []
     held, fixture = spec.variant.held.name, spec.variant.fixture.name
     failure = ""
     for t in range(preset.sim.max_steps):
-        obs = backend.observe()
+        obs, raw = observer.observe()
         try:
             T_cmd, opening = next(plan)
         except StopIteration:
             break
         T_flange = backend.flange_pose()
         T_held, T_fix = backend.object_pose(held), backend.object_pose(fixture)
-        sensors = backend.sensor_poses()
-        if render:
-            rec["obs/tpv_rgb"][t] = obs["tpv_rgb"]
-            rec["obs/wrist_rgb"][t] = obs["wrist_rgb"]
-            rec["obs/tactile_depth"][t] = obs["tactile_depth"]
-            rec["obs/tactile_shear"][t] = obs["tactile_shear"]
-            wrist = tpv.with_pose(T_flange @ WRIST_T_EE_CAM)
-            for k in range(2):
-                rec["obs/box_wrist"][t, k] = _box(wrist, sensors[k], points)
-                rec["obs/box_tpv"][t, k] = _box(tpv, sensors[k], points)
+        for key in rec:
+            if key in obs:
+                rec[key][t] = obs[key]
         q = backend.joint_pos()
-        rec["obs/joint_pos"][t] = q
-        rec["obs/ee_pose"][t] = _pose7(T_flange)
-        rec["obs/gripper"][t] = max(backend.gripper_opening(), 0.0)
-        rec["obs/sensor_pose"][t] = sensors
         rec["action"][t] = action_from(T_cmd, T_flange, opening)
-        rec["privileged/object_pose"][t] = (_pose7(T_held), _pose7(T_fix))
+        rec["privileged/object_pose"][t] = (pose7(T_held), pose7(T_fix))
         rec["privileged/in_hand_offset"][t] = in_hand_offset(spec.variant, inv(T_flange) @ T_held)
-        rec["privileged/contact_force"][t] = obs["contact_force"]
+        rec["privileged/contact_force"][t] = raw["contact_force"]
         support = backend.support_force() if spec.variant.task == "tool_stabilization" else 0.0
         oks.append(step_ok(spec, T_held, T_fix, support))
         phases.append(expert.phase)
@@ -207,8 +148,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     if not render:
         return None, meta
     arrays = {k: v[:steps].copy() for k, v in rec.items()}
-    arrays["obs/tactile_rgb"], meta["tactile_optics"] = tactile_rgb(
-        arrays["obs/tactile_depth"], arrays["obs/tactile_shear"], getattr(backend, "tactile_noise", None), seed)
+    meta["tactile_optics"] = "dtlib.tactile"
     for k, a in arrays.items():
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             meta["success"], meta["failure_reason"] = False, f"non-finite values in {k}"
