@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from dtlib.tactile import (
@@ -457,9 +457,9 @@ def test_shadows_match_a_plain_full_frame_shadow_pass():
 def test_shadow_darkens_beside_a_tall_contact_edge():
     ind = indentation_map("box", SHW, 0.8, size=(8.0, 6.0), center_mm=(1.5, -1.0), angle_rad=0.4)
     for markers in (False, True):
-        plain = render_rgb(ind, markers=markers).astype(int)
-        diff = (render_rgb(ind, markers=markers, shadow=True).astype(int) - plain).sum(-1)
-        assert diff.max() <= 3  # shadows only darken (3 channels, ±1 from rounding a differently summed value)
+        change = render_rgb(ind, markers=markers, shadow=True).astype(int) - render_rgb(ind, markers=markers)
+        assert change.max() <= 0  # shadows only darken
+        diff = change.sum(-1)
         dark = diff <= -15
         assert dark.sum() > 300, dark.sum()
         r = get_renderer(SHW)
@@ -584,15 +584,41 @@ def test_the_reference_casts_where_ours_does(reference_shadow):
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(h=st.integers(24, 240), w=st.integers(24, 320), depth=st.floats(0.0, 2.0), cx=st.floats(-8, 8),
        cy=st.floats(-6, 6), name=st.sampled_from(["box", "sphere", "gear_teeth"]))
+@example(h=95, w=191, depth=1.0, cx=0.0, cy=2.0, name="gear_teeth")  # was 5/255 brighter (CI, once)
 def test_property_shadows_only_darken_and_vanish_without_contact(h, w, depth, cx, cy, name):
+    from dtlib.tactile.diagnostics import darkening_map
+
     ind = indentation_map(name, (h, w), depth, center_mm=(cx, cy))
-    # markers off: with markers the shadowed render crops a larger box, and the FOTS marker displacement,
-    # computed over the crop, moves by a fraction of a pixel (seen: +2/255 on a 159×115 box contact)
-    plain, shadowed = render_rgb(ind, markers=False), render_rgb(ind, markers=False, shadow=True)
-    assert shadowed.dtype == np.uint8 and shadowed.shape == (h, w, 3)
-    assert (shadowed.astype(int) - plain).max() <= 0
+    # The shadowed render works on a larger box than the shadow-free one but shades the shadow-free surface and
+    # marker coverage over it, and adds a darkening ≤ 0 before the (monotone) clip and marker factor, so it is
+    # never brighter, and byte-identical wherever that darkening is 0 (that sum is compiled apart from the
+    # shadow-free one's, but rounds the same: checked here). The example above broke this while the
+    # shadowed path re-deformed the gel over its larger box: the downsampled wide blurs of a crop cut by an
+    # image border that is not a multiple of 4 (95 rows) depend on the crop's length; the surface moved by
+    # 7e-5 mm and near-flat pixels took other slope bins (the marker displacement is downsampled the same way).
+    no_shadow = (darkening_map(get_renderer((h, w)), ind) == 0).all(-1)
+    for markers in (False, True):
+        plain, shadowed = render_rgb(ind, markers=markers), render_rgb(ind, markers=markers, shadow=True)
+        assert shadowed.dtype == np.uint8 and shadowed.shape == (h, w, 3)
+        assert (shadowed.astype(int) - plain).max() <= 0, markers
+        assert np.array_equal(shadowed[no_shadow], plain[no_shadow]), markers
     if depth == 0:
         assert np.array_equal(render_rgb(ind, shadow=True), get_renderer((h, w)).background())
+
+
+def test_the_shadowed_surface_is_the_shadow_free_one():
+    # the shadowed path shades the surface deformed over the shadow-free box (no contact around it): with exact
+    # blurs that is also the deformation over its whole larger box (the downsampled ones differ by 7e-5 mm here)
+    ind = indentation_map("gear_teeth", (95, 191), 1.0, center_mm=(0.0, 2.0))
+    for fast in (False, True):
+        r = TactileRenderer((95, 191), fast_blur=fast)
+        box, inner = r.crop(ind, shadow=True), r.crop(ind)
+        assert box[0] < inner[0] and box[1] == inner[1] == 95  # a larger box, cut by the image border
+        surface = r.shadow_surface(ind, box)
+        a0, a1, b0, b1 = (v - o for v, o in zip(inner, (box[0], box[0], box[2], box[2]), strict=True))
+        assert np.array_equal(surface[a0:a1, b0:b1], r.deform(ind, inner))
+        if not fast:
+            assert np.array_equal(surface, r.deform(ind, box))
 
 
 def test_shadows_with_another_field():

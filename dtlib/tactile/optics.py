@@ -33,6 +33,14 @@ Optional shadows (`shadow=True`; off by default, and off for the datasets), Taxi
 8. the darkening min(P, v) − P ≤ 0 is blurred by the shadow σ and the final deformation σ (the two blurs the
    reference applies after casting) and added before the clip.
 
+The shadowed frame works on a larger box (grown by the rays' reach), but over it it shades the shadow-free
+frame's surface and marker coverage (both computed over the shadow-free box, at rest around it;
+`TactileRenderer.shadow_surface`), so a shadow can only darken. Recomputing them over the larger box would not
+do: the downsampled blurs of a crop cut by an image border whose size is not a multiple of 4 resample it on a
+grid that depends on the crop's length, which moved the surface by 7e-5 mm at 95 × 191, enough to put
+near-flat pixels into other slope bins and brighten a shadowed frame by up to 5 / 255. With exact blurs
+(`fast_blur=False`) the two surfaces are identical.
+
 The band size is the reference's rounding of a fraction of the image size: at 240 × 320 it is 1 px above/left
 and 2 px below/right of the pinned contact, at 120 × 160 it rounds to 1 px below and nothing sideways, so
 both renderers cast almost no shadows at that size. On the six agreement shapes at 240 × 320 our darkening
@@ -44,11 +52,11 @@ Deviation from the reference, on purpose: the reference blurs its whole shadowed
 image + background, σ ≈ 1.1 px at 240 × 320 combined), so with `with_shadow=True` even the no-contact frame and
 the unshadowed contact come out smoothed (0.45 / 255 mean change on the bare background at 240 × 320). Here
 only the shadow's darkening is blurred, so shadows add to the shadow-free image: a frame where no ray darkens
-anything is byte-identical to `shadow=False` (on the agreement shapes so is every pixel the blurred darkening
-leaves at 0, though its sum is compiled separately), and no contact gives the no-contact frame exactly. The
-reference's quirk of casting extra rays from pixel (−1, −1) (its padding of the caster list, which matters
-only when the bottom-right pixel is a caster) is not reproduced; float64 ray coordinates may put a rare
-step on the neighbouring pixel.
+anything is byte-identical to `shadow=False` (so is every pixel the blurred darkening leaves at 0, though its
+sum is compiled separately: tests/test_tactile.py checks it on random contacts), no pixel is brighter than
+with `shadow=False`, and no contact gives the no-contact frame exactly. The reference's quirk of casting extra
+rays from pixel (−1, −1) (its padding of the caster list, which matters only when the bottom-right pixel is a
+caster) is not reproduced; float64 ray coordinates may put a rare step on the neighbouring pixel.
 
 Conventions: indentation δ in mm over the sensed field (rows = sensor y, columns = sensor x); shear (x, y) in
 mm. Where the reference takes a height map "distance to the gel top, ≤ 0 in contact", ours is its negation
@@ -295,11 +303,40 @@ class TactileRenderer:
         return cv2.remap(alpha_rest, self._grid_x[r0:r1, c0:c1] - dx, self._grid_y[r0:r1, c0:c1] - dy,
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
+    def shadow_surface(self, indentation: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """The deformed surface over a shadow `box` (`crop(..., shadow=True)`): `deform` over the shadow-free crop
+        and the no-contact surface around it, i.e. exactly the surface the shadow-free render shades.
+
+        Deforming over the larger box instead would not give the same surface: where a crop is cut by an image
+        border whose size is not a multiple of 4, the downsampled wide blurs resample it on a grid that depends
+        on the crop's length (seen: 7e-5 mm at 95 × 191), enough to move near-flat pixels into another slope
+        bin and make a shadowed frame up to 5 / 255 brighter than the shadow-free one."""
+        inner = self.crop(indentation)
+        return self._paste(self._base, self.deform(indentation, inner), box, inner)
+
+    def _shadow_alpha(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
+                      alpha_rest: np.ndarray) -> np.ndarray:
+        """Marker coverage over a shadow `box`, likewise: moved over the shadow-free crop, at rest around it (the
+        marker displacement is also computed on a downsampled crop)."""
+        inner = self.crop(indentation)
+        return self._paste(alpha_rest, self.marker_alpha(indentation, shear, inner, alpha_rest), box, inner)
+
+    @staticmethod
+    def _paste(outer: np.ndarray, values: np.ndarray, box: tuple[int, int, int, int],
+               inner: tuple[int, int, int, int]) -> np.ndarray:
+        """`outer` (h, w) over `box` with `values` over `inner` (⊆ `box`) pasted in; a new array."""
+        r0, r1, c0, c1 = box
+        a0, a1, b0, b1 = inner
+        out = outer[r0:r1, c0:c1].copy()
+        out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = values
+        return out
+
     def _crop_image(self, indentation: np.ndarray, shear: np.ndarray | None, box: tuple[int, int, int, int],
                     alpha_rest: np.ndarray | None, shadow: bool = False) -> np.ndarray:
+        if shadow:  # the shadow-free render's surface and markers over the larger box: shadows only add darkening
+            alpha = None if alpha_rest is None else self._shadow_alpha(indentation, shear, box, alpha_rest)
+            return self.shade_shadowed(self.shadow_surface(indentation, box), indentation, box, alpha)
         alpha = None if alpha_rest is None else self.marker_alpha(indentation, shear, box, alpha_rest)
-        if shadow:
-            return self.shade_shadowed(self.deform(indentation, box), indentation, box, alpha)
         return self.shade(self.deform(indentation, box), box, alpha)
 
     # ---------------------------------------------------------------- frames
