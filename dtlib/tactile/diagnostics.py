@@ -96,7 +96,7 @@ def darkening_map(renderer: TactileRenderer, indentation_mm: np.ndarray) -> np.n
     box = renderer.crop(ind, shadow=True)
     if box is not None:
         r0, r1, c0, c1 = box
-        out[r0:r1, c0:c1] = renderer.shadow_darkening(renderer.deform(ind, box), ind, box)[0] * 255.0
+        out[r0:r1, c0:c1] = renderer.shadow_darkening(renderer.shadow_surface(ind, box), ind, box)[0] * 255.0
     return out
 
 
