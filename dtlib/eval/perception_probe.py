@@ -1,0 +1,172 @@
+"""Can a policy see enough? How well the cameras localise the fit at approach (§4.1; ARCHITECTURE §10).
+
+The privileged expert reads true poses; a learned policy sees small RGB frames and touch. Before blaming
+a policy for missing the last millimetres, measure whether its camera inputs can localise the fixture to
+within what the insertion tolerates. For every control step of an insertion episode where the held
+object's tip (its origin) is `APPROACH_MM` above the fixture's top (its origin), the target is the fit's
+lateral position relative to the tip in the base frame, ``p_fixture − p_tip`` (x, y, mm) — what the policy
+must correct before it descends. A small CNN (`ProbeCNN`) regresses it from one camera's stored frame,
+trained on some episodes and scored on held-out ones (split by episode), against a predict-the-mean
+baseline and the task's clearance.
+
+This is a probe of the inputs, not of a policy: the CNN is trained on the target directly, so its error is
+roughly what a policy trained to imitate a fit-seeking expert could reach from that camera at best.
+Tool stabilisation has no fit to localise (its tolerance is a tilt under pushes), so it is left out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dtlib.data.episode import list_episodes, open_episode
+from dtlib.sim.tasks import variants
+
+APPROACH_MM = (15.0, 50.0)  # tip height above the fixture's top (mm) of the frames probed
+CAMERAS = ("wrist", "tpv")
+INSERTION_TASKS = ("peg_in_hole", "usb_insert", "gear_assembly")
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """Training of the perception probe's CNN."""
+
+    epochs: int = 40  # passes over the training frames
+    batch_size: int = 64  # frames per step
+    lr: float = 1e-3  # Adam learning rate
+    holdout: float = 0.25  # fraction of episodes held out for scoring
+    image_hw: tuple[int, int] | None = None  # resize frames to (H, W) first (None: as stored)
+    seed: int = 0  # split, initialisation and batch order
+
+
+@dataclass
+class ApproachFrames:
+    """The probed frames of one camera: images, targets and the episode each frame comes from."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8
+    target_mm: np.ndarray  # (N, 2) float32: fit position relative to the tip, base x and y, mm
+    height_mm: np.ndarray  # (N,) float32: tip height above the fixture's top, mm
+    episode: np.ndarray  # (N,) int64: index of the episode file
+
+
+def approach_frames(files: Sequence[str | Path], camera: str, height_mm: tuple[float, float] = APPROACH_MM,
+                    stride: int = 1) -> ApproachFrames:
+    """The frames of `camera` ("wrist" or "tpv") where the tip is `height_mm` above the fixture (module doc)."""
+    if camera not in CAMERAS:
+        raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+    lo, hi = height_mm
+    if not 0 <= lo < hi:
+        raise ValueError(f"height_mm must be (low, high) with 0 <= low < high, got {height_mm}")
+    images, targets, heights, episodes = [], [], [], []
+    for e, path in enumerate(files):
+        with open_episode(path) as ep:
+            pose = ep.read("privileged/object_pose")  # (T, 2, 7): held, fixture
+            d = (pose[:, 1, :3] - pose[:, 0, :3]) * 1000.0
+            up = -d[:, 2]
+            steps = np.flatnonzero((up >= lo) & (up <= hi))[::stride]
+            if len(steps) == 0:
+                continue
+            images.append(ep.read(f"obs/{camera}_rgb", steps))
+            targets.append(d[steps, :2])
+            heights.append(up[steps])
+            episodes.append(np.full(len(steps), e))
+    if not images:
+        raise ValueError(f"no frame of {len(files)} episodes has the tip {lo}–{hi} mm above the fixture")
+    return ApproachFrames(np.concatenate(images), np.concatenate(targets).astype(np.float32),
+                          np.concatenate(heights).astype(np.float32), np.concatenate(episodes).astype(np.int64))
+
+
+class ProbeCNN(nn.Module):
+    """Four strided 3 × 3 convolutions and a two-layer head: an image → (x, y). Flattened, not pooled, so the
+    head keeps where things are in the image."""
+
+    def __init__(self, image_hw: tuple[int, int], width: int = 32):
+        super().__init__()
+        chans = [3, width, width, 2 * width, 2 * width]
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(chans, chans[1:]))
+        h, w = image_hw
+        for _ in self.convs:
+            h, w = (h + 1) // 2, (w + 1) // 2
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(chans[-1] * h * w, 128), nn.ReLU(), nn.Linear(128, 2))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for conv in self.convs:
+            x = F.relu(conv(x))
+        return self.head(x)
+
+
+def _tensor(images: np.ndarray, image_hw: tuple[int, int] | None) -> torch.Tensor:
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+    if image_hw is not None and tuple(x.shape[-2:]) != tuple(image_hw):
+        x = F.interpolate(x, size=tuple(image_hw), mode="area")
+    return x - 0.5
+
+
+def episode_split(episode: np.ndarray, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean (train, test) masks over frames, holding out whole episodes."""
+    uniq = np.unique(episode)
+    if len(uniq) < 2:
+        raise ValueError(f"the probe needs frames of at least two episodes, got {len(uniq)}")
+    rng = np.random.default_rng(seed)
+    n_test = min(max(1, int(round(holdout * len(uniq)))), len(uniq) - 1)
+    test_eps = rng.permutation(uniq)[:n_test]
+    test = np.isin(episode, test_eps)
+    return ~test, test
+
+
+def fit_probe(frames: ApproachFrames, cfg: ProbeConfig = ProbeConfig()) -> dict[str, float]:
+    """Train `ProbeCNN` on the training episodes; RMS errors (mm) on the held-out ones and of the mean."""
+    train, test = episode_split(frames.episode, cfg.holdout, cfg.seed)
+    torch.manual_seed(cfg.seed)
+    x = _tensor(frames.images, cfg.image_hw)
+    y = torch.from_numpy(frames.target_mm)
+    mu, sd = y[train].mean(0), y[train].std(0) + 1e-6
+    net = ProbeCNN(tuple(x.shape[-2:]))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    xtr, ytr = x[train], (y[train] - mu) / sd
+    gen = torch.Generator().manual_seed(cfg.seed)
+    net.train()
+    for _ in range(cfg.epochs):
+        for idx in torch.randperm(len(xtr), generator=gen).split(cfg.batch_size):
+            loss = F.mse_loss(net(xtr[idx]), ytr[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    net.eval()
+    with torch.no_grad():
+        pred = torch.cat([net(b) for b in x[test].split(256)]) * sd + mu
+    err = (pred - y[test]).numpy()
+    base = (mu - y[test]).numpy()
+    return {"rmse_x_mm": float(np.sqrt((err[:, 0] ** 2).mean())), "rmse_y_mm": float(np.sqrt((err[:, 1] ** 2).mean())),
+            "rms_mm": float(np.sqrt((err ** 2).sum(1).mean())), "baseline_rms_mm": float(np.sqrt((base ** 2).sum(1).mean())),
+            "n_train": int(train.sum()), "n_test": int(test.sum()),
+            "episodes_train": int(len(np.unique(frames.episode[train]))),
+            "episodes_test": int(len(np.unique(frames.episode[test])))}
+
+
+def perception_probe(folder: str | Path, tasks: Sequence[str] = INSERTION_TASKS, cameras: Sequence[str] = CAMERAS,
+                     cfg: ProbeConfig = ProbeConfig(), max_episodes: int = 0) -> pd.DataFrame:
+    """One row per (task, camera): the held-out RMS error of localising the fit at approach, the
+    predict-the-mean baseline and the task's diametral clearance (the smallest over its variants), mm."""
+    rows = []
+    for task in tasks:
+        if task not in INSERTION_TASKS:
+            raise ValueError(f"tasks must be among {INSERTION_TASKS} (stabilisation has no fit), got {task!r}")
+        files = list_episodes(Path(folder) / task)
+        if max_episodes:
+            files = files[:max_episodes]
+        clearance = min(v.clearance for v in variants(task)) * 1000.0
+        for camera in cameras:
+            frames = approach_frames(files, camera)
+            res = fit_probe(frames, cfg)
+            rows.append({"task": task, "camera": camera, "image_hw": "x".join(map(str, cfg.image_hw or
+                                                                                    frames.images.shape[1:3])),
+                         **res, "clearance_mm": clearance})
+    return pd.DataFrame(rows)
