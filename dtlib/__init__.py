@@ -1,41 +1,30 @@
 """dtlib: the support library of the DreamTacVLA reproduction.
 
-One concept per module (DESIGN §1, §5), in pipeline order:
+One subpackage per pipeline stage, in the order data flows (docs/ARCHITECTURE.md §1, §2; the contracts
+between them are §5 and docs/CONTRACTS.md). A module imports only from its own stage or the ones above it
+in this list (import-linter's layers contract in pyproject.toml, `make lint`).
 
-Geometry (App. C.1–C.3)
-- `config`        presets smoke / cpu / paper (DESIGN §3, App. A–B tables)
-- `paths`         where data, figures and build outputs live
-- `kinematics`    Dobot Nova 2 standard-DH forward kinematics and the fingertip sensor mounts
-- `camera`        pinhole cameras, projection, sensor boxes and patch masks
-- `verify`        agreement with MuJoCo's kinematics and OpenCV's projection
-- `egl`           headless OpenGL hygiene (load triton before Mesa llvmpipe)
-- `plots`         calibration drawings (arm, frames, frusta, boxes, tokens)
-
-Data synthesis (§4.1, App. A)
-- `tasks`         the four tasks and nine objects, engine-agnostic, and the `SimBackend` interface
-- `mjcf`, `sim_mujoco`     the MuJoCo digital twin
-- `urdf`, `sim_pybullet`   the PyBullet twin that plays the "real robot"
-- `expert`        the privileged expert (minimum-jerk segments, DLS IK, compliant contact phases)
-- `rollout`       expert + twin + observations → one episode's arrays
-- `tactile`       GelSight-style optics after Taxim, markers, noise and wear (package)
-- `shapes`        indentation maps of the task objects
-- `episode`       HDF5 episode files: schema, atomic writer, validating reader
-- `generate`      parallel, resumable, deterministic dataset generation (`python -m dtlib generate`)
-- `hybrid`        the 80 % sim / 20 % "real" manifest (`python -m dtlib hybrid`)
-- `cross_engine`  the MuJoCo → PyBullet gap
-- `probes`        the "touch matters" probe (in-hand pose from touch vs cameras)
-- `sim_figures`   figures of notebook 02
-- `data`          the torch Dataset of (observation, action chunk, future tactile frame, boxes)
-
-Learning (§3, App. B–D)
-- `vit`           the patch-token ViT shared by the tactile encoder and the world model
-- `models`        encoders, ACT CVAE policy, Think–Dream–Act, temporal ensembling, token cache (package)
-- `losses`        InfoNCE / HSA, masked ℓ1, KL, L_W, stage totals
-- `world_model`, `jepa_data`, `jepa_masks`, `jepa_eval`, `jepa_plots`   V-JEPA-style world model W_φ
-
-Tools
-- `notebooks`     jupytext pairing and papermill execution of the numbered notebooks
-- `viewer`        3-D scene inspection in viser, with a headless-Chromium screenshot helper (package)
+- `core`       presets smoke / cpu / paper (`config`, §3, App. A–B tables), `paths`, Nova 2 DH `kinematics`,
+               pinhole `camera`s with sensor boxes and token masks, `se3`, `egl` hygiene, atomic `io`
+- `tactile`    GelSight-style optics after Taxim: calibrations, markers, noise and wear, object `shapes`
+- `sim`        the four tasks (`tasks`), the MuJoCo twin (`mjcf`, `mujoco_twin`), the PyBullet "real" twin
+               (`urdf`, `pybullet_twin`), the privileged `expert`, the per-step `observer`, `rollout`
+- `data`       HDF5 `episode` files, dataset `generate`-ion, the 80 / 20 `hybrid` manifest, the policy
+               `dataset`, world-model `clips`
+- `models`     `vit`, `encoders`, the ACT policy (`act`), Think–Dream–Act (`tda`), `ensembling`, `losses`,
+               world-model `masks` and `world_model` W_φ, the frozen-encoder `token_cache`, `batch` dicts
+- `policies`   the `Policy` contract (`base`), normalisation (`processor`), the `registry`, the `expert` and
+               the Think–Dream–Act variants (`tda`) as policies
+- `train`      optimiser `schedules`, `checkpoint` rules, world-model pretraining (`world_model`), the
+               frozen-token `latent_forecast`-er, the HSA-only run of notebook 04 (`hsa_alignment`), Stage 1 /
+               Stage 2 of the policies (`policy`)
+- `eval`       `metrics` (R², ridge, pooling, bootstrap), `verify`, the `touch_probe`, the `cross_engine` gap,
+               `attentive_probe`, `finetune_probe`, world-model probes and forecasts (`world_model`),
+               `perception_probe`, `closed_loop` trials
+- `figures`    matplotlib figures of notebooks 01 (`calibration`), 02 (`sim`) and 05 (`world_model`)
+- `viewer`     3-D scene inspection in viser, with a headless-Chromium screenshot helper
+- `notebooks`  jupytext pairing and papermill execution of the numbered notebooks
+- `cli`        `python -m dtlib <command>`: each command is registered by the module that does the work
 """
 
 __version__ = "0.1.0"

@@ -2,7 +2,8 @@
 
 Each `notebooks/NN_name.py` (jupytext `py:percent`) is the source; `NN_name.ipynb` is generated
 from it without outputs. The first code cell is tagged `parameters` and holds `PRESET = "cpu"`
-(papermill's convention); `run_notebook(..., preset="smoke")` injects the smoke preset.
+(papermill's convention); `run_notebook(..., preset="smoke")` injects the smoke preset, and
+`run_notebook(..., env={"DTLIB_DATA": folder})` gives the kernel a data root of its own (the notebook tests do).
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 
 from dtlib.core.paths import BUILD, NOTEBOOKS, ROOT
@@ -71,24 +74,48 @@ def pair_problems(py_path: Path) -> list[str]:
     return problems
 
 
-def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None) -> Path:
-    """Execute one notebook top to bottom with papermill on `preset`; return the executed copy."""
+@contextmanager
+def _environment(env: Mapping[str, str]) -> Iterator[None]:
+    """`os.environ` with `env` set, restored afterwards: the kernel papermill starts inherits it."""
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None,
+                 env: Mapping[str, str] | None = None) -> Path:
+    """Execute one notebook top to bottom with papermill on `preset`; return the executed copy.
+
+    `env`: environment variables set for the notebook's kernel only (e.g. ``{"DTLIB_DATA": folder}``, a data root
+    of its own); the caller's environment is restored when the run ends.
+    """
     import papermill
 
     py_path = Path(py_path)
     ipynb = py_path.with_suffix(".ipynb")
     if not ipynb.is_file():
         raise ValueError(f"notebook {ipynb} does not exist (run `make sync`)")
+    env = dict(env or {})
+    if not all(isinstance(k, str) and k and isinstance(v, str) for k, v in env.items()):
+        raise ValueError(f"env must map variable names to string values, got {env!r}")
     out_dir = Path(out_dir or BUILD / f"executed-{preset}")
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / ipynb.name
     os.environ["PYTHONPATH"] = os.pathsep.join(
         p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p
     )
-    papermill.execute_notebook(
-        str(ipynb), str(out), parameters={"PRESET": preset}, kernel_name="python3",
-        cwd=str(py_path.parent), progress_bar=False,
-    )
+    with _environment(env):
+        papermill.execute_notebook(
+            str(ipynb), str(out), parameters={"PRESET": preset}, kernel_name="python3",
+            cwd=str(py_path.parent), progress_bar=False,
+        )
     return out
 
 

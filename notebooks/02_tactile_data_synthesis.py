@@ -76,7 +76,7 @@ pd.Series({"bodies": model.nbody, "geoms": model.ngeom, "cameras": model.ncam, "
 # (1/120 s). With MuJoCo's soft contacts, a friction grasp and fits of 0.4–0.8 mm, 1/120 s is not
 # stable here (the expert fails most episodes: the arm's position servo and the grasp contacts ring);
 # the twin runs at `SimConfig.mujoco_dt` = 1/240 s, 8 MuJoCo steps per 30 Hz control step, recorded in
-# every episode's `physics_dt`. Grasp creep, a known MuJoCo issue (DESIGN §9), is held off with
+# every episode's `physics_dt`. Grasp creep, a known MuJoCo issue (docs/ARCHITECTURE.md §9), is held off with
 # elliptic friction cones, `impratio = 10` and noslip iterations; `tests/test_sim_mujoco.py` checks that
 # the peg moves less than 0.5 mm in the hand through a whole insertion.
 #

@@ -253,7 +253,7 @@ print(pd.DataFrame(rows).to_string(index=False))
 # # Part 2 — the PyBullet twin
 #
 # The paper trains on 80 % simulated and 20 % real demonstrations per task and evaluates on hardware (§4.1).
-# We have no robot, so a second, independent simulator plays "real" (DESIGN §4): **PyBullet**, with another
+# We have no robot, so a second, independent simulator plays "real" (ARCHITECTURE §4): **PyBullet**, with another
 # contact solver (Bullet's sequential-impulse LCP instead of MuJoCo's convex soft contacts), another renderer
 # (TinyRenderer, a CPU rasterizer) and *noisy, worn* tactile sensors — the optics of Part 1 with
 # `SensorNoise()` on: read noise, illumination drift, blur, lost markers and a worn patch, a different worn gel
@@ -267,7 +267,7 @@ print(pd.DataFrame(rows).to_string(index=False))
 # tested to 0.6 px); the indentation maps have the same units, pixel frame and definition
 # $\delta(i,j) = \mathrm{clip}(-z_\text{object}, 0, 4\,\text{mm})$; and the privileged expert (`dtlib.sim.expert`)
 # is the same code talking to `dtlib.sim.pybullet_twin.PybulletBackend` through the `SimBackend` interface.
-# Grasps follow DESIGN §9: high lateral friction, `frictionAnchor` and torsional friction on the pads, and
+# Grasps follow docs/ARCHITECTURE.md §9: high lateral friction, `frictionAnchor` and torsional friction on the pads, and
 # the two fingers geared together like a real parallel gripper.
 #
 # Both datasets are generated with the same base seed, so they hold the *same episode seeds*: the same

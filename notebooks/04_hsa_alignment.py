@@ -46,9 +46,9 @@ import torch
 
 from dtlib.core.config import get_preset
 from dtlib.core.paths import figures_dir
-from dtlib.train import hsa_alignment as hp
 from dtlib.models.act import ACTPolicy
 from dtlib.models.encoders import TactileHead
+from dtlib.train import hsa_alignment as hp
 
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
@@ -59,8 +59,7 @@ _ = torch.manual_seed(0)
 # ## 1. Frames and the three views
 #
 # `load_frames` samples control steps of this preset's dataset (generating it when missing) that have a
-# visible wrist box. If the dataset generator is not available it falls back to a synthetic stand-in,
-# and says so in every figure title.
+# visible wrist box; every figure title names the dataset folder.
 
 # %%
 frames = hp.load_frames(preset, n=N_TRAIN + N_TEST, seed=0)
@@ -153,6 +152,3 @@ fig.savefig(FIG / "04_similarity_heatmaps.png", dpi=130)
 #   networks (local weight files can be given in `ModelConfig.rgb_weights` / `tactile_weights`). The
 #   hit rates above are what such encoders plus a trainable head reach after a few hundred steps; they are
 #   not the paper's numbers.
-# * When the frames come from the synthetic stand-in (see the figure titles), each pad is painted in the
-#   colour its tactile image shows: alignment is easy by construction there and only shows that the
-#   machinery works.

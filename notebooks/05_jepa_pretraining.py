@@ -198,8 +198,8 @@ drift.round(3)
 # trained **end to end** on the target, from each start, with the same frames, steps, batches and seed.
 # From the random init it is the supervised ceiling of this architecture on these episodes; the gap
 # between the two starts is what pretraining made easier to learn. The paper keeps W_φ frozen (§3.1.3):
-# this is a diagnostic, not a change to Stage 2. (About 2.5 minutes on the cpu preset, so only for slip
-# direction.)
+# this is a diagnostic, not a change to Stage 2. (About 2.5 of the notebook's 5.5 minutes on the cpu preset,
+# so only for slip direction.)
 
 # %%
 finetune = FinetuneProbeConfig(steps=600 if PRESET != "smoke" else 3)
@@ -267,39 +267,75 @@ err_copy = np.abs(ex["copy"].astype(float) - ex["truth"]).mean()
 print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy baseline {err_copy:.1f})")
 
 # %% [markdown]
-# The numbers above are what this run measured. On the cpu preset (tactile 4800 steps of 4 clips, RGB 1200
-# steps of 8; 200 episodes of both engines read, 150 for training; 419 s + 117 s = 536 s of pretraining on
-# 2 cores) we saw:
+# ## What this run measured
 #
-# * **Probes** (ridge; MuJoCo held-out episodes; 90 % episode-bootstrap interval of the R² gain). Clear
-#   gains over random init on every target: contact position (0.963 vs 0.951, 1.3× less unexplained
-#   variance), indentation depth (0.990 vs 0.958, 4.0×), the in-hand offset (0.628 vs 0.509, 1.3×; raw
-#   pixels 0.535), slip direction (0.890 vs 0.871, 1.2×; interval +0.003…+0.035, the narrowest), the RGB
-#   object position (0.929 vs 0.855, 2×) and the gripper pose (0.964 vs 0.938, 1.7×).
-# * **Attentive probes** read more from the random network too and shrink the gaps: only indentation depth
-#   keeps a clear gain (0.987 vs 0.980); slip direction is 0.928 vs 0.933. What pretraining added is mostly
-#   what a mean and a 2 × 2 grid of tokens expose linearly; one attention query finds much of it in the
-#   random network as well.
-# * **Fine-tuned** on slip direction, the network learns it better from the pretrained weights: R² 0.966
-#   vs 0.937 from random init (gain interval +0.016…+0.043, 1.9× less unexplained variance). Shear is in
-#   the images, and pretraining moved the encoder towards it further than its frozen tokens show.
-# * **Forecasting.** Both predictors beat "nothing changes" at every tactile N: the pretraining predictor by
-#   4 %, 12 % and 14 % at N = 1, 2, 3, the frozen-token forecaster by 7 %, 11 % and 11 %. For RGB the frozen
-#   forecaster is 10 %, 13 % and 12 % better than copying; the pretraining predictor is 12 % worse one frame
-#   ahead and 3 % and 6 % better at N = 2 and 3 (its error includes mapping the student's tokens into the
-#   teacher's space, which the frozen forecaster does not have to do).
-# * **Recipe study** (`figures/05_recipe_study.csv`, `bench/world_model_recipes.py`; the `split` column
-#   says which episodes). Our first recipe (raw frames, identity skip) forecast better than copying at
-#   every N but left the encoder where it started: probes were within 0.01 R² of random init, and linear
-#   CKA with the initialisation was 0.996 (now 0.563). On the current split, at 1200 steps of 8 clips, the
-#   faster EMA we adopted raised the in-hand probe from 0.552 to 0.589; spatial block masks raised contact
-#   position to 0.973 but made the pretraining predictor 35 % worse than copying at N = 1; layer-normed
-#   targets changed nothing (the teacher's output is already layer-normed). None of these gave slip
-#   direction a clear gain (0.876–0.878 vs 0.871). Compute did: 2400 steps of 8 clips 0.882 (not clear),
-#   4800 of 8 0.904 (clear, but 1046 s for touch alone on a shared machine), 4800 of 4 0.890 (clear, the
-#   compute of 2400 of 8; adopted).
+# The summary below is printed from the tables above (`gains`, `tuned`, `forecast`, `drift`, `pixels`), so it
+# always states this run's numbers. Ridge and attentive probes: R² of the pretrained vs the random-init
+# encoder on MuJoCo held-out episodes, the 90 % episode-bootstrap interval of the gain ("clear" when it
+# excludes 0) and how many times less variance the pretrained encoder leaves unexplained; the raw-pixel
+# probe in brackets. Forecasting: the error of the last hidden frame's latent relative to the copy baseline
+# z(t) (negative = better than "nothing changes").
+
+# %%
+from IPython.display import Markdown, display
+
+from dtlib.train.world_model import modality_recipe
+
+recipe = {m: modality_recipe(wm, m) for m in out}
+wall = {m: s["train_wall_s"] for m, s in summaries.items()}
+split = summaries["tactile"]["split"]
+pix = pixels[pixels.metric == "r2"].set_index("target")["value"]
+name = lambda t: {"in_hand_offset": "in-hand offset"}.get(t, t.replace("_", " "))  # noqa: E731
+vs = lambda r: f"{r.pretrained:.3f} vs {r.random:.3f}, {r.gain_lo:+.3f}…{r.gain_hi:+.3f}, {r.unexplained_ratio:.1f}×"  # noqa: E731
+ridge, att = (gains.xs(p, level="probe") for p in ("ridge", "attentive"))
+ft = probe_gains(tuned).xs("finetune", level="probe").loc["slip_direction"]
+rel = (forecast.pivot_table(index=["modality", "predictor"], columns="horizon", values="pred_error")
+       / forecast.pivot_table(index=["modality", "predictor"], columns="horizon", values="copy_error") - 1)
+fc = lambda m, p: ", ".join(f"{100 * v:+.0f} %" for v in rel.loc[(m, p)])  # noqa: E731
+display(Markdown("\n".join([
+    f"**This run** (preset `{PRESET}`): touch {recipe['tactile'].steps} steps of {recipe['tactile'].batch_size} clips, "
+    f"RGB {recipe['rgb'].steps} of {recipe['rgb'].batch_size}; {len(split['files'])} episodes of both engines read, "
+    f"{len(split['train'])} for training; {wall['tactile']:.0f} s + {wall['rgb']:.0f} s = {sum(wall.values()):.0f} s "
+    "of pretraining.", "",
+    f"* **Ridge probes**: clear gains on {int(ridge.clear.sum())} of {len(ridge)} targets. "
+    + "; ".join(f"{name(t)} {vs(r)}" + ("" if r.clear else " (not clear)") + (f" [{pix[t]:.3f}]" if t in pix else "")
+                for t, r in ridge.iterrows()) + ".",
+    f"* **Attentive probes**: clear gains on {', '.join(map(name, att.index[att.clear])) or 'no target'}; "
+    f"slip direction {vs(att.loc['slip_direction'])}.",
+    f"* **Fine-tuned** on slip direction: {vs(ft)}.",
+    f"* **Forecasting** at N = {', '.join(map(str, rel.columns))}: touch, pretraining predictor "
+    f"{fc('tactile', 'pretraining')}, frozen-token forecaster {fc('tactile', 'frozen')}; RGB, pretraining "
+    f"{fc('rgb', 'pretraining')}, frozen {fc('rgb', 'frozen')}.",
+    f"* **Drift**: linear CKA of the teacher's tokens with its initialisation {drift.loc['cka_tokens', 'tactile']:.3f} "
+    f"(touch), {drift.loc['cka_tokens', 'rgb']:.3f} (RGB).",
+])))
+
+# %% [markdown]
+# How we read the cpu preset's run (the smoke preset trains for a few steps and shows nothing of this):
+#
+# * **Probes.** Under the ridge probe pretraining adds to every target beyond the same network at its
+#   initialisation, most on indentation depth and the RGB object position, least on slip direction (the
+#   narrowest interval). The attentive probe reads more from the random network too and shrinks the gaps:
+#   what pretraining added is mostly what a mean and a 2 × 2 grid of tokens expose linearly; one attention
+#   query finds much of it in the random network as well.
+# * **Fine-tuned**, the network learns slip direction better from the pretrained weights than from random
+#   init: shear is in the images, and pretraining moved the encoder towards it further than its frozen
+#   tokens show.
+# * **Forecasting.** Both predictors beat "nothing changes" at every tactile N. For RGB the frozen forecaster
+#   beats copying at every N, while the pretraining predictor is worse one frame ahead: its error includes
+#   mapping the student's tokens into the teacher's space, which the frozen forecaster does not have to do.
+# * **Recipe study** (`figures/05_recipe_study.csv` from `bench/world_model_recipes.py`, not recomputed here;
+#   the `split` column says which episodes). Our first recipe (raw frames, identity skip) forecast better
+#   than copying at every N but left the encoder where it started: probes were within 0.01 R² of random init,
+#   and linear CKA with the initialisation was 0.996 (the current recipe's is in the drift line above). On the
+#   current split, at 1200 steps of 8 clips, the faster EMA we adopted raised the in-hand probe from 0.552 to
+#   0.589; spatial block masks raised contact position to 0.973 but made the pretraining predictor 35 % worse
+#   than copying at N = 1; layer-normed targets changed nothing (the teacher's output is already layer-normed).
+#   None of these gave slip direction a clear gain (0.876–0.878 vs 0.871). Compute did: 2400 steps of 8 clips
+#   0.882 (not clear), 4800 of 8 0.904 (clear, but 1046 s for touch alone on a shared machine), 4800 of 4 0.890
+#   (clear, the compute of 2400 of 8; adopted).
 #
 # The paper reports no such probes; it claims a W_φ that "knows contact physics". Ours has learned contact
 # geometry, part of the in-hand state and the direction of shear beyond a random ViT, under the linear
-# probe, and its latents are predictable beyond copying. The slip-direction gain is small (1.2× less
-# unexplained variance) and an attentive probe does not see it.
+# probe, and its latents are predictable beyond copying. The slip-direction gain is the smallest, and an
+# attentive probe does not see it.

@@ -128,9 +128,10 @@ if shots:
 # How far does chaining a chunk's actions land from where the flange really was $H$ steps later?
 
 # %%
-from dtlib.viewer.chunks import integrate_chunk, pose_to_matrix  # noqa: E402
+from dtlib.core.se3 import pose7_to_matrix  # noqa: E402
+from dtlib.viewer.chunks import integrate_chunk  # noqa: E402
 
-gap_mm = np.array([1000 * np.linalg.norm(integrate_chunk(pose_to_matrix(ee[t]), arrays["action"][t:t + H])[-1, :3, 3]
+gap_mm = np.array([1000 * np.linalg.norm(integrate_chunk(pose7_to_matrix(ee[t]), arrays["action"][t:t + H])[-1, :3, 3]
                                          - ee[t + H, :3]) for t in range(episode.steps - H)])
 print(f"chunk end vs recorded flange at t+H (H = {H}): median {np.median(gap_mm):.1f} mm, "
       f"max {gap_mm.max():.1f} mm over {len(gap_mm)} steps; tactile optics: {attrs.get('tactile_optics', 'n/a')}")

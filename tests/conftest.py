@@ -1,3 +1,9 @@
+"""Shared test setup, and the helpers more than one test module uses (`from conftest import fake_episode`).
+
+pytest puts `tests/` on `sys.path` (rootdir-relative conftest, no package), so test modules and the
+subprocess scripts some tests start (with `tests/` inserted into `sys.path`) import these helpers by name.
+"""
+
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -5,6 +11,62 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+
 from dtlib.core import egl  # noqa: E402
+from dtlib.core.config import get_preset  # noqa: E402
 
 egl.preload()  # tests create MuJoCo EGL contexts directly; load triton's LLVM first
+
+SMOKE = get_preset("smoke")
+
+
+def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6, w: int = 8, K: int = 2,
+                 task: str = "peg_in_hole", engine: str = "mujoco", preset: str = "smoke"):
+    """A schema-valid episode of random values (a pure function of its arguments)."""
+    rng = np.random.default_rng(seed)
+
+    def f(*shape):
+        return rng.normal(size=shape).astype(np.float32)
+
+    box = np.abs(f(T, 2, 5))
+    box[..., -1] = rng.uniform(0, 1, (T, 2)).astype(np.float32)
+    arrays = {
+        "obs/tpv_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
+        "obs/wrist_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
+        "obs/tactile_rgb": rng.integers(0, 256, (T, 2, h, w, 3), dtype=np.uint8),
+        "obs/tactile_depth": np.abs(f(T, 2, h, w)),
+        "obs/tactile_shear": f(T, 2, h, w, 2),
+        "obs/joint_pos": f(T, 6),
+        "obs/ee_pose": f(T, 7),
+        "obs/gripper": np.abs(f(T)),
+        "obs/sensor_pose": f(T, 2, 4, 4),
+        "obs/box_wrist": box,
+        "obs/box_tpv": box.copy(),
+        "action": f(T, 7),
+        "privileged/object_pose": f(T, K, 7),
+        "privileged/in_hand_offset": f(T, 3),
+        "privileged/contact_force": np.abs(f(T, 2)),
+    }
+    attrs = dict(task=task, engine=engine, seed=seed, success=True, instruction="insert the peg",
+                 preset=preset, variant="square", control_hz=30.0, physics_dt=1 / 60)
+    return arrays, attrs
+
+
+def h5_frame(f: h5py.File, key: str, t: int) -> np.ndarray:
+    """Frame t of `key` read with plain h5py, undoing the documented delta coding by hand."""
+    raw = f[key]
+    if raw.attrs.get("encoding") == "delta_frame0_mod256":
+        return raw[0] if t == 0 else (raw[t].astype(np.int16) + raw[0]).astype(np.uint8)  # mod 256
+    return raw[t]
+
+
+def streams(n: int, modality: str = "tactile", seed0: int = 0):
+    """World-model streams of `n` synthetic smoke-preset episodes (30 steps each, seeds seed0, seed0 + 1, …)."""
+    from dtlib.data.clips import streams_from_arrays, synthetic_episode
+    from dtlib.models.world_model import encoder_kwargs
+
+    eps = [synthetic_episode(30, SMOKE.sim.tactile_hw, SMOKE.sim.image_hw, seed=seed0 + i) for i in range(n)]
+    kw = encoder_kwargs(SMOKE.model, SMOKE.world_model, modality)
+    return streams_from_arrays(eps, modality, kw["image_hw"], 2)

@@ -4,7 +4,7 @@ is seeded, and the episode bootstrap brackets R² gains; probe_table's probe kin
 import numpy as np
 import pytest
 import torch
-from test_jepa_eval import SMOKE, streams
+from conftest import SMOKE, streams
 
 from dtlib.eval.attentive_probe import AttentiveProbeConfig, attentive_probe
 from dtlib.eval.metrics import episode_bootstrap_gain, r2_score, ridge_probe

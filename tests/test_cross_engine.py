@@ -6,13 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from test_episode import fake_episode
+from conftest import fake_episode
 
+from dtlib.core.se3 import mat_to_quat
 from dtlib.data.episode import write_episode
 from dtlib.data.generate import episode_name
 from dtlib.eval import cross_engine as ce
-from dtlib.sim.mjcf import mat_to_quat
-from dtlib.sim.rollout import tactile_rgb
+from dtlib.sim.observer import tactile_rgb
 from dtlib.sim.tasks import fixture_transform, sample_episode
 
 
@@ -46,7 +46,7 @@ def test_contact_onset_is_the_step_the_object_meets_the_fixture(task):
 
 def _clean(T=9, seed=0, engine="mujoco"):
     arrays, attrs = fake_episode(T=T, seed=seed, h=16, w=20, engine=engine)
-    arrays["obs/tactile_rgb"], _ = tactile_rgb(arrays["obs/tactile_depth"], arrays["obs/tactile_shear"])
+    arrays["obs/tactile_rgb"] = tactile_rgb(arrays["obs/tactile_depth"], arrays["obs/tactile_shear"])
     arrays["privileged/object_pose"] = _descending("peg_in_hole", attrs["seed"], T=T, meet=4)
     return arrays, attrs
 

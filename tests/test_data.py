@@ -6,9 +6,9 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import fake_episode, h5_frame
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_episode import fake_episode, h5_frame
 from torch.utils.data import DataLoader
 
 from dtlib.core.config import get_preset

@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import fake_episode, h5_frame
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -17,50 +18,10 @@ from dtlib.core.paths import ROOT
 from dtlib.data import episode as E
 
 
-def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6, w: int = 8, K: int = 2,
-                 task: str = "peg_in_hole", engine: str = "mujoco", preset: str = "smoke"):
-    """A schema-valid episode of random values (a pure function of its arguments)."""
-    rng = np.random.default_rng(seed)
-
-    def f(*shape):
-        return rng.normal(size=shape).astype(np.float32)
-
-    box = np.abs(f(T, 2, 5))
-    box[..., -1] = rng.uniform(0, 1, (T, 2)).astype(np.float32)
-    arrays = {
-        "obs/tpv_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
-        "obs/wrist_rgb": rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
-        "obs/tactile_rgb": rng.integers(0, 256, (T, 2, h, w, 3), dtype=np.uint8),
-        "obs/tactile_depth": np.abs(f(T, 2, h, w)),
-        "obs/tactile_shear": f(T, 2, h, w, 2),
-        "obs/joint_pos": f(T, 6),
-        "obs/ee_pose": f(T, 7),
-        "obs/gripper": np.abs(f(T)),
-        "obs/sensor_pose": f(T, 2, 4, 4),
-        "obs/box_wrist": box,
-        "obs/box_tpv": box.copy(),
-        "action": f(T, 7),
-        "privileged/object_pose": f(T, K, 7),
-        "privileged/in_hand_offset": f(T, 3),
-        "privileged/contact_force": np.abs(f(T, 2)),
-    }
-    attrs = dict(task=task, engine=engine, seed=seed, success=True, instruction="insert the peg",
-                 preset=preset, variant="square", control_hz=30.0, physics_dt=1 / 60)
-    return arrays, attrs
-
-
 def as_read(key: str, value: np.ndarray) -> np.ndarray:
     """What reading back gives: fields with an on-disk float16 storage lose their low mantissa bits."""
     storage = E.SCHEMA[key].storage
     return value if storage is None else value.astype(storage).astype(value.dtype)
-
-
-def h5_frame(f: h5py.File, key: str, t: int) -> np.ndarray:
-    """Frame t of `key` read with plain h5py, undoing the documented delta coding by hand."""
-    raw = f[key]
-    if raw.attrs.get("encoding") == "delta_frame0_mod256":
-        return raw[0] if t == 0 else (raw[t].astype(np.int16) + raw[0]).astype(np.uint8)  # mod 256
-    return raw[t]
 
 
 def _md5(path: Path) -> str:
@@ -221,7 +182,7 @@ def test_hard_kill_mid_write_leaves_only_a_hidden_tmp(tmp_path):
     script = f"""
 import os, sys, h5py
 sys.path.insert(0, {str(Path(__file__).parent)!r})
-from test_episode import fake_episode
+from conftest import fake_episode
 from dtlib.data.episode import write_episode
 orig = h5py.Group.create_dataset
 n = [0]
@@ -236,7 +197,7 @@ write_episode({str(tmp_path / "ep.h5")!r}, *fake_episode())
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True)
     assert proc.returncode == 9, proc.stderr.decode()
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == [".ep.h5.tmp"]
+    assert len(names) == 1 and names[0].startswith(".ep.h5.tmp")  # .<name>.tmp<pid> (dtlib.core.io.atomic_path)
     assert E.list_episodes(tmp_path) == []
     with pytest.raises(ValueError, match="ep.h5 does not exist"):
         E.read_episode(tmp_path / "ep.h5")

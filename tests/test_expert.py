@@ -11,19 +11,18 @@ from hypothesis import strategies as st
 
 from dtlib.core import kinematics as kin
 from dtlib.core.config import get_preset
+from dtlib.core.se3 import exp_rot, rotvec, transform
 from dtlib.sim.expert import (
     N_WAYPOINTS,
     action_from,
-    exp_rot,
     min_jerk,
     min_jerk_waypoints,
     resample,
-    rotvec,
     solve_ik,
     target_from_action,
 )
 from dtlib.sim.rollout import get_backend, run_expert_episode
-from dtlib.sim.tasks import TASKS, sample_episode, tilt_of, transform
+from dtlib.sim.tasks import TASKS, sample_episode, tilt_of
 
 vectors = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 

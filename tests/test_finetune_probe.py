@@ -4,7 +4,7 @@ random network cannot read, leaves the world model unchanged, is seeded, and nam
 import numpy as np
 import pytest
 import torch
-from test_jepa_eval import SMOKE, streams
+from conftest import SMOKE, streams
 
 from dtlib.eval.finetune_probe import FinetuneProbeConfig, finetune_probe
 from dtlib.eval.metrics import pooled_features, r2_score, ridge_probe

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import fake_episode
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_episode import fake_episode
 
 from dtlib.core.paths import ROOT
 from dtlib.data import generate as G
@@ -129,13 +129,13 @@ def test_killed_run_leaves_no_episode_and_rerun_completes(tmp_path, kill_at):
     script = KILL_SCRIPT.format(tests=str(Path(__file__).parent), kill_at=kill_at, tasks=TASKS, out=str(out))
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True)
     assert proc.returncode == 9, proc.stderr.decode()
-    tmps = list(out.rglob(".*.tmp"))
+    tmps = list(out.rglob(".*.tmp*"))
     assert len(tmps) == 1  # the file being written when killed, under a name loaders ignore
     for path in list_episodes(out):
         read_episode(path)  # every file a loader sees is complete and valid
     assert (out / G.LOCK_NAME).exists()  # stale lock of the dead process
     G.generate("mujoco", TASKS, 4, 3, "smoke", out, rollout=fake_rollout, progress=False)
-    assert not list(out.rglob(".*.tmp")) and not (out / G.LOCK_NAME).exists()
+    assert not list(out.rglob(".*.tmp*")) and not (out / G.LOCK_NAME).exists()
     fresh = tmp_path / "fresh"
     G.generate("mujoco", TASKS, 4, 3, "smoke", fresh, rollout=fake_rollout, progress=False)
     assert _tree(out) == _tree(fresh)
@@ -246,6 +246,37 @@ def test_ensure_dataset_builds_once(tmp_path, monkeypatch):
     assert all(G.count_episodes(tmp_path / "smoke", "mujoco", t) == 2 for t in G.task_names())
     n = len(calls)
     assert G.ensure_dataset("smoke", rollout=counting, progress=False) == folder and len(calls) == n
+
+
+@pytest.mark.parametrize(("engine", "field"), [("mujoco", "episodes_per_task"),
+                                               ("pybullet", "pybullet_episodes_per_task")])
+def test_ensure_dataset_asks_for_the_presets_count_per_engine(tmp_path, monkeypatch, engine, field):
+    """MuJoCo gets `episodes_per_task`, the PyBullet ("real") twin `pybullet_episodes_per_task` (cpu: 100 / 25)."""
+    monkeypatch.setenv("DTLIB_DATA", str(tmp_path))
+    calls = []
+    monkeypatch.setattr(G, "generate", lambda *args, **kwargs: calls.append(args))  # no dataset is generated
+    cpu = G.get_preset("cpu")
+    assert (cpu.sim.episodes_per_task, cpu.sim.pybullet_episodes_per_task) == (100, 25)
+    assert G.ensure_dataset("cpu", engine, progress=False) == tmp_path / "cpu" / engine
+    assert len(calls) == 1
+    got_engine, tasks, n, seed, preset, out = calls[0]
+    assert (got_engine, tasks, n, seed) == (engine, "all", getattr(cpu.sim, field), G.DATASET_SEED)
+    assert preset.name == "cpu" and out == tmp_path / "cpu"
+
+
+def test_ensure_dataset_skips_generation_when_the_pybullet_count_is_there(tmp_path, monkeypatch):
+    monkeypatch.setenv("DTLIB_DATA", str(tmp_path))
+    cpu = G.get_preset("cpu")
+    counts = {"pybullet": cpu.sim.pybullet_episodes_per_task, "mujoco": cpu.sim.pybullet_episodes_per_task}
+    monkeypatch.setattr(G, "count_episodes", lambda folder, engine, task: counts[engine])
+    calls = []
+    monkeypatch.setattr(G, "generate", lambda *args, **kwargs: calls.append(args))
+    G.ensure_dataset("cpu", "pybullet", progress=False)
+    assert calls == []  # 25 PyBullet episodes per task are the whole "real" dataset
+    G.ensure_dataset("cpu", "mujoco", progress=False)
+    assert len(calls) == 1  # 25 MuJoCo episodes are not the 100 the preset asks for
+    with pytest.raises(ValueError, match="engine must be one of"):
+        G.ensure_dataset("cpu", "bullet", progress=False)
 
 
 def test_real_simulator_smoke_end_to_end(tmp_path):

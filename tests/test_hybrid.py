@@ -6,9 +6,9 @@ import json
 
 import h5py
 import pytest
+from conftest import fake_episode
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_episode import fake_episode
 
 from dtlib.data import hybrid
 from dtlib.data.episode import write_episode

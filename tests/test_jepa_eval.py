@@ -5,9 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from conftest import SMOKE, streams
 
-from dtlib.core.config import get_preset
-from dtlib.data.clips import ClipSampler, streams_from_arrays, synthetic_episode
+from dtlib.data.clips import ClipSampler
 from dtlib.eval.metrics import pooled_features, r2_score, ridge_probe
 from dtlib.eval.world_model import (
     eval_clips,
@@ -21,16 +21,8 @@ from dtlib.eval.world_model import (
     sample_frames,
     similarity_maps,
 )
-from dtlib.models.world_model import build, encoder_kwargs
+from dtlib.models.world_model import build
 from dtlib.train.world_model import pretrain
-
-SMOKE = get_preset("smoke")
-
-
-def streams(n, modality="tactile", seed0=0):
-    eps = [synthetic_episode(30, SMOKE.sim.tactile_hw, SMOKE.sim.image_hw, seed=seed0 + i) for i in range(n)]
-    kw = encoder_kwargs(SMOKE.model, SMOKE.world_model, modality)
-    return streams_from_arrays(eps, modality, kw["image_hw"], 2)
 
 
 def test_r2_reference_values():

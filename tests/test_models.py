@@ -240,7 +240,7 @@ def test_adapter_and_pooling_count_5_5M_per_sensor_at_D1024():
 def test_online_ensembling_equals_offline(T, H, k, order, seed):
     rng = np.random.default_rng(seed)
     chunks = rng.normal(size=(T, H, 3))
-    chunks[rng.random((T, H)) < 0.3] = 0.0  # rows with exact zeros must not be dropped (DESIGN §9)
+    chunks[rng.random((T, H)) < 0.3] = 0.0  # rows with exact zeros must not be dropped (docs/ARCHITECTURE.md §9)
     ens = TemporalEnsembler(k, H, 3, order)
     online = np.stack([ens.step(c) for c in chunks])
     np.testing.assert_allclose(online, offline_ensemble(chunks, k, order), rtol=1e-10, atol=1e-12)
@@ -347,8 +347,8 @@ def test_paper_preset_one_optimisation_step_batch_2():
 
 
 def test_hsa_probe_on_the_synthetic_stand_in_learns_alignment():
-    from dtlib.train import hsa_alignment as hp
     from dtlib.models.act import ACTPolicy
+    from dtlib.train import hsa_alignment as hp
 
     preset = get_preset("smoke")
     frames = hp.synthetic_frames(preset, 24, seed=0)

@@ -143,3 +143,34 @@ def test_harness_rejects_bad_arguments():
         run_trial(object(), "peg_in_hole", 0, SMOKE)
     with pytest.raises(ValueError, match="engine must be one of"):
         run_trial(make_policy("expert", "smoke"), "peg_in_hole", 0, SMOKE, engine="isaac")
+
+
+def test_the_fixture_estimate_error_is_seeded_and_validated():
+    from dtlib.policies.expert import ExpertConfig, fixture_offset
+    from dtlib.sim.expert import Expert
+
+    assert np.array_equal(fixture_offset(3, 0.0), np.zeros(2))
+    assert np.array_equal(fixture_offset(3, 2.0), fixture_offset(3, 2.0))
+    assert not np.array_equal(fixture_offset(3, 2.0), fixture_offset(4, 2.0))
+    offsets = np.array([fixture_offset(s, 2.0) for s in range(400)])
+    assert abs(offsets.std() - 0.002) < 0.0002  # σ in metres
+    with pytest.raises(ValueError, match="fixture_sigma_mm must be a finite number >= 0"):
+        ExpertConfig(fixture_sigma_mm=-1.0)
+    with pytest.raises(ValueError, match="fixture_offset must be two finite numbers"):
+        Expert(None, None, fixture_offset=(0.0, float("nan")))
+
+
+def test_the_expert_plans_on_its_estimate_of_the_fixture():
+    from dtlib.sim.expert import Expert
+    from dtlib.sim.rollout import get_backend
+    from dtlib.sim.tasks import sample_episode
+
+    backend = get_backend("mujoco", SMOKE)
+    backend.render_enabled = False
+    spec = sample_episode("peg_in_hole", 11)
+    backend.reset(spec)
+    exact, off = Expert(backend, spec), Expert(backend, spec, fixture_offset=(0.003, -0.001))
+    true = backend.object_pose(spec.variant.fixture.name)
+    assert np.allclose(off.fixture_pose()[:3, 3] - true[:3, 3], [0.003, -0.001, 0.0])
+    assert np.allclose(off.obj_goal(0.01)[:3, 3] - exact.obj_goal(0.01)[:3, 3], [0.003, -0.001, 0.0])
+    backend.render_enabled = True

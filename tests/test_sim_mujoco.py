@@ -13,9 +13,10 @@ from hypothesis import strategies as st
 from dtlib.core import kinematics as kin
 from dtlib.core.camera import tpv_camera, wrist_camera
 from dtlib.core.config import get_preset
+from dtlib.core.se3 import inv
 from dtlib.sim import mjcf
 from dtlib.sim.rollout import get_backend
-from dtlib.sim.tasks import inv, sample_episode
+from dtlib.sim.tasks import sample_episode
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +148,7 @@ def test_indentation_map_puts_a_pressed_peg_at_its_sensor_line(backend):
 
 
 def test_grasp_holds_through_an_insertion():
-    """DESIGN §9: elliptic cones + impratio + noslip keep the in-hand pose through the whole insertion."""
+    """docs/ARCHITECTURE.md §9: elliptic cones + impratio + noslip keep the in-hand pose through the whole insertion."""
     from dtlib.sim.expert import Expert, solve_ik
 
     be = get_backend("mujoco", get_preset("smoke"))

@@ -13,11 +13,11 @@ from hypothesis import strategies as st
 from dtlib.core import kinematics as kin
 from dtlib.core.camera import tpv_camera, wrist_camera
 from dtlib.core.config import get_preset
+from dtlib.core.se3 import inv, mat_to_rpy, quat_to_mat, rotvec, transform
 from dtlib.data.episode import read_episode, validate_episode
 from dtlib.sim.pybullet_twin import PybulletBackend, linear_depth, projection_matrix
 from dtlib.sim.rollout import get_backend, run_expert_episode
-from dtlib.sim.tasks import TASKS, inv, sample_episode, transform
-from dtlib.sim.urdf import mat_to_rpy
+from dtlib.sim.tasks import TASKS, sample_episode
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +46,6 @@ def test_pybullet_link_poses_match_dh_kinematics(backend, q, opening):
 
 
 def test_jacobian_matches_finite_differences_of_the_flange_pose(backend):
-    from dtlib.sim.expert import rotvec
-
     q = np.random.default_rng(1).uniform(-2, 2, 6)
     T, J = backend.jacobian(q)
     eps = 1e-6
@@ -61,8 +59,6 @@ def test_jacobian_matches_finite_differences_of_the_flange_pose(backend):
 
 def test_rpy_of_urdf_origins_round_trips():
     rng = np.random.default_rng(0)
-    from dtlib.sim.urdf import quat_to_mat
-
     for _ in range(20):
         qv = rng.normal(size=4)
         R = quat_to_mat(qv / np.linalg.norm(qv))

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dtlib.core.camera import tpv_camera
+from dtlib.core.se3 import transform
 from dtlib.sim.tasks import (
     SUCCESS_WINDOW,
     TASKS,
@@ -20,7 +21,6 @@ from dtlib.sim.tasks import (
     sample_episode,
     step_ok,
     success_window,
-    transform,
     variants,
 )
 

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from dtlib.core import kinematics as kin
 from dtlib.core.camera import wrist_camera
 from dtlib.core.config import get_preset
+from dtlib.core.se3 import pose7_to_matrix
 from dtlib.viewer import (
     TDAChunks,
     coloured_fraction,
@@ -26,8 +27,7 @@ from dtlib.viewer import (
     synthetic_tda,
 )
 from dtlib.viewer.app import TOOL_TIP, tool_points
-from dtlib.viewer.chunks import pose_to_matrix, rotvec_to_matrix
-from dtlib.viewer.mjscene import MujocoLayer, geom_mesh, mat_to_wxyz, primitive_mesh
+from dtlib.viewer.mjscene import MujocoLayer, geom_mesh, primitive_mesh
 from dtlib.viewer.standin import synthetic_episode
 
 SMOKE = get_preset("smoke")
@@ -75,22 +75,6 @@ def test_primitive_mesh_rejects_bad_input():
         primitive_mesh(6, np.array([1.0, -1.0, 1.0]))
     with pytest.raises(ValueError, match="geom_type"):
         primitive_mesh(7, np.ones(3))
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1))
-def test_mat_to_wxyz_matches_scipy(q):
-    R = Rotation.from_quat(q, scalar_first=True)
-    ours = mat_to_wxyz(R.as_matrix())
-    ref = R.as_quat(scalar_first=True)
-    assert min(np.abs(ours - ref).max(), np.abs(ours + ref).max()) < 1e-9
-    assert ours[0] >= 0
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-3, 3), min_size=3, max_size=3))
-def test_rotvec_to_matrix_matches_scipy(w):
-    assert np.allclose(rotvec_to_matrix(np.array(w)), Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
 
 
 @settings(max_examples=30, deadline=None)
@@ -195,11 +179,11 @@ def test_viewer_layers_follow_the_episode(episode):
         t = 6
         handle.set_step(t)
         assert handle.step == t
-        T_ee = pose_to_matrix(arrays["obs/ee_pose"][t])
+        T_ee = pose7_to_matrix(arrays["obs/ee_pose"][t])
         n = handle.nodes
         # the synthetic actions are the recorded Δ-poses: integrating the chunk retraces the flange path
         # (paths are drawn at the fingertips, TOOL_TIP along the flange z)
-        tips = np.stack([pose_to_matrix(e) for e in arrays["obs/ee_pose"]])
+        tips = np.stack([pose7_to_matrix(e) for e in arrays["obs/ee_pose"]])
         tips = tips[:, :3, 3] + TOOL_TIP * tips[:, :3, 2]
         action_pts = n["path_action"].points
         assert np.allclose(action_pts[-1, 1], tips[t + H], atol=1e-5)
@@ -302,7 +286,7 @@ def test_bad_arrays_are_rejected(episode):
 def test_browser_shows_the_scene_and_the_task(tmp_path):
     if find_chromium() is None:
         pytest.skip("no Chromium on this machine (Debian package `chromium`; .ci installs it)")
-    episode, _ = demo_episode(SMOKE, "peg_in_hole", seed=0)  # the expert's smoke rollout where it exists
+    episode, _ = demo_episode(SMOKE, "peg_in_hole", seed=0)  # the expert's smoke rollout
     handle = start_viewer(episode, port=free_port(), verbose=False)
     try:
         shot = screenshot(handle.url, tmp_path / "scene.png", wait_s=1.0, size=(800, 500),

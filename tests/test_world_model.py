@@ -291,7 +291,7 @@ def test_mask_dataclass_validates():
 
 def write_synthetic_dataset(folder, n=3, steps=24, engines=("mujoco",)):
     """Schema-valid episode files whose tactile / RGB fields are moving-blob sequences (engines in turn)."""
-    from test_episode import fake_episode
+    from conftest import fake_episode
 
     from dtlib.data.episode import write_episode
 

@@ -1,11 +1,11 @@
-"""Presets: `smoke`, `cpu` (default) and `paper` (DESIGN §3).
+"""Presets: `smoke`, `cpu` (default) and `paper` (docs/ARCHITECTURE.md §3).
 
 Every stage of the study reads its sizes from one frozen `Preset`. The `paper` preset holds the
 hyperparameters of the paper's App. B table (hidden 512, ff 3200, 4 encoder / 7 decoder layers,
 8 heads, latent 32, chunk 45, KL 10, AdamW 1e-5, weight decay 1e-4, batch 16, tactile ViT-L
 1024-d at 224², adapter hidden 512 depth 3 dropout 0.1 α₀ 0.1, pooling 8 heads, κ 0.07,
 β_HSA 1.0) and the simulation table of App. A (physics 1/60 s, 2 substeps, 30 Hz, ≤ 300 steps).
-`cpu` is sized from DESIGN §8 so the whole study fits a 2-core laptop; `smoke` runs every stage in
+`cpu` is sized from docs/ARCHITECTURE.md §8 so the whole study fits a 2-core laptop; `smoke` runs every stage in
 seconds for the tests.
 
 Where the paper contradicts itself the chosen reading is the default and the other is a field:
@@ -78,6 +78,7 @@ class ModelConfig:
     temporal_k: float = 0.01  # temporal-ensembling decay, w_i ∝ exp(-k i) (ACT)
     dream_horizon: int = 5  # N: how many control steps ahead the world model dreams
     learned_null: bool = False  # H_null: zeros (False) or a learned token (True)
+    tactile: bool = True  # feed the two tactile token streams (False: the vision-only ACT baseline, no touch)
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ import torch
 from torch.utils.data import Dataset
 
 from dtlib.core.config import Preset, get_preset
+from dtlib.core.io import write_text_atomic
 from dtlib.data.episode import SCHEMA, list_episodes, open_episode
 
 IMAGE_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb")
@@ -101,11 +102,7 @@ class NormStats:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the stats as JSON (atomically) and return the path."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.to_json(), indent=1))
-        os.replace(tmp, path)
-        return path
+        return write_text_atomic(path, json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def from_json(cls, data: dict[str, Any], where: str = "stats") -> NormStats:

@@ -1,4 +1,4 @@
-"""Episode files: one HDF5 file per demonstration, schema version 1 (DESIGN §5, paper App. A.4).
+"""Episode files: one HDF5 file per demonstration, schema version 1 (docs/ARCHITECTURE.md §5, paper App. A.4).
 
 The paper logs every modality "with strict step-level synchronization; if any modality is missing
 at a timestep, the entire episode is discarded" (App. A.4). Here that is a schema: `SCHEMA` lists
@@ -12,8 +12,9 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
 
 - `write_episode(path, arrays, attrs)` validates everything first (missing or unknown key, dtype,
   shape, inconsistent ``T``, non-finite floats, out-of-range values: `ValueError` naming the key),
-  then writes ``.<name>.tmp`` in the same folder and renames it with `os.replace`, so a crash leaves
-  no file that looks like an episode (loaders only take ``*.h5`` not starting with ``.``).
+  then writes ``.<name>.tmp<pid>`` in the same folder and renames it with `os.replace`
+  (`dtlib.core.io.atomic_path`), so a crash leaves no file that looks like an episode (loaders only
+  take ``*.h5`` not starting with ``.``).
   Images are chunked one frame per chunk (random access by the data loader) and gzip-1 compressed;
   float fields use the shuffle filter + gzip-1. The two tactile float maps (indentation, shear) are
   stored as float16 (relative error ≤ 2⁻¹¹, i.e. < 1 µm at the gel's 4 mm) and read back as float32:
@@ -40,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dtlib.core.io import atomic_path
 
 SCHEMA_VERSION = 1
 ENGINES = ("mujoco", "pybullet")
@@ -111,7 +114,10 @@ SCHEMA: dict[str, FieldSpec] = {
     "privileged/object_pose": FieldSpec(("T", "K", 7), "float32", "m, quaternion wxyz", "robot base",
                                         "pose of each task object (position + quaternion w x y z)"),
     "privileged/in_hand_offset": FieldSpec(("T", 3), "float32", "m, m, rad", "flange",
-                                           "grasped object's offset: along the finger, across it, tilt"),
+                                           "held object's grasp relative to the nominal one "
+                                           "(`dtlib.sim.tasks.in_hand_offset`): along = grasp centre's flange z "
+                                           "minus its nominal, across = its flange x, tilt = rotation about "
+                                           "flange y (the closing axis), 0 when nominal"),
     "privileged/contact_force": FieldSpec(("T", 2), "float32", "N", "sensor normal",
                                           "normal force on each gel", min_value=0.0),
 }
@@ -270,7 +276,8 @@ def write_episode(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], att
     """Validate, then atomically write one episode to `path` (``*.h5``); return the path.
 
     Nothing is written when validation fails. The file appears under its final name only when
-    complete (temporary ``.<name>.tmp`` + `os.replace`); an existing file is replaced.
+    complete (temporary ``.<name>.tmp<pid>`` + `os.replace`, `dtlib.core.io.atomic_path`); an existing
+    file is replaced.
     """
 
     path = Path(path)
@@ -286,30 +293,24 @@ def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[s
     """Atomically write what `validate_episode` returned (no second validation pass)."""
     import h5py
 
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with h5py.File(tmp, "w", libver="earliest", track_order=False) as f:
-            for key in sorted(clean_attrs):
-                value = clean_attrs[key]
-                f.attrs[key] = np.bool_(value) if isinstance(value, bool) else value
-            for key, value in data.items():
-                spec = SCHEMA[key]
-                kwargs: dict[str, Any] = {"track_times": False, "fletcher32": True,
-                                          "chunks": _chunks(key, value.shape)}
-                if spec.image:
-                    kwargs.update(compression=COMPRESSION, compression_opts=COMPRESSION_LEVEL,
-                                  shuffle=value.dtype.kind == "f")
-                if spec.storage is not None:
-                    value = value.astype(spec.storage)
-                if spec.delta:
-                    value = encode_delta(value)
-                dset = f.create_dataset(key, data=value, **kwargs)
-                if spec.delta:
-                    dset.attrs["encoding"] = DELTA_ENCODING
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver="earliest", track_order=False) as f:
+        for key in sorted(clean_attrs):
+            value = clean_attrs[key]
+            f.attrs[key] = np.bool_(value) if isinstance(value, bool) else value
+        for key, value in data.items():
+            spec = SCHEMA[key]
+            kwargs: dict[str, Any] = {"track_times": False, "fletcher32": True,
+                                      "chunks": _chunks(key, value.shape)}
+            if spec.image:
+                kwargs.update(compression=COMPRESSION, compression_opts=COMPRESSION_LEVEL,
+                              shuffle=value.dtype.kind == "f")
+            if spec.storage is not None:
+                value = value.astype(spec.storage)
+            if spec.delta:
+                value = encode_delta(value)
+            dset = f.create_dataset(key, data=value, **kwargs)
+            if spec.delta:
+                dset.attrs["encoding"] = DELTA_ENCODING
     return path
 
 
@@ -466,7 +467,7 @@ def is_episode_name(name: str) -> bool:
 
 
 def list_episodes(folder: str | os.PathLike) -> list[Path]:
-    """All episode files under `folder` (recursive, sorted); temporary ``.*.tmp`` files are ignored."""
+    """All episode files under `folder` (recursive, sorted); temporary ``.*.tmp*`` files are ignored."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"folder {folder} does not exist")

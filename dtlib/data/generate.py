@@ -12,7 +12,7 @@ success is ever started and the set of files does not depend on the number of wo
 
 Resumability: an episode appears under its final name only when complete (atomic write); a rerun
 counts the files present, skips attempts recorded as failed in ``attempts.csv``, deletes leftover
-``.*.tmp`` files and runs the rest. Files present are checked (`open_episode`) and a bad one is
+``.*.tmp*`` files and runs the rest. Files present are checked (`open_episode`) and a bad one is
 reported by name, never skipped.
 
 Command line::
@@ -53,11 +53,9 @@ RolloutFn = Callable[..., tuple[dict | None, dict]]
 
 
 def task_names() -> tuple[str, ...]:
-    """The task names: `dtlib.sim.tasks.TASKS` when it exists, else the names fixed by the schema."""
-    try:
-        from dtlib.sim.tasks import TASKS
-    except ImportError:
-        return TASK_NAMES
+    """The task names, in `dtlib.sim.tasks.TASKS` order (the schema's `TASK_NAMES` lists the same)."""
+    from dtlib.sim.tasks import TASKS
+
     return tuple(TASKS)
 
 
@@ -243,10 +241,8 @@ def _check_args(engine: str, tasks: Sequence[str] | str, episodes: int, seed: in
     if not isinstance(preset, Preset):
         raise ValueError(f"preset must be a Preset or one of {PRESET_NAMES}, got {preset!r}")
     if rollout is None:
-        try:
-            import dtlib.sim.rollout as mod
-        except ImportError as err:
-            raise ValueError(f"the expert (dtlib.sim.rollout) cannot be imported: {err}") from err
+        import dtlib.sim.rollout as mod
+
         supported = tuple(getattr(mod, "ENGINES", ENGINES))
         if engine not in supported:
             raise ValueError(f"engine {engine!r} is not implemented by dtlib.sim.rollout yet (it offers {supported})")
@@ -281,8 +277,8 @@ def _scan(out: Path, engine: str, task: str, preset: Preset, seed: int, rows: li
           csv_path: Path) -> _TaskState:
     folder = out / engine / task
     folder.mkdir(parents=True, exist_ok=True)
-    for tmp in folder.glob(".*.tmp"):
-        tmp.unlink()  # left by a killed run
+    for tmp in folder.glob(".*.tmp*"):
+        tmp.unlink()  # left by a killed run (`dtlib.core.io.atomic_path` names them .<name>.tmp<pid>)
     mine = [r for r in rows if r.engine == engine and r.task == task and r.base_seed == seed]
     other = {r.preset for r in mine if r.preset != preset.name}
     if other:
@@ -433,16 +429,20 @@ def count_episodes(folder: str | os.PathLike, engine: str, task: str, seed: int 
 
 def ensure_dataset(preset: Preset | str, engine: str = "mujoco", workers: int | None = None,
                    progress: bool = True, rollout: RolloutFn | None = None) -> Path:
-    """Build `preset.sim.episodes_per_task` episodes per task under `data_dir(preset)` unless present.
+    """Build the preset's episodes per task for `engine` under `data_dir(preset)` unless present.
 
-    Returns the engine folder ``data/<preset>/<engine>/`` holding ``<task>/*.h5``.
+    The count is `preset.sim.episodes_per_task` for MuJoCo and `preset.sim.pybullet_episodes_per_task` for the
+    PyBullet ("real") twin, as `dtlib.data.hybrid.ensure_real_dataset` builds it. Returns the engine folder
+    ``data/<preset>/<engine>/`` holding ``<task>/*.h5``.
     """
     from dtlib.core.paths import data_dir
 
     if isinstance(preset, str):
         preset = get_preset(preset)
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     out = data_dir(preset.name)
-    n = preset.sim.episodes_per_task
+    n = preset.sim.pybullet_episodes_per_task if engine == "pybullet" else preset.sim.episodes_per_task
     if any(count_episodes(out, engine, t) < n for t in task_names()):
         generate(engine, "all", n, DATASET_SEED, preset, out, workers=workers or preset.sim.workers,
                  rollout=rollout, progress=progress)

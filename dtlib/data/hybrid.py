@@ -1,7 +1,7 @@
 """The hybrid dataset: simulated and "real" demonstrations mixed at a chosen ratio (paper §4.1, Fig. data-composition).
 
 The paper trains on 80 % simulated (IsaacSim) and 20 % real demonstrations per task. Here the MuJoCo
-twin is "sim" and the PyBullet twin plays "real" (DESIGN §4). `build_manifest` takes folders that
+twin is "sim" and the PyBullet twin plays "real" (docs/ARCHITECTURE.md §4). `build_manifest` takes folders that
 `python -m dtlib generate` wrote (``<out>/<engine>/<task>/*.h5``, or the engine folders themselves)
 and selects, per task, the largest set with ``n_sim : n_real = ratio : 1 − ratio`` that the
 folders hold (or exactly ``per_task`` episodes). The selection is the first episodes in file-name
@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from dtlib.core.io import write_text_atomic
 from dtlib.data.episode import list_episodes
 
 SIM_ENGINE, REAL_ENGINE = "mujoco", "pybullet"  # the roles the two twins play
@@ -146,15 +147,9 @@ def build_manifest(sim: str | os.PathLike, real: str | os.PathLike, out: str | o
         entry["available"] = {e: len(found[e][task]) for e in found}
         manifest["tasks"][task] = entry
     manifest["counts"] = {t: {e: len(v[e]) for e in (SIM_ENGINE, REAL_ENGINE)} for t, v in manifest["tasks"].items()}
-    _atomic_write(out, json.dumps(manifest, indent=1) + "\n")
-    _atomic_write(out.with_suffix(".txt"), "# hybrid dataset " + out.name + "\n" + "\n".join(lines) + "\n")
+    write_text_atomic(out, json.dumps(manifest, indent=1) + "\n")
+    write_text_atomic(out.with_suffix(".txt"), "# hybrid dataset " + out.name + "\n" + "\n".join(lines) + "\n")
     return manifest
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:

@@ -74,9 +74,10 @@ def failure_cause(task: str, oks: list[bool], in_hand_drift: float, tilt_end: fl
 
 
 def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco",
-              record: bool = False) -> tuple[Trial, dict[str, np.ndarray] | None]:
+              record: bool = False, render: bool = True) -> tuple[Trial, dict[str, np.ndarray] | None]:
     """Roll `policy` out for one seed (module docstring); with `record`, also the frames it saw
-    (``obs/tpv_rgb``, ``obs/wrist_rgb``, ``obs/tactile_rgb`` per step) for videos."""
+    (``obs/tpv_rgb``, ``obs/wrist_rgb``, ``obs/tactile_rgb`` per step) for videos. `render=False` skips images
+    and touch (physics and proprioception only): for policies that read neither, i.e. the expert."""
     check_task(task)
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(preset, Preset):
@@ -85,7 +86,7 @@ def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu"
         raise ValueError(f"policy must be a dtlib.policies.Policy, got {type(policy).__name__}")
     t0 = time.perf_counter()
     backend = get_backend(engine, preset)
-    backend.render_enabled = True
+    backend.render_enabled = bool(render)
     spec = sample_episode(task, seed)
     backend.reset(spec)
     observer = Observer(backend, preset)
@@ -99,7 +100,7 @@ def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu"
     failure = ""
     for t in range(preset.sim.max_steps):
         obs, _ = observer.observe()
-        if record:
+        if record and render:
             for key in frames:
                 frames[key].append(obs[key])
         T_held, T_fix = backend.object_pose(held), backend.object_pose(fixture)

@@ -1,7 +1,7 @@
 """The cross-engine gap: the same task seeds run by the expert in MuJoCo ("sim") and PyBullet ("real").
 
 The paper's policy crosses a sim-to-real gap (80 % sim / 20 % real training, evaluation on hardware,
-§4). Our proxy is MuJoCo → PyBullet (DESIGN §4), and this module measures how far apart the two twins
+§4). Our proxy is MuJoCo → PyBullet (docs/ARCHITECTURE.md §4), and this module measures how far apart the two twins
 are on the same episodes. `dtlib.data.generate` draws attempt seeds independently of the engine, so the
 MuJoCo and PyBullet datasets built with the same base seed hold episodes of the same seeds: the same
 fixture pose, start pose, in-hand grasp, frictions and pushes. For every seed present in both:
@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from dtlib.core.io import write_text_atomic
+from dtlib.core.se3 import inv, quat_to_mat
 from dtlib.data.episode import list_episodes, read_episode
 from dtlib.data.hybrid import REAL_ENGINE, SIM_ENGINE, read_attrs
 
@@ -57,8 +59,6 @@ def paired_files(sim: str | os.PathLike, real: str | os.PathLike, task: str,
 
 
 def _poses(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    from dtlib.sim.urdf import quat_to_mat
-
     P = np.asarray(arrays["privileged/object_pose"], dtype=float)
     T = np.zeros(P.shape[:2] + (4, 4))
     T[..., 3, 3] = 1.0
@@ -70,7 +70,7 @@ def _poses(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def contact_onset(arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> int | None:
     """First control step at which the held object meets the fixture (module docstring), or None."""
-    from dtlib.sim.tasks import inv, sample_episode
+    from dtlib.sim.tasks import sample_episode
 
     held, fix = _poses(arrays)
     v = sample_episode(str(attrs["task"]), int(attrs["seed"])).variant
@@ -168,18 +168,13 @@ def _probe_data(files: Sequence[Path], stride: int):
 
 def _pick_lambda(X: np.ndarray, y: np.ndarray, groups: np.ndarray, variants: np.ndarray) -> float:
     """λ of the ridge probe by a grouped two-way split of the training episodes."""
-    from dtlib.eval.touch_probe import LAMBDAS, ridge_predict
+    from dtlib.eval.metrics import cv_mse, group_folds
+    from dtlib.eval.touch_probe import LAMBDAS, RIDGE
 
-    uniq = np.unique(groups)
-    if len(uniq) < 2:
+    if len(np.unique(groups)) < 2:
         return 1.0
-    errs = np.zeros(len(LAMBDAS))
-    halves = np.array_split(uniq, 2)
-    for part in halves:
-        val = np.isin(groups, part)
-        p = ridge_predict(X[~val], y[~val], X[val], LAMBDAS, variants[~val], variants[val])
-        errs += ((p - y[val]) ** 2).mean(axis=(1, 2))
-    return float(LAMBDAS[int(np.argmin(errs))])
+    halves = group_folds(groups, 2)  # the sorted episodes cut in two
+    return float(LAMBDAS[int(np.argmin(cv_mse(X, y, halves, LAMBDAS, RIDGE, variants).mean(axis=1)))])
 
 
 def transfer_probe(sim: str | os.PathLike, real: str | os.PathLike, tasks: Sequence[str],
@@ -188,7 +183,8 @@ def transfer_probe(sim: str | os.PathLike, real: str | os.PathLike, tasks: Seque
     """Rows (task, source, target, train, test, rmse, rmse_in_domain, rmse_mean_baseline) of the probe
     trained on one engine's episodes and tested on the other's; in-domain = held-out episodes of the
     test engine (`dtlib.eval.touch_probe.grouped_cv`)."""
-    from dtlib.eval.touch_probe import TARGETS, grouped_cv, ridge_predict
+    from dtlib.eval.metrics import ridge_path
+    from dtlib.eval.touch_probe import RIDGE, TARGETS, grouped_cv
 
     rows = []
     for task in tasks:
@@ -203,8 +199,8 @@ def transfer_probe(sim: str | os.PathLike, real: str | os.PathLike, tasks: Seque
             tr, te = data[train], data[test]
             for source in sources:
                 lam = _pick_lambda(tr.features[source], tr.targets, tr.groups, tr.variants)
-                pred = ridge_predict(tr.features[source], tr.targets, te.features[source], [lam],
-                                     tr.variants, te.variants)[0]
+                pred = ridge_path(tr.features[source], tr.targets, te.features[source], [lam], RIDGE,
+                                  tr.variants, te.variants)[0]
                 own, base = grouped_cv(te.features[source], te.targets, te.groups, variants=te.variants)
                 for j, target in enumerate(TARGETS):
                     rows.append({
@@ -305,7 +301,4 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Pat
     w.writeheader()
     for r in rows:
         w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, buf.getvalue())

@@ -90,7 +90,7 @@ class ProbeCNN(nn.Module):
     def __init__(self, image_hw: tuple[int, int], width: int = 32):
         super().__init__()
         chans = [3, width, width, 2 * width, 2 * width]
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(chans, chans[1:]))
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(chans, chans[1:], strict=False))
         h, w = image_hw
         for _ in self.convs:
             h, w = (h + 1) // 2, (w + 1) // 2
@@ -144,7 +144,8 @@ def fit_probe(frames: ApproachFrames, cfg: ProbeConfig = ProbeConfig()) -> dict[
         pred = torch.cat([net(b) for b in x[test].split(256)]) * sd + mu
     err = (pred - y[test]).numpy()
     base = (mu - y[test]).numpy()
-    return {"rmse_x_mm": float(np.sqrt((err[:, 0] ** 2).mean())), "rmse_y_mm": float(np.sqrt((err[:, 1] ** 2).mean())),
+    rms = lambda a: float(np.sqrt((a ** 2).mean()))  # noqa: E731
+    return {"rmse_x_mm": rms(err[:, 0]), "rmse_y_mm": rms(err[:, 1]),
             "rms_mm": float(np.sqrt((err ** 2).sum(1).mean())), "baseline_rms_mm": float(np.sqrt((base ** 2).sum(1).mean())),
             "n_train": int(train.sum()), "n_test": int(test.sum()),
             "episodes_train": int(len(np.unique(frames.episode[train]))),

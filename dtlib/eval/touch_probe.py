@@ -12,12 +12,14 @@ and stingy to touch (22 numbers). Evaluation is on *held-out episodes* (grouped 
 one episode are never split between training and test, since the offset is almost constant within
 an episode).
 
-Ridge is solved in its dual form ``α = (XXᵀ + λI)⁻¹ y`` from one eigendecomposition of the Gram
-matrix per training set, so the λ grid costs nothing extra; λ is picked per fold and per target by an
-inner grouped split of the training episodes. The task's instruction names the object variant (e.g. the peg's
-cross-section), so the probe is a shared linear map plus a per-variant one (a hierarchical kernel). Errors are
-root-mean-square, in mm (along, across) and degrees (tilt),
-next to the error of predicting the training mean (what a sensor that sees nothing achieves).
+Ridge is solved in its dual form ``α = (K + λNI)⁻¹ y`` (`dtlib.eval.metrics.ridge_path`: scikit-learn's
+`KernelRidge` on a Gram matrix computed once per training set, one Cholesky solve per λ; λ is per training
+frame, so the grid means the same at any dataset size; features are standardized by their std, those with
+std < 1e-8 only centred); λ is picked per fold and per target by an inner grouped split of the training
+episodes (`dtlib.eval.metrics.group_folds`, `cv_mse`). The task's instruction names the object variant (e.g.
+the peg's cross-section), so the probe is a shared linear map plus a per-variant one (a hierarchical kernel).
+Errors are root-mean-square, in mm (along, across) and degrees (tilt), next to the error of predicting the
+training mean (what a sensor that sees nothing achieves).
 """
 
 from __future__ import annotations
@@ -26,10 +28,14 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from sklearn.model_selection import PredefinedSplit
+
+from dtlib.eval.metrics import RidgeSpec, cv_mse, group_folds, ridge_path
 
 SOURCES = ("tactile", "tactile_pixels", "wrist_rgb", "tpv_rgb")
 TARGETS = ("along_mm", "across_mm", "tilt_deg")
 LAMBDAS = tuple(10.0 ** k for k in range(-3, 5))  # ridge penalties tried (features are standardized)
+RIDGE = RidgeSpec(std_offset=0.0, std_floor=1e-8, alpha_per_row=True)  # plain std, λ per frame (module docstring)
 
 
 @dataclass(frozen=True)
@@ -118,62 +124,37 @@ def probe_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], s
                      tasks.pop(), np.concatenate(vs))
 
 
-def _standardize(Xtr: np.ndarray, Xte: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    mu = Xtr.mean(0)
-    sd = Xtr.std(0)
-    sd[sd < 1e-8] = 1.0
-    return (Xtr - mu) / sd, (Xte - mu) / sd
-
-
 def ridge_predict(Xtr: np.ndarray, ytr: np.ndarray, Xte: np.ndarray, lambdas: Sequence[float],
                   vtr: np.ndarray | None = None, vte: np.ndarray | None = None) -> np.ndarray:
-    """Ridge predictions for every λ: ``(len(lambdas), N_test, targets)`` (dual form, standardized X).
+    """Ridge predictions for every λ: ``(len(lambdas), N_test, targets)`` (`dtlib.eval.metrics.ridge_path`
+    with the probe's `RIDGE`: standardized X, λ per training frame).
 
     With variant labels `vtr`/`vte` the model is a shared linear map plus one per variant (each with
     an intercept, all under the same penalty): the Gram matrix is ``(XXᵀ + 1) ∘ (1 + [v_i = v_j])``.
     """
-    Xtr, Xte = _standardize(np.asarray(Xtr, np.float64), np.asarray(Xte, np.float64))
-    ymu = ytr.mean(0)
-    K = Xtr @ Xtr.T
-    Kte = Xte @ Xtr.T
-    if vtr is not None and vte is not None:
-        K = (K + 1.0) * (1.0 + (vtr[:, None] == vtr[None, :]))
-        Kte = (Kte + 1.0) * (1.0 + (vte[:, None] == vtr[None, :]))
-    s, V = np.linalg.eigh(K)
-    s = np.maximum(s, 0.0)
-    Vy = V.T @ (ytr - ymu)
-    scale = K.shape[0]  # λ per sample, so the grid means the same at any dataset size
-    return np.stack([Kte @ (V @ (Vy / (s + lam * scale)[:, None])) + ymu for lam in lambdas])
-
-
-def _folds(groups: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
-    uniq = np.unique(groups)
-    rng = np.random.default_rng(seed)
-    rng.shuffle(uniq)
-    return [np.isin(groups, part) for part in np.array_split(uniq, min(k, len(uniq)))]
+    variants = (vtr, vte) if vtr is not None and vte is not None else (None, None)
+    return ridge_path(Xtr, ytr, Xte, lambdas, RIDGE, *variants)
 
 
 def grouped_cv(X: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5, seed: int = 0,
-               lambdas: Sequence[float] = LAMBDAS, variants: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               lambdas: Sequence[float] = LAMBDAS, variants: np.ndarray | None = None,
+               inner_folds: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Held-out-episode predictions of ridge (λ chosen by an inner grouped split) and of the mean.
 
+    Episodes are shuffled (`seed`) into `folds` blocks; λ is picked per target by the least squared error
+    over `inner_folds` blocks of the training episodes (shuffled with `seed` + 1).
     Returns ``(pred, mean_pred)``, each ``(N, targets)``; `variants` makes the probe per variant.
     """
     if len(np.unique(groups)) < 2:
         raise ValueError("grouped_cv needs frames from at least 2 episodes")
     v = np.zeros(len(y), dtype=int) if variants is None else np.unique(variants, return_inverse=True)[1]
     pred, base = np.zeros_like(y), np.zeros_like(y)
-    for test in _folds(groups, folds, seed):
-        tr = ~test
-        inner = _folds(groups[tr], 3, seed + 1)
+    for tr, test in PredefinedSplit(group_folds(groups, folds, seed)).split():
+        inner = group_folds(groups[tr], inner_folds, seed + 1)
         best = np.full(y.shape[1], list(lambdas).index(1.0) if 1.0 in lambdas else 0)
-        if len(inner) >= 2:  # λ per target, by the inner grouped split
-            errs = np.zeros((len(lambdas), y.shape[1]))
-            for val in inner:
-                p = ridge_predict(X[tr][~val], y[tr][~val], X[tr][val], lambdas, v[tr][~val], v[tr][val])
-                errs += ((p - y[tr][val]) ** 2).mean(axis=1)
-            best = errs.argmin(axis=0)
-        p = ridge_predict(X[tr], y[tr], X[test], lambdas, v[tr], v[test])
+        if len(np.unique(inner)) >= 2:  # λ per target, by the inner grouped split
+            best = cv_mse(X[tr], y[tr], inner, lambdas, RIDGE, v[tr]).argmin(axis=0)
+        p = ridge_path(X[tr], y[tr], X[test], lambdas, RIDGE, v[tr], v[test])
         pred[test] = p[best, :, np.arange(y.shape[1])].T
         base[test] = y[tr].mean(0)
     return pred, base

@@ -10,11 +10,15 @@
                                               └─ tap: layer `hsa_layer` tokens → L_HSA   (H_null / H_dream)
 ```
 
-The latent z is sampled from N(μ, σ²) while training and set to 0 at inference (the prior mean).
+The latent z is sampled from N(μ, σ²) while training and set to 0 at inference (the prior mean); a batch may
+carry the standard-normal draw itself (`cvae_noise`, (B, latent)), so that a trainer owns that randomness
+(resumable runs, one global batch split over several processes).
+With `ModelConfig.tactile = False` (the vision-only ACT baseline) the tactile tokens are left out of the
+sequence, tactile inputs are neither required nor read, and the unused tactile adapter / projection are frozen.
 RGB tokens carry fixed 2-D sin-cos positions of ACT's width-wise concatenation of the two cameras;
 latent, proprio, language and tactile tokens carry learned positions (App. B). The action expert is
 a real `dec_layers`-deep decoder whose LAST layer feeds the action head — the original ACT returned
-the first layer's output (tonyzhaozh/act#25, DESIGN §4). Its cross-attention memory is the encoder
+the first layer's output (tonyzhaozh/act#25, docs/ARCHITECTURE.md §4). Its cross-attention memory is the encoder
 output plus one dream token, so Think–Dream–Act re-runs only this decoder (`dtlib.models.tda`).
 """
 
@@ -46,8 +50,8 @@ class Encoded:
     memory: torch.Tensor  # (B, L, d) encoder output H_align
     tap_tpv: torch.Tensor  # (B, G, d) TPV tokens at layer hsa_layer
     tap_wrist: torch.Tensor  # (B, G, d) wrist tokens at layer hsa_layer
-    tap_tactile: torch.Tensor  # (B, S, d) tactile tokens at layer hsa_layer
-    z_tau: torch.Tensor  # (B, S·D) frozen world-model latent z_τ(t): mean patch token per sensor
+    tap_tactile: torch.Tensor  # (B, S, d) tactile tokens at layer hsa_layer ((B, 0, d) without touch)
+    z_tau: torch.Tensor  # (B, S·D) frozen world-model latent z_τ(t): mean patch token per sensor (0 without touch)
     mu: torch.Tensor | None  # (B, latent) CVAE mean (None at inference)
     logvar: torch.Tensor | None  # (B, latent) CVAE log-variance
 
@@ -66,6 +70,8 @@ class ACTPolicy(nn.Module):
             raise ValueError(f"hsa_layer must be in 1..enc_layers={cfg.enc_layers}, got {cfg.hsa_layer}")
         if cfg.hidden_dim % 4:
             raise ValueError(f"hidden_dim must be a multiple of 4 (2-D sin-cos positions), got {cfg.hidden_dim}")
+        if not isinstance(cfg.tactile, bool):
+            raise ValueError(f"tactile must be True or False (feed the tactile streams), got {cfg.tactile!r}")
         self.cfg = cfg
         d = cfg.hidden_dim
         self.rgb = nn.ModuleDict({cam: RGBEncoder(d, cfg.rgb_image_hw, cfg.rgb_layers, cfg.rgb_frozen,
@@ -104,6 +110,9 @@ class ACTPolicy(nn.Module):
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, cfg.action_dim)
         self._language: LanguageEncoder | None = None
+        if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
+            self.tactile.heads.requires_grad_(False)
+            self.tactile_proj.requires_grad_(False)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -132,17 +141,21 @@ class ACTPolicy(nn.Module):
     def check(self, batch: Mapping, *, actions: bool = False, boxes: bool = False, future: bool = False) -> int:
         return B_.check_batch(batch, self.cfg, rgb_channels=self.rgb_channels, rgb_tokens=self.num_rgb_tokens,
                               tactile_tokens=self.tactile.vit.num_patches, sensors=SENSORS,
-                              lang_dim=self.lang_dim, actions=actions, boxes=boxes, future=future)
+                              lang_dim=self.lang_dim, actions=actions, boxes=boxes, future=future,
+                              tactile=self.cfg.tactile)
 
-    def frozen_features(self, batch: Mapping) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """RGB trunk features [(B, G, C)] × 2 and tactile patch tokens (B, S, N, D), cached or computed."""
+    def frozen_features(self, batch: Mapping) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """RGB trunk features [(B, G, C)] × 2 and tactile patch tokens (B, S, N, D), cached or computed
+        (None without touch, `tactile=False`)."""
         if B_.rgb_cached(batch):
             if not self.cfg.rgb_frozen:
                 raise ValueError("tokens/tpv_rgb: cached RGB features need rgb_frozen=True (the trunk trains)")
             rgb = [torch.as_tensor(batch[f"tokens/{cam}"]).float() for cam in B_.CAMERAS]
         else:
             rgb = [self.rgb[cam].features(batch[f"obs/{cam}"], f"obs/{cam}") for cam in B_.CAMERAS]
-        if B_.tactile_cached(batch):
+        if not self.cfg.tactile:
+            tac = None
+        elif B_.tactile_cached(batch):
             tac = torch.as_tensor(batch["tokens/tactile_rgb"]).float()
         else:
             tac = self.tactile.patch_tokens(batch["obs/tactile_rgb"])
@@ -181,14 +194,16 @@ class ACTPolicy(nn.Module):
         if with_actions:
             mu, logvar = self.cvae_encode(prop, torch.as_tensor(batch["action"]).float(),
                                           torch.as_tensor(batch["action_is_pad"]))
-            latent = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
+            latent = mu + self._noise(batch, mu) * (0.5 * logvar).exp() if self.training else mu
         else:
-            latent = torch.zeros(b, cfg.latent_dim)
+            latent = torch.zeros(b, cfg.latent_dim, device=prop.device)
         rgb = torch.cat([self.rgb[cam].tokens(f) for cam, f in zip(B_.CAMERAS, rgb_feat, strict=True)], 1)
-        tac = self.tactile_proj(self.tactile.pooled(tac_tokens))
         head = torch.stack([self.latent_proj(latent), self.proprio(prop),
-                            self.lang_proj(self.lang_embedding(batch))], dim=1)
-        x = torch.cat([head + self.extra_pos[:3], rgb + self.rgb_pos, tac + self.extra_pos[3:]], dim=1)
+                            self.lang_proj(self.lang_embedding(batch).to(prop.device))], dim=1)
+        parts = [head + self.extra_pos[:3], rgb + self.rgb_pos]
+        if cfg.tactile:
+            parts.append(self.tactile_proj(self.tactile.pooled(tac_tokens)) + self.extra_pos[3:])
+        x = torch.cat(parts, dim=1)
         g = self.num_rgb_tokens
         tap = None
         for i, layer in enumerate(self.encoder, start=1):
@@ -196,8 +211,20 @@ class ACTPolicy(nn.Module):
             if i == cfg.hsa_layer:
                 tap = x
         memory = self.encoder_norm(x)
+        z_tau = tac_tokens.mean(2).flatten(1) if cfg.tactile else torch.zeros(b, self.z_dim, device=x.device)
         return Encoded(memory=memory, tap_tpv=tap[:, 3:3 + g], tap_wrist=tap[:, 3 + g:3 + 2 * g],
-                       tap_tactile=tap[:, 3 + 2 * g:], z_tau=tac_tokens.mean(2).flatten(1), mu=mu, logvar=logvar)
+                       tap_tactile=tap[:, 3 + 2 * g:], z_tau=z_tau, mu=mu, logvar=logvar)
+
+    @staticmethod
+    def _noise(batch: Mapping, mu: torch.Tensor) -> torch.Tensor:
+        """The CVAE's standard-normal draw: `cvae_noise` of the batch when given, else fresh."""
+        if "cvae_noise" not in batch:
+            return torch.randn_like(mu)
+        eps = torch.as_tensor(batch["cvae_noise"]).to(mu)
+        if eps.shape != mu.shape:
+            raise ValueError(f"batch['cvae_noise'] must have shape (B, latent_dim) = {tuple(mu.shape)}, "
+                             f"got {tuple(eps.shape)}")
+        return eps
 
     def decode(self, memory: torch.Tensor, dream: torch.Tensor) -> torch.Tensor:
         """Action expert: learned queries attend to [memory, dream token] → actions (B, chunk, 7)."""

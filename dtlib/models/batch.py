@@ -1,4 +1,4 @@
-"""Batch dictionaries the models read, keyed like the episode files (docs/CONTRACTS.md, DESIGN §5).
+"""Batch dictionaries the models read, keyed like the episode files (docs/CONTRACTS.md, docs/ARCHITECTURE.md §5).
 
 A sample is one control step t of an episode. Observation keys keep the HDF5 paths; the policy
 sees raw images or the frozen encoders' cached tokens (`dtlib.models.token_cache`), chosen per
@@ -19,8 +19,10 @@ modality by which key is present (the tactile ViT is always frozen; RGB only whe
 | `action_is_pad` | (B, chunk) bool | True where the chunk ran past the episode end |
 | `future/tactile_rgb` / `tokens/future_tactile_rgb` | like the t versions | frame t+N for L_W (Stage 2) |
 | `future/is_pad` | (B,) bool | optional: t+N ran past the episode end (masked out of L_W) |
+| `cvae_noise` | (B, latent) | optional: the CVAE's N(0, I) draw while training (else drawn by the model) |
 
-These are the keys of `dtlib.data.dataset.EpisodeDataset` (plus the cached-token keys).
+These are the keys of `dtlib.data.dataset.EpisodeDataset` (plus the cached-token keys). A model without
+touch (`ModelConfig.tactile = False`) neither requires nor reads the tactile keys.
 
 `check_batch` raises a ValueError naming the first missing, mis-shaped or non-finite key.
 """
@@ -71,8 +73,10 @@ def tactile_cached(batch: Mapping) -> bool:
 
 def check_batch(batch: Mapping, cfg, *, rgb_channels: int, rgb_tokens: int, tactile_tokens: int,
                 sensors: int = 2, lang_dim: int = 384, actions: bool = False, boxes: bool = False,
-                future: bool = False) -> int:
-    """Validate `batch` against the model config; returns B. Raises ValueError naming the key."""
+                future: bool = False, tactile: bool = True) -> int:
+    """Validate `batch` against the model config; returns B. Raises ValueError naming the key.
+
+    `tactile=False` (a model without touch): the tactile keys are not checked."""
     if not isinstance(batch, Mapping):
         raise ValueError(f"batch must be a dict of arrays keyed like the episode files, got {type(batch).__name__}")
     B = batch_size_of(batch)
@@ -90,7 +94,9 @@ def check_batch(batch: Mapping, cfg, *, rgb_channels: int, rgb_tokens: int, tact
             _check(batch, f"tokens/{cam}", ("B", rgb_tokens, rgb_channels), B)
         else:
             _check(batch, f"obs/{cam}", ("B", None, None, 3), B)
-    if tactile_cached(batch):
+    if not tactile:
+        pass
+    elif tactile_cached(batch):
         _check(batch, "tokens/tactile_rgb", ("B", sensors, tactile_tokens, D), B)
         if future:
             _check(batch, "tokens/future_tactile_rgb", ("B", sensors, tactile_tokens, D), B)

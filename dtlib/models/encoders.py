@@ -38,6 +38,7 @@ import torchvision
 from torch import nn
 
 from dtlib.core.camera import Box, box_to_patch_mask
+from dtlib.core.io import write_atomic
 from dtlib.models.vit import ViT, from_config
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -347,10 +348,7 @@ class LanguageEncoder:
                 self._memory[t] = e
                 path = self._disk_path(t)
                 if path is not None:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_suffix(f".tmp{os.getpid()}.npy")
-                    np.save(tmp, e)
-                    os.replace(tmp, path)
+                    write_atomic(path, lambda tmp, e=e: np.save(tmp, e), suffix=".npy")
         return torch.from_numpy(np.stack([self._memory[t] for t in texts]))
 
 

@@ -9,7 +9,7 @@ has weight 1, each later one exp(−λ·i)). With ACT's λ = 0.01 the two barely
 `TemporalEnsembler` keeps only a running numerator / denominator per future step (O(H) memory):
 for "age" every stored weight decays by exp(−λ) per step (exactly the age weighting); for "act"
 the i-th arrival for a step gets exp(−λ·i). It never drops a chunk row that contains an exact 0
-(the original ACT's ``torch.all(actions != 0)`` filter did, DESIGN §9), and `offline_ensemble`
+(the original ACT's ``torch.all(actions != 0)`` filter did, docs/ARCHITECTURE.md §9), and `offline_ensemble`
 is the direct average used to test it.
 """
 

@@ -14,6 +14,9 @@ final action loss reaches the policy through the draft. W_φ is the frozen tacti
 encoder already runs (V-JEPA-style, `dtlib.models.vit.ViT`): z_τ is its mean patch token per sensor,
 concatenated over the two sensors. F_η is a residual MLP, ``H_dream = z_τ + MLP([z_τ, a_draft[:N]])``,
 whose last layer starts at zero (the dream starts as "nothing changes").
+
+A model without touch (`ModelConfig.tactile = False`, the ACT baseline) has nothing to dream about and
+nothing to align: Stage 2, `act(dream=True)` and `hsa_terms` refuse it, and `losses` leaves L_HSA at 0.
 """
 
 from __future__ import annotations
@@ -78,6 +81,7 @@ class ThinkDreamAct(nn.Module):
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
         if stage == 2:
+            self._need_touch("Stage 2 (the dream)")
             self.policy.check(batch, future=True)
         enc = self.policy.encode(batch)
         b = enc.memory.shape[0]
@@ -91,9 +95,15 @@ class ThinkDreamAct(nn.Module):
         return TDAOutput(actions=final, encoded=enc, draft=draft, dream=dream,
                          target=self.policy.future_latent(batch))
 
+    def _need_touch(self, what: str) -> None:
+        if not self.cfg.tactile:
+            raise ValueError(f"{what} needs the tactile streams: this model was built with tactile=False")
+
     @torch.no_grad()
     def act(self, batch: Mapping, dream: bool = True) -> torch.Tensor:
         """Inference (latent 0): one encoder pass, then draft → dream → final (or the draft alone)."""
+        if dream:
+            self._need_touch("act(dream=True)")
         enc = self.policy.encode(batch, with_actions=False)
         null = self.policy.null(enc.memory.shape[0])
         draft = self.policy.decode(enc.memory, null)
@@ -103,10 +113,13 @@ class ThinkDreamAct(nn.Module):
 
     def hsa_terms(self, batch: Mapping, enc: Encoded, image_hw: tuple[int, int]) -> dict[str, torch.Tensor]:
         """L_HSA of the tapped tokens; `image_hw` is the size the episode boxes were measured in."""
+        self._need_touch("HSA")
         self.policy.check(batch, boxes=True)
         grid = self.policy.grid_hw
+        dev = enc.tap_tactile.device
         wm, _ = box_token_masks(batch["obs/box_wrist"], grid, image_hw, self.cfg.hsa_rule)
         tm, alpha = box_token_masks(batch["obs/box_tpv"], grid, image_hw, self.cfg.hsa_rule)
+        wm, tm, alpha = wm.to(dev), tm.to(dev), alpha.to(dev)
         return losses.hsa_loss(enc.tap_tactile, enc.tap_wrist, enc.tap_tpv, wm, tm, alpha, self.cfg.temperature)
 
     def losses(self, batch: Mapping, train_cfg, stage: int, image_hw: tuple[int, int]) -> dict[str, torch.Tensor]:
@@ -117,7 +130,10 @@ class ThinkDreamAct(nn.Module):
         terms = {"action": losses.action_l1(out.actions, torch.as_tensor(batch["action"]).float(),
                                             torch.as_tensor(batch["action_is_pad"])),
                  "kl": losses.kl_divergence(enc.mu, enc.logvar)}
-        terms.update(self.hsa_terms(batch, enc, image_hw))
+        if self.cfg.tactile:
+            terms.update(self.hsa_terms(batch, enc, image_hw))
+        else:
+            terms.update({k: torch.zeros(()) for k in ("hsa", "hsa_wrist", "hsa_tpv")})
         if stage == 1:
             terms["total"] = losses.stage1_loss(terms["action"], terms["kl"], terms["hsa"], train_cfg,
                                                 self.cfg.kl_weight)

@@ -1,4 +1,4 @@
-"""Frozen-encoder tokens computed once per frame and stored on disk (issue 6; DESIGN §8).
+"""Frozen-encoder tokens computed once per frame and stored on disk (issue 6; docs/ARCHITECTURE.md §8).
 
 The `cpu` preset cannot afford to run the RGB trunks and the tactile ViT at every training step, and
 does not need to: they are frozen (App. B freezes the ResNets and the V-JEPA ViT). `build_token_cache`
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from dtlib.core.io import write_atomic, write_text_atomic
 from dtlib.models.batch import CAMERAS
 from dtlib.models.encoders import torch_threads
 
@@ -63,13 +64,6 @@ def cache_dir_for(files: Sequence[str | os.PathLike], policy, root: Path | None 
     root = Path(root) if root is not None else data_root() / "cache" / "tokens"
     key = hashlib.sha256((encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()).hexdigest()[:24]
     return root / key
-
-
-def _save_atomic(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.save(fh, array)
-    os.replace(tmp, path)
 
 
 def _stem(path: str | os.PathLike) -> str:
@@ -117,13 +111,11 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
                 if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in STREAMS):
                     continue
                 for stream, arr in episode_tokens(policy, f, batch_size).items():
-                    _save_atomic(folder / f"{_stem(f)}.{stream}.npy", arr)
+                    write_atomic(folder / f"{_stem(f)}.{stream}.npy", lambda tmp, a=arr: np.save(tmp, a), suffix=".npy")
     finally:
         policy.train(was_training)
     manifest = {"files": [str(f) for f in files], "streams": list(STREAMS), "encoders": encoder_fingerprint(policy)}
-    tmp = folder / f".manifest.json.tmp{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, folder / "manifest.json")
+    write_text_atomic(folder / "manifest.json", json.dumps(manifest, indent=1))
     return folder
 
 

@@ -281,7 +281,7 @@ def no_contact_frame(preset: Preset, image_hw: tuple[int, int]) -> torch.Tensor:
     from dtlib.sim.observer import tactile_rgb
 
     h, w = preset.sim.tactile_hw
-    frame = tactile_rgb(np.zeros((1, 1, h, w)), np.zeros((1, 1, h, w, 2)))
+    frame = tactile_rgb(np.zeros((1, 2, h, w)), np.zeros((1, 2, h, w, 2)))  # the observer renders both gels
     small = resize_frames(frame[:, 0], tuple(image_hw))[0]
     return torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255.0
 

@@ -31,6 +31,19 @@ class ExpertConfig(PolicyConfig):
     """The scripted expert's options."""
 
     in_hand_aware: bool = True  # correct the in-hand offset from the true object pose (False: the blind expert)
+    fixture_sigma_mm: float = 0.0  # σ of the per-episode error of its fixture-position estimate (0: exact)
+    search: bool = False  # insert by contact search around the estimate (dtlib.sim.expert.Expert._contact_search)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.fixture_sigma_mm >= 0.0 and np.isfinite(self.fixture_sigma_mm)):
+            raise ValueError(f"fixture_sigma_mm must be a finite number >= 0, got {self.fixture_sigma_mm!r}")
+
+
+def fixture_offset(seed: int, sigma_mm: float) -> np.ndarray:
+    """The per-episode error (m, base x and y) of the expert's fixture estimate: N(0, σ²) per axis, drawn from
+    the episode seed alone (the same seed gives the same error in either engine)."""
+    return np.random.default_rng([int(seed), 7]).normal(0.0, sigma_mm / 1000.0, 2)
 
 
 class ExpertPolicy(Policy):
@@ -63,7 +76,9 @@ class ExpertPolicy(Policy):
                              f"dtlib.sim.observer.EpisodeContext, got {type(context).__name__}")
         self._context = context
         self.expert = Expert(context.backend, context.spec, context.preset.sim.control_hz,
-                             in_hand_aware=self.config.in_hand_aware)
+                             in_hand_aware=self.config.in_hand_aware,
+                             fixture_offset=fixture_offset(context.seed, self.config.fixture_sigma_mm),
+                             search=self.config.search)
         self._plan = self.expert.plan()
         self._last = None
         self.episode_done = False

@@ -30,40 +30,19 @@ from collections.abc import Iterator
 import numpy as np
 
 from dtlib.core import kinematics as kin
-from dtlib.sim.tasks import EpisodeSpec, SimBackend, TaskVariant, grasp_transform, inv, rot_z, transform
+from dtlib.core.se3 import exp_rot, interpolate_pose, inv, pose_error, rot_z, transform
+from dtlib.sim.tasks import EpisodeSpec, SimBackend, TaskVariant, grasp_transform
 
 N_WAYPOINTS = 32  # minimum-jerk waypoints per segment (App. A table)
 IK_POS_TOL = 0.002  # m (App. A table)
 IK_ROT_TOL = math.radians(2.0)  # rad (App. A table)
-
-
-def rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis · angle) of a rotation matrix."""
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    angle = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * w
-    if math.pi - angle < 1e-6:  # near π: axis from the symmetric part
-        M = (R + np.eye(3)) / 2
-        axis = M[int(np.argmax(np.diag(M)))]
-        return axis / np.linalg.norm(axis) * angle
-    return w * (angle / (2 * math.sin(angle)))
-
-
-def exp_rot(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = np.asarray(v) / angle
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
-def pose_error(T_target: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """6-D error ``[p* − p, log(R* Rᵀ)]`` (base frame)."""
-    return np.r_[T_target[:3, 3] - T[:3, 3], rotvec(T_target[:3, :3] @ T[:3, :3].T)]
+SEARCH_SECONDS = 5.5  # s the contact search may take before the release
+SEARCH_DESCENT = 0.012  # m/s of descent on the estimated axis
+SEARCH_PITCH = 0.0004  # m between turns of the search spiral (≈ the radial clearance of the peg fits)
+SEARCH_SPEED = 0.02  # m/s along the spiral (faster drags the object out of the grasp: seen at 0.04)
+SEARCH_RADIUS = 0.006  # m, the spiral's largest radius (3σ of a 2 mm estimate)
+SEARCH_INSIDE = 0.0012  # m below the fixture's face at which the object counts as in the fit
+SEARCH_PRESS = 0.0006  # m the flange is commanded below the blocked object while it sweeps (a light press)
 
 
 def solve_ik(backend: SimBackend, T_target: np.ndarray, q0: np.ndarray, iters: int = 40,
@@ -92,12 +71,6 @@ def min_jerk(tau: np.ndarray) -> np.ndarray:
     """Minimum-jerk time scaling ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵`` on τ ∈ [0, 1]."""
     tau = np.clip(tau, 0.0, 1.0)
     return tau**3 * (10 - 15 * tau + 6 * tau**2)
-
-
-def interpolate_pose(A: np.ndarray, B: np.ndarray, s: float) -> np.ndarray:
-    """Pose at fraction `s` from A to B (position lerp, rotation slerp)."""
-    R = A[:3, :3] @ exp_rot(s * rotvec(A[:3, :3].T @ B[:3, :3]))
-    return transform(R, A[:3, 3] + s * (B[:3, 3] - A[:3, 3]))
 
 
 def min_jerk_waypoints(A: np.ndarray, B: np.ndarray, n: int = N_WAYPOINTS) -> list[np.ndarray]:
@@ -142,12 +115,19 @@ class Expert:
     """Privileged scripted expert for one episode (see module docstring)."""
 
     def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
-                 in_hand_aware: bool = True):
+                 in_hand_aware: bool = True, fixture_offset: tuple[float, float] = (0.0, 0.0),
+                 search: bool = False):
         """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
-        offset): what a policy without touch would do if it only knew where the object should be."""
+        offset): what a policy without touch would do if it only knew where the object should be.
+        `fixture_offset` (m, base x and y) is the error of the expert's estimate of the fixture's position
+        (0: the true pose); insertion plans and servos act on the estimate (`fixture_pose`)."""
+        self.fixture_offset = np.asarray(fixture_offset, dtype=float)
+        if self.fixture_offset.shape != (2,) or not np.isfinite(self.fixture_offset).all():
+            raise ValueError(f"fixture_offset must be two finite numbers (m), got {fixture_offset!r}")
         self.b, self.spec, self.v = backend, spec, spec.variant
         self.hz = control_hz
         self.in_hand_aware = in_hand_aware
+        self.search = bool(search)  # insert by contact search around the estimate (`_contact_search`)
         self.T_cmd = backend.flange_pose()
         self.opening = 0.0
         self.failure: str | None = None
@@ -162,6 +142,14 @@ class Expert:
         if not self.in_hand_aware:
             return grasp_transform(self.v, (0.0, 0.0, 0.0))
         return inv(self.b.flange_pose()) @ self.b.object_pose(self.v.held.name)
+
+    def fixture_pose(self) -> np.ndarray:
+        """The expert's estimate of ``T_base_fixture``: the true pose moved by `fixture_offset`."""
+        T = self.b.object_pose(self.v.fixture.name)
+        if self.fixture_offset.any():
+            T = T.copy()
+            T[:2, 3] += self.fixture_offset
+        return T
 
     def _segment(self, T_goal: np.ndarray, seconds: float, phase: str) -> Iterator[tuple[np.ndarray, float]]:
         self.phase = phase
@@ -186,7 +174,7 @@ class Expert:
 
     def obj_goal(self, height: float, offset_xy=(0.0, 0.0)) -> np.ndarray:
         """Desired held-object pose: upright on the fit's axis, `height` above the fixture origin."""
-        T_fix = self.b.object_pose(self.v.fixture.name)
+        T_fix = self.fixture_pose()
         T_obj = self.b.object_pose(self.v.held.name)
         R = T_fix[:3, :3] @ self.aligned_yaw(T_obj, T_fix)
         p = T_fix[:3, 3] + T_fix[:3, :3] @ np.array([offset_xy[0], offset_xy[1], height])
@@ -197,7 +185,7 @@ class Expert:
 
     def _safe_via(self, T_goal: np.ndarray) -> np.ndarray | None:
         """A via pose at a safe height when the straight path would sweep the object into the fixture."""
-        T_fix = self.b.object_pose(self.v.fixture.name)
+        T_fix = self.fixture_pose()
         top = T_fix[2, 3] + fixture_top_margin(self.v) + 0.02
         T_fo = self.T_flange_obj()
         for s in np.linspace(0, 1, 12):
@@ -229,11 +217,15 @@ class Expert:
         # insertion: descend along the axis, servoing the object's true position onto the axis
         self.phase = "insert"
         target_depth = -(v.insert_depth + 0.003)
+        if self.search:
+            yield from self._contact_search(target_depth)
+            yield from self._release_and_retreat()
+            return
         z_cmd, correction = 0.003, np.zeros(2)
         best, stall, spiral = 0.003, 0, 0
         speed = 0.012 / self.hz
         for _ in range(self.steps(2.5)):
-            T_fix = self.b.object_pose(v.fixture.name)
+            T_fix = self.fixture_pose()
             rel = inv(T_fix) @ self.b.object_pose(v.held.name)
             z_obj, err = rel[2, 3], -rel[:2, 3]
             if z_obj <= target_depth + 0.0005:
@@ -253,11 +245,55 @@ class Expert:
             z_cmd = max(min(z_cmd - speed, z_obj - 0.0005), z_obj - 0.003, target_depth)
             self.T_cmd = self.flange_for(self.obj_goal(z_cmd, offset))
             yield self.T_cmd, self.opening
-        self.opening = min(v.grip_width + 0.012, kin.GRIPPER_MAX_OPENING)
+        yield from self._release_and_retreat()
+
+    def _release_and_retreat(self) -> Iterator[tuple[np.ndarray, float]]:
+        self.opening = min(self.v.grip_width + 0.012, kin.GRIPPER_MAX_OPENING)
         yield from self._hold(0.3, "release")
         up = self.T_cmd.copy()
         up[2, 3] += 0.04
         yield from self._segment(up, 0.4, "retreat")
+
+    def _contact_search(self, target_depth: float) -> Iterator[tuple[np.ndarray, float]]:
+        """Find the fit by contact from an inexact estimate (`fixture_offset`): descend on the estimated axis;
+        while the fixture's face blocks the object (touch: the object stops sinking although commanded lower),
+        press lightly and sweep an outward spiral around the estimate; once the object sinks below the face it
+        is in the fit: stop correcting sideways (the walls guide it) and push it home.
+
+        Lateral information comes from the estimate alone; the vertical test (height of the object's tip above
+        the fixture's face) is what touch and proprioception reveal at contact."""
+        v = self.v
+        z_cmd, theta = 0.003, 0.0
+        speed = SEARCH_DESCENT / self.hz
+        inside = False
+        hold_xy = np.zeros(2)
+        T_fo = self.T_flange_obj()  # the grasp as touch measured it before contact: not chased while sliding
+
+        def flange_at(T_obj_goal: np.ndarray) -> np.ndarray:
+            return T_obj_goal @ inv(T_fo)
+        for _ in range(self.steps(SEARCH_SECONDS)):
+            T_true = self.b.object_pose(v.fixture.name)
+            z_obj = float((inv(T_true) @ self.b.object_pose(v.held.name))[2, 3])  # tip height above the face
+            if z_obj <= target_depth + 0.0005:
+                break
+            rel = inv(self.fixture_pose()) @ self.b.object_pose(v.held.name)
+            if not inside and z_obj < -SEARCH_INSIDE:
+                inside, hold_xy = True, rel[:2, 3].copy()
+                self.phase = "insert"
+            if inside:  # in the fit: centre on where the object entered and let the walls guide it
+                offset = hold_xy
+            else:
+                blocked = z_obj > -SEARCH_INSIDE and z_cmd < z_obj - 0.5 * SEARCH_PRESS
+                if blocked:  # on the face: advance along an Archimedean spiral r = pitch θ / 2π
+                    self.phase = "search"
+                    r = SEARCH_PITCH * theta / (2 * math.pi)
+                    theta += SEARCH_SPEED / self.hz / max(r, SEARCH_PITCH)
+                r = min(SEARCH_PITCH * theta / (2 * math.pi), SEARCH_RADIUS)
+                offset = r * np.array([math.cos(theta), math.sin(theta)])
+            press = SEARCH_PRESS if not inside else 0.002
+            z_cmd = max(min(z_cmd - speed, z_obj - 0.0002), z_obj - press, target_depth)
+            self.T_cmd = flange_at(self.obj_goal(z_cmd, offset))
+            yield self.T_cmd, self.opening
 
     def vertex_in_flange(self) -> np.ndarray:
         """The cube vertex used for support, in the flange frame (the one at flange −x +y +z)."""

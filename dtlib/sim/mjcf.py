@@ -1,4 +1,4 @@
-"""MJCF generation for the MuJoCo digital twin (§4.1, App. A; DESIGN §4, §9).
+"""MJCF generation for the MuJoCo digital twin (§4.1, App. A; docs/ARCHITECTURE.md §4, §9).
 
 Everything here is derived from `dtlib.core.kinematics` and `dtlib.core.camera` — no hand-copied numbers:
 
@@ -14,15 +14,15 @@ Everything here is derived from `dtlib.core.kinematics` and `dtlib.core.camera` 
 - One orthographic depth camera per pad (``tac_<side>``) sits `TACTILE_CAM_BACK` behind the gel
   surface looking out along the sensor normal; rendering it with only the scene/object geom groups
   visible gives the object's depth into the gel (a rangefinder would skip the pad's own body's geoms,
-  DESIGN §9; a depth render with groups avoids the issue altogether).
+  docs/ARCHITECTURE.md §9; a depth render with groups avoids the issue altogether).
 - ``tpv`` and ``wrist`` cameras use the paper's K scaled to the preset resolution through MuJoCo's
   ``focalpixel``/``principal``/``sensorsize``/``resolution`` attributes (tested against
-  `Camera.project`). Rendering is made cheap (DESIGN §8): no multisampling, no shadow map, no
+  `Camera.project`). Rendering is made cheap (docs/ARCHITECTURE.md §8): no multisampling, no shadow map, no
   reflections, and coarse tessellation where it is invisible (``numstacks="2" numquads="1"``; the
   table plane drawn as one grid cell); curved sides keep ``numslices="40"`` so a 6 mm peg's facets
   stay within 0.02 mm of the true surface in the indentation maps. On llvmpipe this takes a TPV render
   from ≈ 5 ms to ≈ 0.35 ms.
-- Grasp creep (DESIGN §9): ``cone="elliptic"``, ``impratio`` and ``noslip_iterations`` from the
+- Grasp creep (docs/ARCHITECTURE.md §9): ``cone="elliptic"``, ``impratio`` and ``noslip_iterations`` from the
   options (`MjcfOptions`).
 
 Geom groups: 0 static scene, 1 robot, 2 task objects, 5 visual-only TPV occluder. Task objects come
@@ -54,7 +54,7 @@ class MjcfOptions:
 
     timestep: float = 1 / 240  # s, MuJoCo timestep (finer than the paper's 1/60 ÷ 2 for tight contact)
     impratio: float = 10.0  # frictional-to-normal impedance ratio (elliptic cones, anti-creep)
-    noslip_iterations: int = 4  # noslip solver passes (DESIGN §9: removes most grasp creep)
+    noslip_iterations: int = 4  # noslip solver passes (docs/ARCHITECTURE.md §9: removes most grasp creep)
     iterations: int = 30  # main solver iterations
     arm_kp: float = 4000.0  # N m / rad, joint position gain of the arm actuators
     arm_damping: float = 50.0  # N m s / rad, joint damping of the arm

@@ -28,13 +28,13 @@ new contact. Values are rounded to 1 µm (far below the gel's resolution), which
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
 
 from dtlib.core import egl
 from dtlib.core import kinematics as kin
+from dtlib.core.se3 import mat_to_quat, pose7, rot_z, transform
 from dtlib.sim import mjcf
 from dtlib.sim.tasks import (
     TOOL_DOWN,
@@ -44,17 +44,11 @@ from dtlib.sim.tasks import (
     grasp_transform,
     observe_twin,
     occluder_pose,
-    rot_z,
-    transform,
 )
 
 egl.preload()  # before any GL context: see dtlib.core.egl
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object, before the first observation
-
-
-def _pose7(T: np.ndarray) -> np.ndarray:
-    return np.r_[T[:3, 3], mjcf.mat_to_quat(T[:3, :3])]
 
 
 class FrameRenderer:
@@ -229,11 +223,11 @@ class MujocoBackend:
         e, d = self._e, self._e["data"]
         b = e["bodies"][name]
         if b["free"]:
-            d.qpos[b["qpos"]:b["qpos"] + 7] = _pose7(T)
+            d.qpos[b["qpos"]:b["qpos"] + 7] = pose7(T, dtype=float)
             d.qvel[b["dof"]:b["dof"] + 6] = 0.0
         else:
             d.mocap_pos[b["mocap"]] = T[:3, 3]
-            d.mocap_quat[b["mocap"]] = mjcf.mat_to_quat(T[:3, :3])
+            d.mocap_quat[b["mocap"]] = mat_to_quat(T[:3, :3])
 
     def joint_pos(self) -> np.ndarray:
         return self._e["data"].qpos[:6].copy()
@@ -400,9 +394,3 @@ def twin_vs_dh(n: int = 200, seed: int = 0) -> dict[str, float]:
             worst_p = max(worst_p, float(np.abs(data.site_xpos[sid] - ref[:3, 3]).max()))
             worst_r = max(worst_r, float(np.abs(data.site_xmat[sid].reshape(3, 3) - ref[:3, :3]).max()))
     return {"max_position_error_m": worst_p, "max_rotation_error": worst_r}
-
-
-def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Rotation angle (rad) of ``R1ᵀ R2``."""
-    c = (np.trace(R1.T @ R2) - 1) / 2
-    return float(math.acos(np.clip(c, -1.0, 1.0)))

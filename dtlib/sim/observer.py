@@ -58,16 +58,18 @@ def tactile_renderer(hw: tuple[int, int]) -> TactileRenderer:
 
 def tactile_rgb(depth_mm: np.ndarray, shear_mm: np.ndarray, noise: tuple | None = None,
                 seed: int = 0) -> np.ndarray:
-    """Tactile RGB (T, 2, h, w, 3) of a whole sequence of (T, 2, h, w) maps, as the observer renders it step by
-    step: markers on; `noise` (one `SensorNoise` per finger, the "real" twin) with one generator per finger
-    seeded by ``(seed, finger)`` and the drift continuing through the sequence."""
+    """Tactile RGB (T, K, h, w, 3) of a whole sequence of (T, K, h, w) maps (K fingers, 2 on the robot), as the
+    observer renders it step by step: markers on; `noise` (one `SensorNoise` per finger, the "real" twin) with
+    one generator per finger seeded by ``(seed, finger)`` and the drift continuing through the sequence."""
     depth_mm, shear_mm = np.asarray(depth_mm), np.asarray(shear_mm)
-    if depth_mm.ndim != 4 or depth_mm.shape[1] != 2 or shear_mm.shape != depth_mm.shape + (2,):
-        raise ValueError(f"depth_mm must be (T, 2, h, w) and shear_mm (T, 2, h, w, 2), got {depth_mm.shape} "
+    if depth_mm.ndim != 4 or shear_mm.shape != depth_mm.shape + (2,):
+        raise ValueError(f"depth_mm must be (T, K, h, w) and shear_mm (T, K, h, w, 2), got {depth_mm.shape} "
                          f"and {shear_mm.shape}")
+    if noise is not None and len(noise) != depth_mm.shape[1]:
+        raise ValueError(f"noise must hold one SensorNoise per finger ({depth_mm.shape[1]}), got {len(noise)}")
     renderer = tactile_renderer(depth_mm.shape[-2:])
     out = np.empty(depth_mm.shape + (3,), dtype=np.uint8)
-    for k in range(2):
+    for k in range(depth_mm.shape[1]):
         rng = None if noise is None else np.random.default_rng([int(seed), k])
         out[:, k], _ = renderer.render_frames(depth_mm[:, k], shear_mm[:, k], markers=True,
                                               noise=None if noise is None else noise[k], rng=rng)

@@ -1,4 +1,4 @@
-"""The PyBullet twin — the "real robot" of this reproduction (DESIGN §4; §4.1, App. A).
+"""The PyBullet twin — the "real robot" of this reproduction (docs/ARCHITECTURE.md §4; §4.1, App. A).
 
 The paper trains on 80 % simulated and 20 % real demonstrations. We have no robot, so a second,
 independent engine plays "real": another contact solver (Bullet's sequential-impulse LCP instead of
@@ -12,7 +12,7 @@ Physics: DIRECT mode only; timestep `pybullet_dt` (default 1/240 s, 8 steps per 
 as the MuJoCo twin); arm joints position-controlled towards targets interpolated linearly over the
 substeps; fingers position-controlled with the MuJoCo twin's force limit (the grip force) and geared
 together (a ``JOINT_GEAR`` constraint: without it both force-limited fingers are neutral in the closing
-direction and the held object drifts sideways with the arm's accelerations). Grasps follow DESIGN §9:
+direction and the held object drifts sideways with the arm's accelerations). Grasps follow docs/ARCHITECTURE.md §9:
 high lateral friction (the episode's pad friction, ≥ 1) and ``frictionAnchor`` on the finger and pad
 links, plus torsional (spinning) friction — a peg's line contact on a pad otherwise holds no torque
 and a 1 N push swings it about the closing axis. URDF cylinders are loaded as true cylinders
@@ -40,7 +40,6 @@ is the MuJoCo twin's kinematic stick model (`shear_field`).
 from __future__ import annotations
 
 import atexit
-import math
 import shutil
 import tempfile
 from pathlib import Path
@@ -49,18 +48,16 @@ import numpy as np
 
 from dtlib.core import kinematics as kin
 from dtlib.core.camera import Camera, tpv_camera, wrist_camera
+from dtlib.core.se3 import inv, mat_to_quat_xyzw, quat_xyzw_to_mat, rot_z, transform
 from dtlib.sim import urdf
-from dtlib.sim.mjcf import GEL_RECESS, TACTILE_CAM_BACK, mat_to_quat
+from dtlib.sim.mjcf import GEL_RECESS, TACTILE_CAM_BACK
 from dtlib.sim.tasks import (
     TOOL_DOWN,
     EpisodeSpec,
     fixture_transform,
     grasp_transform,
-    inv,
     observe_twin,
     occluder_pose,
-    rot_z,
-    transform,
 )
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object (as the MuJoCo twin)
@@ -80,16 +77,6 @@ def real_sensor_noise() -> tuple:
     from dtlib.tactile import SensorNoise
 
     return tuple(SensorNoise(wear_seed=k) for k in range(len(kin.SENSOR_SIDES)))
-
-
-def _quat_xyzw(R: np.ndarray) -> list[float]:
-    w, x, y, z = mat_to_quat(R)
-    return [float(x), float(y), float(z), float(w)]
-
-
-def _T(pos, quat_xyzw) -> np.ndarray:
-    x, y, z, w = quat_xyzw
-    return transform(urdf.quat_to_mat((w, x, y, z)), pos)
 
 
 def projection_matrix(K: np.ndarray, width: int, height: int, near: float = ZNEAR, far: float = ZFAR) -> list[float]:
@@ -172,7 +159,8 @@ class PybulletBackend:
 
     def _load(self, client: int, key: str, text: str, T: np.ndarray, fixed: bool) -> int:
         p = self._p
-        return p.loadURDF(self._file(key, text), basePosition=T[:3, 3].tolist(), baseOrientation=_quat_xyzw(T[:3, :3]),
+        return p.loadURDF(self._file(key, text), basePosition=T[:3, 3].tolist(),
+                          baseOrientation=mat_to_quat_xyzw(T[:3, :3]).tolist(),
                           useFixedBase=fixed, flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER,
                           physicsClientId=client)
 
@@ -250,8 +238,8 @@ class PybulletBackend:
 
     def _place(self, name: str, T_obj: np.ndarray) -> None:
         T = T_obj @ self.com[name]
-        self._p.resetBasePositionAndOrientation(self.bodies[name], T[:3, 3].tolist(), _quat_xyzw(T[:3, :3]),
-                                                physicsClientId=self._sim)
+        self._p.resetBasePositionAndOrientation(self.bodies[name], T[:3, 3].tolist(),
+                                                mat_to_quat_xyzw(T[:3, :3]).tolist(), physicsClientId=self._sim)
         self._p.resetBaseVelocity(self.bodies[name], [0, 0, 0], [0, 0, 0], physicsClientId=self._sim)
 
     def _drive(self, q: np.ndarray, opening: float, qd: np.ndarray | None = None) -> None:
@@ -267,7 +255,7 @@ class PybulletBackend:
     def link_pose(self, link: int) -> np.ndarray:
         """``T_base_link`` of a robot link's URDF frame."""
         s = self._p.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self._sim)
-        return _T(s[4], s[5])
+        return transform(quat_xyzw_to_mat(s[5]), s[4])
 
     def joint_pos(self) -> np.ndarray:
         states = self._p.getJointStates(self.robot, self.arm, physicsClientId=self._sim)
@@ -299,7 +287,7 @@ class PybulletBackend:
         if name not in self.bodies:
             raise ValueError(f"object must be one of {sorted(self.bodies)}, got {name!r}")
         pos, orn = self._p.getBasePositionAndOrientation(self.bodies[name], physicsClientId=self._sim)
-        return _T(pos, orn) @ inv(self.com[name])
+        return transform(quat_xyzw_to_mat(orn), pos) @ inv(self.com[name])
 
     def pad_forces(self) -> np.ndarray:
         """Normal force (N) on each gel pad from anything it touches, (2,)."""
@@ -407,8 +395,3 @@ class PybulletBackend:
             except Exception:  # noqa: BLE001 — already disconnected
                 pass
         shutil.rmtree(self._dir, ignore_errors=True)
-
-
-def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Rotation angle (rad) of ``R1ᵀ R2``."""
-    return float(math.acos(np.clip((np.trace(R1.T @ R2) - 1) / 2, -1.0, 1.0)))

@@ -36,6 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from dtlib.core import kinematics as kin
+from dtlib.core.se3 import inv, quat_z, rot_x, rot_y, rot_z, transform
 
 TASKS = ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization")
 FIXTURE_CENTRE = (0.45, -0.33)  # m, nominal fixture position on the table (inside the TPV image)
@@ -116,10 +117,6 @@ class EpisodeSpec:
 # geometry
 
 
-def _quat_z(angle: float) -> tuple[float, float, float, float]:
-    return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
-
-
 def box_inertia(mass: float, half: tuple[float, float, float]) -> tuple[float, float, float]:
     """Principal moments of a solid box of half extents `half`."""
     x, y, z = (2 * h for h in half)
@@ -136,7 +133,7 @@ def ring_shapes(inner: float, outer: float, z0: float, z1: float, n: int, rgba=G
         a = phase + 2 * math.pi * k / n
         r = inner + half_r
         shapes.append(Shape("box", (half_r, half_t, (z1 - z0) / 2), (r * math.cos(a), r * math.sin(a), (z0 + z1) / 2),
-                            _quat_z(a), rgba))
+                            quat_z(a), rgba))
     return tuple(shapes)
 
 
@@ -246,37 +243,8 @@ def check_task(task: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------
-# rigid-transform helpers (numpy, 4×4)
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=float)
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
-
-
-def transform(R: np.ndarray | None = None, p=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Homogeneous 4×4 from a rotation and a translation."""
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    T[:3, 3] = p
-    return T
-
-
-def inv(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform."""
-    R, p = T[:3, :3], T[:3, 3]
-    return transform(R.T, -R.T @ p)
+# poses (the rigid-transform helpers are `dtlib.core.se3`'s; the names imported from it stay importable
+# from here, as dtlib.sim.rollout and dtlib.eval.closed_loop take `inv` from this module)
 
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # flange rotation with the tool axis pointing down (base −z)

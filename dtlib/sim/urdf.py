@@ -1,4 +1,4 @@
-"""URDF generation for the PyBullet twin (the "real robot" of DESIGN §4; §4.1, App. A).
+"""URDF generation for the PyBullet twin (the "real robot" of docs/ARCHITECTURE.md §4; §4.1, App. A).
 
 Like `dtlib.sim.mjcf` for MuJoCo, everything is derived from `dtlib.core.kinematics` and the engine-agnostic
 `dtlib.sim.tasks` objects — no hand-copied numbers:
@@ -28,6 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from dtlib.core import kinematics as kin
+from dtlib.core.se3 import mat_to_rpy, quat_to_mat, transform
 from dtlib.sim.mjcf import FINGER_THICKNESS, GEL_RECESS, PAD_HALF, _dh
 
 ARM_RADII = (0.05, 0.045, 0.04, 0.035, 0.035, 0.032)  # m, visual radius of each arm link (as the MJCF)
@@ -40,36 +41,8 @@ def _f(v: Sequence[float] | np.ndarray) -> str:
     return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
 
 
-def mat_to_rpy(R: np.ndarray) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z: ``R = Rz(y) Ry(p) Rx(r)``) of a rotation matrix."""
-    R = np.asarray(R, dtype=float)
-    sp = -R[2, 0]
-    if abs(sp) < 1 - 1e-12:
-        return np.array([math.atan2(R[2, 1], R[2, 2]), math.asin(sp), math.atan2(R[1, 0], R[0, 0])])
-    # gimbal lock: pitch ±90°, put everything into yaw
-    return np.array([0.0, math.copysign(math.pi / 2, sp), math.atan2(-R[0, 1], R[1, 1])])
-
-
-def quat_to_mat(q_wxyz: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(c) for c in q_wxyz)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _origin(T: np.ndarray) -> str:
     return f'<origin xyz="{_f(T[:3, 3])}" rpy="{_f(mat_to_rpy(T[:3, :3]))}"/>'
-
-
-def _pose(pos=(0.0, 0.0, 0.0), R: np.ndarray | None = None) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = pos
-    if R is not None:
-        T[:3, :3] = R
-    return T
 
 
 def _inertial(mass: float, com=(0.0, 0.0, 0.0), inertia=(1e-4, 1e-4, 1e-4)) -> str:
@@ -117,7 +90,7 @@ def _capsule_visual(child_pos: np.ndarray, radius: float) -> str:
     x = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
     x /= np.linalg.norm(x)
     R = np.stack([x, np.cross(z, x), z], 1)
-    return _visual("cylinder", (radius, length / 2), _pose(child_pos / 2, R), (0.85, 0.86, 0.88, 1.0))
+    return _visual("cylinder", (radius, length / 2), transform(R, child_pos / 2), (0.85, 0.86, 0.88, 1.0))
 
 
 def robot_urdf() -> str:
@@ -138,23 +111,24 @@ def robot_urdf() -> str:
     parts.append(_joint("flange", "fixed", "link5", "flange", fixed[5]))
     palm_z = kin.GRIPPER_PALM_LENGTH
     tip_z = kin.GRIPPER_PALM_LENGTH + kin.GRIPPER_FINGER_LENGTH
-    palm = _visual("box", (0.03, 0.05, palm_z / 2), _pose((0, 0, palm_z / 2)), (0.3, 0.3, 0.33, 1.0))
-    palm += _collision("box", (0.03, 0.05, palm_z / 2), _pose((0, 0, palm_z / 2)))
+    palm = _visual("box", (0.03, 0.05, palm_z / 2), transform(None, (0, 0, palm_z / 2)), (0.3, 0.3, 0.33, 1.0))
+    palm += _collision("box", (0.03, 0.05, palm_z / 2), transform(None, (0, 0, palm_z / 2)))
     parts.append(_link("palm", palm, mass=0.3, com=(0, 0, palm_z / 2), inertia=(3e-4, 3e-4, 3e-4)))
     parts.append(_joint("palm", "fixed", "flange", "palm", np.eye(4)))
     th, pad_x, pad_z = kin.GEL_THICKNESS, PAD_HALF[0], PAD_HALF[1]
     fin_half_z = (tip_z - palm_z) / 2
     for side, sign in (("left", 1.0), ("right", -1.0)):
         fin_pos = (0.0, sign * (th + FINGER_THICKNESS / 2), palm_z + fin_half_z)
-        finger = _visual("box", (0.012, FINGER_THICKNESS / 2, fin_half_z), _pose(fin_pos), (0.2, 0.2, 0.22, 1.0))
-        finger += _collision("box", (0.012, FINGER_THICKNESS / 2, fin_half_z), _pose(fin_pos))
-        finger += _visual("box", (pad_x, th / 2, pad_z), _pose((0, sign * th / 2, kin.SENSOR_Z)),
+        T_fin = transform(None, fin_pos)
+        finger = _visual("box", (0.012, FINGER_THICKNESS / 2, fin_half_z), T_fin, (0.2, 0.2, 0.22, 1.0))
+        finger += _collision("box", (0.012, FINGER_THICKNESS / 2, fin_half_z), T_fin)
+        finger += _visual("box", (pad_x, th / 2, pad_z), transform(None, (0, sign * th / 2, kin.SENSOR_Z)),
                           (0.75, 0.78, 0.8, 1.0))
         parts.append(_link(f"finger_{side}", finger, mass=0.05, com=fin_pos, inertia=(2e-5, 2e-5, 2e-5)))
         parts.append(_joint(f"finger_{side}", "prismatic", "palm", f"finger_{side}", np.eye(4), axis=(0, sign, 0),
                             lower=0.0, upper=kin.GRIPPER_MAX_OPENING / 2, effort=10.0))
         col_pos = (0.0, sign * (GEL_RECESS + (th - GEL_RECESS) / 2), kin.SENSOR_Z)
-        pad = _collision("box", (pad_x, (th - GEL_RECESS) / 2, pad_z), _pose(col_pos))
+        pad = _collision("box", (pad_x, (th - GEL_RECESS) / 2, pad_z), transform(None, col_pos))
         parts.append(_link(f"pad_{side}", pad, mass=0.005, com=col_pos, inertia=(1e-6, 1e-6, 1e-6)))
         parts.append(_joint(f"pad_{side}", "fixed", f"finger_{side}", f"pad_{side}", np.eye(4)))
         parts.append(_link(f"gel_{side}", mass=0.001, inertia=(1e-8, 1e-8, 1e-8)))
@@ -167,7 +141,7 @@ def object_urdf(obj) -> str:
     """A `dtlib.sim.tasks.ObjectSpec` as a one-link URDF (its primitives as visuals and collisions)."""
     body = ""
     for s in obj.shapes:
-        T = _pose(s.pos, quat_to_mat(s.quat))
+        T = transform(quat_to_mat(s.quat), s.pos)
         body += _visual(s.kind, s.size, T, s.rgba)
         if s.collide:
             body += _collision(s.kind, s.size, T)
@@ -178,6 +152,6 @@ def object_urdf(obj) -> str:
 
 def box_urdf(name: str, half: Sequence[float], rgba, collide: bool = True, pos=(0.0, 0.0, 0.0)) -> str:
     """A static box (the table, the TPV occluder)."""
-    T = _pose(pos)
+    T = transform(None, pos)
     body = _visual("box", half, T, rgba) + (_collision("box", half, T) if collide else "")
     return f'<?xml version="1.0"?>\n<robot name="{name}">{_link(name, body, mass=0.0)}</robot>'

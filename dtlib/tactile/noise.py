@@ -1,4 +1,4 @@
-"""Sensor realism knobs for the "real" twin (DESIGN §4: the PyBullet twin plays the real robot).
+"""Sensor realism knobs for the "real" twin (docs/ARCHITECTURE.md §4: the PyBullet twin plays the real robot).
 
 A real GelSight differs from its calibration in ways that no optical model of the gel captures:
 

@@ -1,9 +1,10 @@
 """A short HSA-only training run and its figures (notebook 04; §3.1.1, App. C.2–C.4).
 
-`load_frames` samples control steps of the preset's dataset (`dtlib.data.generate.ensure_dataset`) with
-their sensor boxes; when the dataset generator is not available it builds a CLEARLY LABELLED
-synthetic stand-in from `dtlib.core.kinematics` / `dtlib.core.camera` (gel pads painted into blank camera
-images with the colour their tactile image shows), and `ProbeFrames.source` says which one it is.
+`load_frames` samples control steps of the preset's dataset (`dtlib.data.generate.ensure_dataset`, which
+builds it when missing) with their sensor boxes. `synthetic_frames`, asked for by name only (the tests use
+it), is a CLEARLY LABELLED synthetic stand-in from `dtlib.core.kinematics` / `dtlib.core.camera` (gel pads
+painted into blank camera images with the colour their tactile image shows); `ProbeFrames.source` says
+which one a set of frames is.
 `train_hsa` optimises only L_HSA (App. C.4) of an `ACTPolicy` over frozen, precomputed encoder
 features; `similarity_maps` gives the cosine similarity between a sensor's tapped tactile token and
 every tapped image token (what HSA pulls together), and `hit_rate` the fraction of visible sensors
@@ -122,14 +123,11 @@ def synthetic_frames(preset, n: int, seed: int = 0) -> ProbeFrames:
 
 
 def load_frames(preset, n: int = 64, seed: int = 0) -> ProbeFrames:
-    """Dataset frames of `preset` (generated if missing), or the synthetic stand-in if no generator exists."""
-    try:
-        from dtlib.data.episode import list_episodes
-        from dtlib.data.generate import ensure_dataset
+    """Dataset frames of `preset` (the dataset is generated if missing)."""
+    from dtlib.data.episode import list_episodes
+    from dtlib.data.generate import ensure_dataset
 
-        folder = ensure_dataset(preset.name)
-    except ImportError:  # the simulator / expert has not landed yet
-        return synthetic_frames(preset, n, seed)
+    folder = ensure_dataset(preset.name)
     return dataset_frames(list_episodes(folder), n, seed)
 
 

@@ -1,4 +1,4 @@
-"""Interactive 3-D scene inspection in viser (DESIGN §2, notebook 09).
+"""Interactive 3-D scene inspection in viser (docs/ARCHITECTURE.md §2, notebook 09).
 
 `start_viewer(episode, port=...) -> ViewerHandle` serves one episode: the MuJoCo scene (robot,
 table, task objects), the TPV and wrist camera frusta with their frames and the projected sensor
@@ -8,8 +8,8 @@ with a timeline. `screenshot(url, path)` photographs it through headless Chromiu
 `python -m dtlib view [--episode FILE | --task T --seed S | --synthetic] [--port P] [--host H]`.
 
 Modules: `mjscene` (generic MjModel → viser geoms), `chunks` (Δ-pose chunks → paths), `app`
-(server, layers, GUI), `browser` (screenshots), `standin` (a model and a synthetic episode for
-when the simulator's are not available), `cli`.
+(server, layers, GUI), `browser` (screenshots), `standin` (a physics-free synthetic episode, and a model
+for episodes the simulator has none of), `cli`.
 """
 
 from dtlib.viewer.app import (

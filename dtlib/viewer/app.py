@@ -36,8 +36,9 @@ import numpy as np
 
 from dtlib.core import kinematics as kin
 from dtlib.core.camera import tpv_camera, wrist_camera
-from dtlib.viewer.chunks import TDAChunks, integrate_chunk, polyline_segments, pose_to_matrix
-from dtlib.viewer.mjscene import MujocoLayer, mat_to_wxyz
+from dtlib.core.se3 import mat_to_quat, pose7_to_matrix
+from dtlib.viewer.chunks import TDAChunks, integrate_chunk, polyline_segments
+from dtlib.viewer.mjscene import MujocoLayer
 from dtlib.viewer.standin import scene_model_for
 
 SIDE_RGB = {"left": (255, 140, 0), "right": (150, 60, 200)}  # sensor-box colours per side
@@ -124,7 +125,7 @@ def draw_boxes(image: np.ndarray, boxes: np.ndarray, scale: int = 1, width: int 
 
 
 def _pose_kwargs(T: np.ndarray) -> dict[str, np.ndarray]:
-    return {"position": np.asarray(T[:3, 3], dtype=float), "wxyz": mat_to_wxyz(T[:3, :3])}
+    return {"position": np.asarray(T[:3, 3], dtype=float), "wxyz": mat_to_quat(T[:3, :3])}
 
 
 @dataclass
@@ -288,11 +289,11 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
             scene_model.set_state(a["obs/joint_pos"][t], opening, a["privileged/object_pose"][t])
             mj.update(scene_model.data)
             mj.set_visible(on("scene"))
-            T_ee = pose_to_matrix(ee[t])
-            nodes["flange"].position, nodes["flange"].wxyz = T_ee[:3, 3], mat_to_wxyz(T_ee[:3, :3])
+            T_ee = pose7_to_matrix(ee[t])
+            nodes["flange"].position, nodes["flange"].wxyz = T_ee[:3, 3], mat_to_quat(T_ee[:3, :3])
             wrist = wrist_camera(T_ee, int(W), int(H))
             nodes["wrist"].position = wrist.T_base_cam[:3, 3]
-            nodes["wrist"].wxyz = mat_to_wxyz(wrist.T_base_cam[:3, :3])
+            nodes["wrist"].wxyz = mat_to_quat(wrist.T_base_cam[:3, :3])
             boxes = on("sensor boxes")
             tpv_img = draw_boxes(a["obs/tpv_rgb"][t], a["obs/box_tpv"][t] if boxes else np.zeros((2, 5)), scale)
             wrist_img = draw_boxes(a["obs/wrist_rgb"][t], a["obs/box_wrist"][t] if boxes else np.zeros((2, 5)), scale)
@@ -303,21 +304,21 @@ def _build(handle: ViewerHandle, scene_model, tda: TDAChunks | None, chunk: int,
                 nodes[cam_node].visible = on("cameras")
             for i, side in enumerate(kin.SENSOR_SIDES):
                 S = a["obs/sensor_pose"][t, i].astype(float)
-                nodes[f"sensor_{side}"].position, nodes[f"sensor_{side}"].wxyz = S[:3, 3], mat_to_wxyz(S[:3, :3])
+                nodes[f"sensor_{side}"].position, nodes[f"sensor_{side}"].wxyz = S[:3, 3], mat_to_quat(S[:3, :3])
                 img = nodes[f"tactile_{side}"]
                 img.image = a["obs/tactile_rgb"][t, i]
                 img.position = S[:3, 3] - TACTILE_SETBACK * S[:3, 2]
-                img.wxyz = mat_to_wxyz(S[:3, :3])
+                img.wxyz = mat_to_quat(S[:3, :3])
                 img.visible = on("tactile")
             for name in ("base_frame", "flange", "sensor_left", "sensor_right"):
                 nodes[name].visible = on("frames")
             H_ = int(gui["chunk"].value)
             path = integrate_chunk(T_ee, a["action"][t : t + H_])
             draw_path("action", tool_points(path), on("action path"))
-            recorded = np.stack([pose_to_matrix(e) for e in ee[t : t + H_ + 1]])
+            recorded = np.stack([pose7_to_matrix(e) for e in ee[t : t + H_ + 1]])
             draw_path("recorded", tool_points(recorded), on("action path"))
             nodes["path_action_end"].position = tool_points(path[-1:])[0]
-            nodes["path_action_end"].wxyz = mat_to_wxyz(path[-1, :3, :3])
+            nodes["path_action_end"].wxyz = mat_to_quat(path[-1, :3, :3])
             nodes["path_action_end"].visible = on("action path")
             readout = [f"step {t} / {T - 1} · t = {t / float(ep.attrs.get('control_hz', 30.0)):.2f} s · "
                        f"gripper {1000 * opening:.1f} mm"]
@@ -377,16 +378,13 @@ def camera_url(url: str, position: tuple[float, float, float], look_at: tuple[fl
 
 
 def demo_episode(preset, task: str = "peg_in_hole", seed: int = 0) -> tuple[tuple[dict, dict], str]:
-    """An episode to show: the expert's rollout when `dtlib.sim.rollout` exists, else the synthetic one.
+    """An episode to show: the MuJoCo expert's rollout of `task`, from the first of seeds `seed` … `seed` + 9
+    on which it succeeds (`dtlib.viewer.standin.synthetic_episode` is the physics-free alternative).
 
-    Returns ``((arrays, attrs), what)`` with `what` saying which of the two it is.
+    Returns ``((arrays, attrs), what)`` with `what` naming the seed.
     """
-    try:
-        from dtlib.sim.rollout import run_expert_episode
-    except ImportError:
-        from dtlib.viewer.standin import synthetic_episode
+    from dtlib.sim.rollout import run_expert_episode
 
-        return synthetic_episode(preset, steps=48, seed=seed, task=task), "synthetic (dtlib.sim.rollout missing)"
     for attempt in range(seed, seed + 10):
         arrays, meta = run_expert_episode(task, attempt, preset, engine="mujoco")
         if arrays is not None:

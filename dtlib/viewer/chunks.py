@@ -1,9 +1,9 @@
 """Action chunks as end-effector paths (§3: the policy emits a chunk of H Δ-pose actions).
 
 An action is ``a = (Δp (3, m), ω (3, rad, rotation vector), g (target opening, m))`` in the robot
-base frame (docs/CONTRACTS.md). Applied to a flange pose ``(R, p)`` it gives
-``p' = p + Δp`` and ``R' = exp([ω]×) · R`` (the rotation is composed on the left: it is expressed in
-the base frame). `integrate_chunk` chains the H actions from the current flange pose and returns
+base frame (docs/CONTRACTS.md). Applied to a flange pose ``(R, p)`` it gives ``p' = p + Δp`` and
+``R' = exp([ω]×) · R`` (`dtlib.core.se3.exp_rot`; the rotation is composed on the left: it is expressed
+in the base frame). `integrate_chunk` chains the H actions from the current flange pose and returns
 the H + 1 poses the path visits; the viewer draws their positions as a polyline.
 
 Think–Dream–Act (§3.2) produces two chunks per step: the *draft* from the first pass and the
@@ -17,34 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def rotvec_to_matrix(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula: rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)``."""
-    omega = np.asarray(omega, dtype=float)
-    theta = np.linalg.norm(omega, axis=-1)[..., None, None]
-    K = np.zeros(omega.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2] = -omega[..., 2], omega[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = omega[..., 2], -omega[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -omega[..., 1], omega[..., 0]
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
-    """``(7,)`` position + unit quaternion wxyz (the episode's `obs/ee_pose`) → ``(4, 4)``."""
-    pose = np.asarray(pose, dtype=float)
-    if pose.shape != (7,) or not np.isfinite(pose).all():
-        raise ValueError(f"pose must be a finite (7,) array x y z qw qx qy qz, got shape {pose.shape}")
-    w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
-    T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
-    T[:3, 3] = pose[:3]
-    return T
+from dtlib.core.se3 import exp_rot
 
 
 def integrate_chunk(T_base_ee: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -57,10 +30,9 @@ def integrate_chunk(T_base_ee: np.ndarray, actions: np.ndarray) -> np.ndarray:
         raise ValueError(f"actions must be a finite (H, 6 or 7) array of Δ-poses, got shape {actions.shape}")
     poses = np.empty((len(actions) + 1, 4, 4))
     poses[0] = T0
-    R = rotvec_to_matrix(actions[:, 3:6])
     for k, a in enumerate(actions):
         poses[k + 1] = np.eye(4)
-        poses[k + 1, :3, :3] = R[k] @ poses[k, :3, :3]
+        poses[k + 1, :3, :3] = exp_rot(a[3:6]) @ poses[k, :3, :3]
         poses[k + 1, :3, 3] = poses[k, :3, 3] + a[:3]
     return poses
 

@@ -14,11 +14,8 @@ def _episode_source(args: argparse.Namespace):
         from dtlib.viewer.standin import synthetic_episode
 
         return synthetic_episode(get_preset(args.preset), steps=args.steps, seed=args.seed or 0)
-    try:
-        from dtlib.sim.rollout import run_expert_episode
-    except ImportError as err:
-        raise SystemExit(f"--task needs dtlib.sim.rollout (the MuJoCo twin, issue 3), which this checkout "
-                         f"lacks ({err}); use --episode FILE or --synthetic") from err
+    from dtlib.sim.rollout import run_expert_episode
+
     arrays, meta = run_expert_episode(args.task, args.seed or 0, get_preset(args.preset), engine="mujoco")
     if arrays is None:
         raise SystemExit(f"the expert failed on {args.task} seed {args.seed}: {meta.get('failure_reason')}")

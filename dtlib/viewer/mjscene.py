@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dtlib.core.se3 import mat_to_quat
+
 # mjtGeom values (mujoco.mjtGeom), spelled out so the primitives need no mujoco import.
 GEOM_PLANE, GEOM_HFIELD, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER, GEOM_BOX, GEOM_MESH = range(8)
 GEOM_NAMES = {GEOM_PLANE: "plane", GEOM_SPHERE: "sphere", GEOM_CAPSULE: "capsule", GEOM_ELLIPSOID: "ellipsoid",
@@ -122,26 +124,6 @@ def geom_rgba(model, geom_id: int) -> np.ndarray:
     return rgba
 
 
-def mat_to_wxyz(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix ``(3, 3)`` (Shepperd's method)."""
-    R = np.asarray(R, dtype=float).reshape(3, 3)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-12))
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q) * (1 if q[0] >= 0 else -1)
-
-
 @dataclass
 class _Geom:
     geom_id: int  # index into the model's geoms
@@ -182,7 +164,7 @@ class MujocoLayer:
         """Pose every geom from `data.geom_xpos` / `geom_xmat` (call `mj_kinematics` first)."""
         for geom in self.geoms:
             geom.handle.position = np.asarray(data.geom_xpos[geom.geom_id], dtype=float)
-            geom.handle.wxyz = mat_to_wxyz(data.geom_xmat[geom.geom_id])
+            geom.handle.wxyz = mat_to_quat(np.reshape(data.geom_xmat[geom.geom_id], (3, 3)))
 
     def set_visible(self, visible: bool) -> None:
         for geom in self.geoms:

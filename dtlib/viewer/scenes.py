@@ -6,8 +6,9 @@ rollout stepped). A step is posed from the episode alone: arm ``qpos[:6] = obs/j
 twin's ``qpos = q`` convention), each finger slide at half of `obs/gripper`, and the task objects
 from `privileged/object_pose` in the order (held, fixture) — free bodies through their free
 joint, fixtures through their mocap pose; the TPV occluder from `dtlib.sim.tasks.occluder_pose` of the
-episode's seed. Where the twin is missing or the variant unknown, the stand-in model of
-`dtlib.viewer.standin` is drawn instead and the GUI says why.
+episode's seed. Where the twin has no model of the episode (an unknown task or variant), the stand-in
+model of `dtlib.viewer.standin` is drawn instead and the GUI says why; a twin that fails to import
+raises.
 """
 
 from __future__ import annotations

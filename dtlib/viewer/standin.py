@@ -1,4 +1,4 @@
-"""A stand-in scene and a synthetic episode, for the viewer while the MuJoCo twin is not in the tree.
+"""A stand-in scene and a synthetic episode, for the viewer without a simulator rollout.
 
 `standin_scene(n_objects)` builds a small MuJoCo model from `dtlib.core.kinematics` alone: the Nova 2
 DH chain (hinge about the parent z, offset (a, 0, d), twist Rx(α), as in
@@ -7,13 +7,13 @@ pads at the sensor mounts, a table whose top is the base plane z = 0, `n_objects
 and the TPV and wrist cameras of `dtlib.core.camera` (MuJoCo looks along −z with +y up; OpenCV along
 +z with +y down: ``R_mj = R_cv · diag(1, −1, −1)``; MuJoCo takes a vertical fov and no principal
 point offset, a sub-pixel shift at the preset sizes). It is *not* the simulator's model; the
-viewer draws it only where `dtlib.sim.mujoco_twin` cannot be imported.
+viewer draws it only for an episode the twin has no model of (variant ``"standin"`` or unknown).
 
 `synthetic_episode(preset, steps, seed)` is an episode dict that passes `dtlib.data.episode`'s
 validation and is geometrically consistent (flange and sensor poses from the forward kinematics,
-boxes from `dtlib.core.camera.sensor_box`, RGB rendered from the twin's model — or the stand-in's where
-the twin is missing, variant ``"standin"`` — with the held object posed in the gripper and the
-fixture where the seed puts it, actions = the Δ-poses between consecutive flange poses) but with
+boxes from `dtlib.core.camera.sensor_box`, RGB rendered from the twin's model of the task's first
+variant with the held object posed in the gripper and the fixture where the seed puts it, actions =
+the Δ-poses between consecutive flange poses) but with
 no physics: the arm follows a smooth joint-space motion and the tactile images are a drawn blob.
 It is marked with the extra attribute ``synthetic = True``.
 """
@@ -26,7 +26,7 @@ import numpy as np
 
 from dtlib.core import camera as cam
 from dtlib.core import kinematics as kin
-from dtlib.viewer.mjscene import mat_to_wxyz
+from dtlib.core.se3 import mat_to_quat, pose7, rotvec
 from dtlib.viewer.scenes import SceneModel, sim_scene
 
 TABLE_HALF = (0.6, 0.6, 0.02)  # m, half-extents of the stand-in table (top at z = 0)
@@ -41,7 +41,7 @@ def _f(x: float) -> str:
 
 def _cam_xml(name: str, T_cv: np.ndarray, fovy: float) -> str:
     R = np.asarray(T_cv, dtype=float)[:3, :3] @ np.diag([1.0, -1.0, -1.0])
-    q = mat_to_wxyz(R)
+    q = mat_to_quat(R)
     p = T_cv[:3, 3]
     return (f'<camera name="{name}" pos="{" ".join(map(_f, p))}" quat="{" ".join(map(_f, q))}" '
             f'fovy="{_f(fovy)}"/>')
@@ -119,33 +119,20 @@ def standin_scene(n_objects: int = 1, image_hw: tuple[int, int] = (72, 128)) -> 
     return SceneModel(model, data, set_state, "stand-in model (dtlib.viewer.standin), not the simulator's")
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_rotvec()
-
-
 def _synthetic_scene(task: str, seed: int, image_hw, tactile_hw, T_ee: np.ndarray):
-    """The twin's model of `task` (first variant) with its objects posed, else the stand-in."""
+    """The twin's model of `task` (first variant) with its objects posed."""
+    from dtlib.sim import tasks
+
     steps = len(T_ee)
-    try:
-        from dtlib.sim import tasks
-
-
-        variant = tasks.variants(task)[0]
-        spec = tasks.sample_episode(task, int(seed))
-        scene = sim_scene(task, variant.name, int(seed), image_hw, tactile_hw)
-        held = np.array([T @ tasks.grasp_transform(variant, (0.0, 0.0, 0.0)) for T in T_ee])
-        fixture = tasks.fixture_transform(spec)
-        obj = np.zeros((steps, 2, 7), dtype=np.float32)
-        obj[:, 0] = [np.r_[T[:3, 3], mat_to_wxyz(T[:3, :3])] for T in held]
-        obj[:, 1] = np.r_[fixture[:3, 3], mat_to_wxyz(fixture[:3, :3])]
-        return scene, obj, variant.name
-    except ImportError:
-        obj = np.zeros((steps, 1, 7), dtype=np.float32)
-        obj[:, 0, :3] = (T_ee[-1, 0, 3], T_ee[-1, 1, 3], OBJECT_HALF)
-        obj[:, 0, 3] = 1.0
-        return standin_scene(1, image_hw), obj, "standin"
+    variant = tasks.variants(task)[0]
+    spec = tasks.sample_episode(task, int(seed))
+    scene = sim_scene(task, variant.name, int(seed), image_hw, tactile_hw)
+    held = np.array([T @ tasks.grasp_transform(variant, (0.0, 0.0, 0.0)) for T in T_ee])
+    fixture = tasks.fixture_transform(spec)
+    obj = np.zeros((steps, 2, 7), dtype=np.float32)
+    obj[:, 0] = [pose7(T, dtype=float) for T in held]
+    obj[:, 1] = pose7(fixture, dtype=float)
+    return scene, obj, variant.name
 
 
 def synthetic_episode(preset, steps: int = 24, seed: int = 0, task: str = "peg_in_hole") -> tuple[dict, dict]:
@@ -163,13 +150,13 @@ def synthetic_episode(preset, steps: int = 24, seed: int = 0, task: str = "peg_i
     q = (kin.NOVA2_HOME[None] + phase[:, None] * dq[None]).astype(np.float32)
     opening = (0.05 - 0.03 * phase).astype(np.float32)
     T_ee = kin.forward_kinematics(q.astype(float))
-    ee_pose = np.concatenate([T_ee[:, :3, 3], [mat_to_wxyz(T[:3, :3]) for T in T_ee]], 1).astype(np.float32)
+    ee_pose = np.stack([pose7(T) for T in T_ee])
     sensor = np.stack([kin.sensor_pose(q.astype(float), side, opening.astype(float)) for side in kin.SENSOR_SIDES], 1)
     action = np.zeros((steps, 7), dtype=np.float32)
     for t in range(steps):
         t1 = min(t + 1, steps - 1)
         action[t, :3] = T_ee[t1, :3, 3] - T_ee[t, :3, 3]
-        action[t, 3:6] = _rotvec(T_ee[t1, :3, :3] @ T_ee[t, :3, :3].T)
+        action[t, 3:6] = rotvec(T_ee[t1, :3, :3] @ T_ee[t, :3, :3].T)
         action[t, 6] = opening[t1]
     scene, obj, variant = _synthetic_scene(task, seed, (H, W), (h, w), T_ee)
     renderer = mujoco.Renderer(scene.model, H, W)
@@ -227,8 +214,6 @@ def scene_model_for(arrays: dict, attrs: dict) -> tuple[SceneModel, str | None]:
         try:
             return sim_scene(str(attrs.get("task")), str(attrs.get("variant")), attrs.get("seed"),
                              (int(H), int(W)), (int(h), int(w))), None
-        except ImportError as err:
-            reason = f"the MuJoCo twin is not importable ({err})"
         except (ValueError, KeyError) as err:
             reason = f"the twin has no model for this episode ({err})"
     n_objects = int(arrays["privileged/object_pose"].shape[1])
