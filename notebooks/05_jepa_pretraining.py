@@ -279,36 +279,12 @@ print(f"mean |pixel| error of the retrieved frames vs truth: {err:.1f} (copy bas
 # %%
 from IPython.display import Markdown, display
 
+from dtlib.eval.report import world_model_summary
 from dtlib.train.world_model import modality_recipe
 
-recipe = {m: modality_recipe(wm, m) for m in out}
-wall = {m: s["train_wall_s"] for m, s in summaries.items()}
-split = summaries["tactile"]["split"]
-pix = pixels[pixels.metric == "r2"].set_index("target")["value"]
-name = lambda t: {"in_hand_offset": "in-hand offset"}.get(t, t.replace("_", " "))  # noqa: E731
-vs = lambda r: f"{r.pretrained:.3f} vs {r.random:.3f}, {r.gain_lo:+.3f}…{r.gain_hi:+.3f}, {r.unexplained_ratio:.1f}×"  # noqa: E731
-ridge, att = (gains.xs(p, level="probe") for p in ("ridge", "attentive"))
-ft = probe_gains(tuned).xs("finetune", level="probe").loc["slip_direction"]
-rel = (forecast.pivot_table(index=["modality", "predictor"], columns="horizon", values="pred_error")
-       / forecast.pivot_table(index=["modality", "predictor"], columns="horizon", values="copy_error") - 1)
-fc = lambda m, p: ", ".join(f"{100 * v:+.0f} %" for v in rel.loc[(m, p)])  # noqa: E731
-display(Markdown("\n".join([
-    f"**This run** (preset `{PRESET}`): touch {recipe['tactile'].steps} steps of {recipe['tactile'].batch_size} clips, "
-    f"RGB {recipe['rgb'].steps} of {recipe['rgb'].batch_size}; {len(split['files'])} episodes of both engines read, "
-    f"{len(split['train'])} for training; {wall['tactile']:.0f} s + {wall['rgb']:.0f} s = {sum(wall.values()):.0f} s "
-    "of pretraining.", "",
-    f"* **Ridge probes**: clear gains on {int(ridge.clear.sum())} of {len(ridge)} targets. "
-    + "; ".join(f"{name(t)} {vs(r)}" + ("" if r.clear else " (not clear)") + (f" [{pix[t]:.3f}]" if t in pix else "")
-                for t, r in ridge.iterrows()) + ".",
-    f"* **Attentive probes**: clear gains on {', '.join(map(name, att.index[att.clear])) or 'no target'}; "
-    f"slip direction {vs(att.loc['slip_direction'])}.",
-    f"* **Fine-tuned** on slip direction: {vs(ft)}.",
-    f"* **Forecasting** at N = {', '.join(map(str, rel.columns))}: touch, pretraining predictor "
-    f"{fc('tactile', 'pretraining')}, frozen-token forecaster {fc('tactile', 'frozen')}; RGB, pretraining "
-    f"{fc('rgb', 'pretraining')}, frozen {fc('rgb', 'frozen')}.",
-    f"* **Drift**: linear CKA of the teacher's tokens with its initialisation {drift.loc['cka_tokens', 'tactile']:.3f} "
-    f"(touch), {drift.loc['cka_tokens', 'rgb']:.3f} (RGB).",
-])))
+display(Markdown(world_model_summary(
+    PRESET, {m: modality_recipe(wm, m) for m in out}, {m: s["train_wall_s"] for m, s in summaries.items()},
+    summaries["tactile"]["split"], gains, tuned, forecast, drift, pixels)))
 
 # %% [markdown]
 # How we read the cpu preset's run (the smoke preset trains for a few steps and shows nothing of this):
