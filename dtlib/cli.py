@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "dtlib.train.world_model",
     "dtlib.models.token_cache",
     "dtlib.data.hybrid",
+    "dtlib.train.policy",
 ]
 
 

@@ -13,6 +13,8 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from dtlib.core import egl  # noqa: E402
 from dtlib.core.config import get_preset  # noqa: E402
@@ -70,3 +72,31 @@ def streams(n: int, modality: str = "tactile", seed0: int = 0):
     eps = [synthetic_episode(30, SMOKE.sim.tactile_hw, SMOKE.sim.image_hw, seed=seed0 + i) for i in range(n)]
     kw = encoder_kwargs(SMOKE.model, SMOKE.world_model, modality)
     return streams_from_arrays(eps, modality, kw["image_hw"], 2)
+
+
+def first_observation(task: str = "peg_in_hole", seed: int = 3, render: bool = True, engine: str = "mujoco"):
+    """(observation, raw) of the observer at the first control step of a smoke-preset episode."""
+    from dtlib.sim.observer import Observer
+    from dtlib.sim.rollout import get_backend
+    from dtlib.sim.tasks import sample_episode
+
+    backend = get_backend(engine, SMOKE)
+    backend.render_enabled = render
+    spec = sample_episode(task, seed)
+    backend.reset(spec)
+    observer = Observer(backend, SMOKE)
+    observer.reset(spec, seed)
+    try:
+        return observer.observe()
+    finally:
+        backend.render_enabled = True
+
+
+@pytest.fixture
+def one_thread():
+    """Small models run fastest on one thread, and much faster than on two when the cores are shared."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+

@@ -11,14 +11,7 @@ from dtlib.models import TemporalEnsembler, ThinkDreamAct, offline_ensemble, tra
 from dtlib.models.encoders import RGBEncoder, TactileHead, box_token_masks, rgb_grid_hw
 from dtlib.models.token_cache import TokenCache, build_token_cache
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small models run fastest on one thread, and much faster than on two when the cores are shared."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_batch(preset, b=3, seed=0, cached_model=None):
@@ -417,3 +410,13 @@ def test_trainable_rgb_trunk_gets_gradients_and_refuses_cached_features():
     assert all(p.grad is None for p in model.world_model.parameters())
     with pytest.raises(ValueError, match="tokens/tpv_rgb"):
         model.policy.frozen_features({**batch, "tokens/tpv_rgb": torch.zeros(3, 40, 128)})
+
+
+def test_a_fresh_frozen_rgb_trunk_uses_its_stored_batchnorm_statistics():
+    """Before any .train()/.eval() call: a frame's features do not depend on the other frames of its batch."""
+    enc = RGBEncoder(16, (36, 64), layers=2, frozen=True)
+    assert not enc.trunk.training
+    x = torch.rand(4, 3, 36, 64)
+    with torch.no_grad():
+        alone, together = enc.trunk(x[:1]), enc.trunk(x)[:1]
+    torch.testing.assert_close(alone, together, rtol=1e-4, atol=1e-5)

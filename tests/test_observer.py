@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import first_observation
 
 from dtlib.core.config import get_preset
 from dtlib.data.episode import SCHEMA, list_episodes, read_episode
@@ -64,17 +65,10 @@ def test_step_by_step_regeneration_equals_the_stored_episode(stored):
 
 
 def test_without_rendering_only_proprioception():
-    backend = get_backend("mujoco", SMOKE)
-    backend.render_enabled = False
-    spec = sample_episode("usb_insert", 3)
-    backend.reset(spec)
-    observer = Observer(backend, SMOKE)
-    observer.reset(spec, 3)
-    obs, raw = observer.observe()
+    obs, raw = first_observation("usb_insert", 3, render=False)
     assert set(obs) == {"obs/joint_pos", "obs/ee_pose", "obs/gripper", "obs/sensor_pose", "instruction"}
     assert obs["obs/ee_pose"].dtype == np.float32 and np.isclose(np.linalg.norm(obs["obs/ee_pose"][3:]), 1.0)
     assert "contact_force" in raw
-    backend.render_enabled = True
 
 
 def test_tactile_rgb_rejects_bad_shapes():

@@ -90,7 +90,8 @@ class ProbeCNN(nn.Module):
     def __init__(self, image_hw: tuple[int, int], width: int = 32):
         super().__init__()
         chans = [3, width, width, 2 * width, 2 * width]
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(chans, chans[1:], strict=False))
+        pairs = zip(chans[:-1], chans[1:], strict=True)
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in pairs)
         h, w = image_hw
         for _ in self.convs:
             h, w = (h + 1) // 2, (w + 1) // 2
@@ -146,7 +147,8 @@ def fit_probe(frames: ApproachFrames, cfg: ProbeConfig = ProbeConfig()) -> dict[
     base = (mu - y[test]).numpy()
     rms = lambda a: float(np.sqrt((a ** 2).mean()))  # noqa: E731
     return {"rmse_x_mm": rms(err[:, 0]), "rmse_y_mm": rms(err[:, 1]),
-            "rms_mm": float(np.sqrt((err ** 2).sum(1).mean())), "baseline_rms_mm": float(np.sqrt((base ** 2).sum(1).mean())),
+            "rms_mm": float(np.sqrt((err ** 2).sum(1).mean())),
+            "baseline_rms_mm": float(np.sqrt((base ** 2).sum(1).mean())),
             "n_train": int(train.sum()), "n_test": int(test.sum()),
             "episodes_train": int(len(np.unique(frames.episode[train]))),
             "episodes_test": int(len(np.unique(frames.episode[test])))}

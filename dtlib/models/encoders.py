@@ -115,6 +115,7 @@ class RGBEncoder(nn.Module):
         self.frozen = frozen
         if frozen:
             self.trunk.requires_grad_(False)
+            self.trunk.eval()  # frozen BatchNorm statistics from construction on, not only after .train()/.eval()
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.proj = nn.Linear(self.channels, hidden_dim)  # the 1×1 convolution, applied per token
@@ -237,6 +238,7 @@ class TactileEncoder(nn.Module):
                 raise ValueError(f"tactile_weights must be a local ViT state-dict file, got {cfg.tactile_weights!r}")
             self.vit.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
         self.vit.requires_grad_(False)
+        self.vit.eval()
         self.image_hw = tuple(cfg.tactile_image_hw)
         self.heads = nn.ModuleList(TactileHead(cfg) for _ in range(sensors))
 

@@ -18,6 +18,11 @@ from dtlib.policies.base import Policy
 # name → (module, class): the policies of the study
 POLICIES: dict[str, tuple[str, str]] = {
     "expert": ("dtlib.policies.expert", "ExpertPolicy"),
+    "act": ("dtlib.policies.tda", "ActPolicy"),
+    "act_tactile": ("dtlib.policies.tda", "ActTactilePolicy"),
+    "hsa_only": ("dtlib.policies.tda", "HsaOnlyPolicy"),
+    "dream_only": ("dtlib.policies.tda", "DreamOnlyPolicy"),
+    "full": ("dtlib.policies.tda", "FullPolicy"),
 }
 CONFIG = "policy.json"
 
@@ -63,7 +68,17 @@ def read_policy_json(folder: str | Path) -> dict[str, Any]:
     return data
 
 
-def load_policy(folder: str | Path) -> Policy:
-    """The policy saved in `folder` by `Policy.save`: config, weights and processor together."""
+def load_policy(folder: str | Path, name: str | None = None, preset: str | None = None, **overrides: Any) -> Policy:
+    """The policy saved in `folder` by `Policy.save`: config, weights and processor together.
+
+    `name` / `preset`, when given, are what the caller expects: a folder holding another policy or one built for
+    another preset is refused with a ValueError naming both. `overrides` go to the policy class's `load` (e.g. the
+    learned policies' deployment fields, `inference="chunk"`)."""
     data = read_policy_json(folder)
-    return policy_class(data["policy"]).load(folder)
+    if name is not None and data["policy"] != name:
+        raise ValueError(f"{folder} holds policy {data['policy']!r}, not {name!r}")
+    saved = data.get("preset", (data.get("config") or {}).get("preset"))
+    if preset is not None and saved != preset:
+        raise ValueError(f"{folder} holds a policy for preset {saved!r}, not {preset!r}")
+    cls = policy_class(data["policy"])
+    return cls.load(folder, **overrides) if overrides else cls.load(folder)

@@ -1,0 +1,613 @@
+"""Training the study's policies: Stage 1 and Stage 2 of Alg. 1 (§3.1–3.2, App. B), resumable, on one or N processes.
+
+```
+ Stage 1 (every variant)                                 Stage 2 (dream_only, full)
+ episodes ─► EpisodeDataset (train / val episodes, split_indices) ─► frozen-encoder tokens (TokenCache, built once)
+          ─► TDAPolicy.compute_loss: L_action + β_KL KL           load the Stage-1 `best` weights (its own run, or
+                                     (+ λ_HSA L_HSA: hsa_only,     --init RUN of the twin: hsa_only → full,
+                                      full)                        act_tactile → dream_only) and the frozen W_φ;
+          ─► AdamW (policy lr, encoder lr), warm-up + cosine,     + λ_W L_W of F_η; the action loss is the
+             gradient clipping                                     dream-conditioned final's; the draft is sg(·)
+```
+
+* Frozen encoders: the RGB trunks and the tactile ViT W_φ (the world model's `encoder.pt`, `dtlib.train.world_model`)
+  run once per frame into `dtlib.models.token_cache`; a step trains the projections, adapters, transformer and
+  (Stage 2) F_η. Variants with touch use W_φ in both stages (it is the tactile encoder, §3.1.3: "throughout all
+  subsequent training stages W_φ remains frozen"). `act` never reads touch and needs no world model; when one
+  is there it is loaded all the same, so that every variant shares one token cache (its tactile tokens unused).
+* Optimiser (`dtlib.train.schedules`): AdamW, `TrainConfig.lr` for the policy, `TrainConfig.lr_encoder` for the
+  trainable encoder parts (`policy.rgb.*` projections, `policy.tactile.*` adapters and pooling); linear warm-up
+  over `TrainerOptions.warmup_fraction` of the stage, cosine to 10 %; gradient-norm clipping.
+* Validation: every `val_every` steps (and at the end) the total loss of a fixed, seeded subset of held-out
+  episodes' samples in eval mode; the lowest gives `best/`, every validation rewrites `last/`.
+* Run folder: ``RUN/stage<k>/{log.csv, best/, last/}``; `best` and `last` are policy folders
+  (`dtlib.policies.tda`, `load_policy`), `last` also holds ``trainer.pt`` (optimiser, sampler position, step,
+  history, recipe). `log.csv` has a row per step (``split=train``) and per validation (``split=val``) with every
+  loss term; a tqdm bar shows them.
+* Resumable and exact: the sampler position, the optimiser and the weights are checkpointed; the randomness of
+  step k (CVAE draw, dropout) is a pure function of (seed, stage, k), so a killed run resumes from `last/` and
+  reproduces the uninterrupted losses exactly. A checkpoint of another recipe (`recipe`: data digest, world
+  model, every config field except the step count) is refused with the differing fields named
+  (`dtlib.train.checkpoint.changed_fields`); extending a finished stage with more steps is allowed.
+* Scale-out: under ``torchrun --nproc_per_node N -m dtlib train ...`` the ranks join one process group (gloo
+  on CPU, nccl with CUDA); the global batch of step k is the same for any N (seeded epoch permutations, like
+  `DistributedSampler`), rank r trains on its slice of batch / N samples, and DDP all-reduces the gradients.
+  Each rank's ℓ1 and L_W are rescaled by its share of the valid (non-padded) rows, so the N-process run
+  follows the 1-process run of the same global batch up to float rounding — except where a loss couples the
+  samples of a batch (HSA's in-batch negatives are per rank) or dropout is on (masks are drawn per rank).
+
+CLI: ``python -m dtlib train --variant V --preset P --data MANIFEST --out RUN [--stage 1|2] [--steps N]
+[--fresh] [--init RUN] [--world-model DIR] [--val-every K]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import io
+import math
+import os
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+
+from dtlib.core.config import Preset, get_preset
+from dtlib.core.io import atomic_folder, write_text_atomic
+from dtlib.data.dataset import EpisodeDataset
+from dtlib.models.encoders import torch_threads
+from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
+from dtlib.models.world_model import ENCODER
+from dtlib.policies.processor import Normalizer
+from dtlib.policies.registry import read_policy_json
+from dtlib.policies.tda import (
+    STAGE1_TWINS,
+    TERMS,
+    VARIANT_CLASSES,
+    WEIGHTS,
+    TDAPolicy,
+    TDAPolicyConfig,
+    check_variant,
+    file_digest,
+    stages,
+    world_model_vit,
+)
+from dtlib.train.checkpoint import as_stored, changed_fields
+from dtlib.train.schedules import adamw, warmup_cosine
+
+TRAINER_STATE = "trainer.pt"
+LOG = "log.csv"
+LOG_COLUMNS = ("step", "split", "lr", *TERMS, "grad_norm", "wall_s")
+ENCODER_PREFIXES = ("policy.rgb.", "policy.tactile.")  # trainable parts of E_ψ: lr_encoder
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A training loss became NaN or infinite; the run stopped before the optimiser step."""
+
+
+@dataclass(frozen=True)
+class TrainerOptions:
+    """How a stage is run beyond `TrainConfig` (ours; LeRobot's ACT defaults where it has them)."""
+
+    warmup_fraction: float = 0.05  # linear warm-up over this fraction of a stage's steps, then cosine to 10 %
+    grad_clip: float = 10.0  # gradient-norm clip (LeRobot's ACT default); 0 = off
+    val_fraction: float = 0.1  # episodes per task held out for validation (`split_indices`)
+    val_every: int = 0  # steps between validations and `last` checkpoints; 0 = a tenth of the stage's steps
+    val_batches: int = 8  # batches of `batch_size` held-out samples per validation (a fixed, seeded subset)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ValueError(f"warmup_fraction must lie in [0, 1), got {self.warmup_fraction}")
+        if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            raise ValueError(f"grad_clip must be a finite norm ≥ 0 (0: off), got {self.grad_clip}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if self.val_every < 0 or self.val_batches < 1:
+            raise ValueError(f"val_every must be ≥ 0 and val_batches ≥ 1, got {self.val_every}, {self.val_batches}")
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+def data_digest(files: Sequence[str | os.PathLike]) -> str:
+    """SHA-256 over the sorted episode files (engine/task/name) and their sizes: which episodes a run saw."""
+    h = hashlib.sha256()
+    rows = sorted((Path(f).parent.parent.name, Path(f).parent.name, Path(f).name, Path(f).stat().st_size)
+                  for f in files)
+    for row in rows:
+        h.update("\t".join(map(str, row)).encode() + b"\n")
+    return h.hexdigest()
+
+
+def check_episodes(files: Sequence[Path], preset: Preset, data: Any) -> None:
+    """Refuse episodes of another preset (or schema version: `open_episode` names the file and the version)."""
+    from dtlib.data.episode import open_episode
+
+    for f in files:
+        with open_episode(f) as ep:
+            got = ep.attrs.get("preset")
+        if got != preset.name:
+            raise ValueError(f"data {data} holds episodes of preset {got!r} (first: {f}), not {preset.name!r}: "
+                             f"make them with `python -m dtlib generate --preset {preset.name} ...`")
+
+
+def world_model_file(world_model: str | os.PathLike | None, preset: Preset, data: Any) -> Path:
+    """The `encoder.pt` of a world-model run folder (default ``data/<preset>/world_model_tactile``) or file;
+    ValueError naming the command that makes it when it is missing."""
+    from dtlib.core.paths import data_dir
+
+    folder = Path(world_model) if world_model is not None else data_dir(preset.name) / "world_model_tactile"
+    path = folder if folder.suffix == ".pt" else folder / ENCODER
+    if not path.is_file():
+        out = path.parent
+        raise ValueError(f"no tactile world model at {path}: the variants with touch use its frozen encoder W_φ; "
+                         f"make it with `python -m dtlib pretrain-world-model --preset {preset.name} --data {data} "
+                         f"--out {out}` (or pass --world-model DIR)")
+    return path
+
+
+def resolve_init(init: str | os.PathLike) -> Path:
+    """The Stage-1 policy folder of `init`: a policy folder itself, or a run folder's ``stage1/best``."""
+    init = Path(init)
+    for cand in (init, init / "stage1" / "best"):
+        if (cand / "policy.json").is_file():
+            return cand
+    raise ValueError(f"init {init} is neither a policy folder nor a run folder with stage1/best/policy.json")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,
+           world_digest: str | None, init_digest: str | None = None) -> dict:
+    """Everything a resumed run must share with the run that wrote its checkpoint (flat, JSON-compatible):
+    variant, stage, preset, data digest, W_φ's digest (variants with touch), the Stage-1 weights' digest
+    (Stage 2), the policy, model, training and trainer configs. Computed before any model is built."""
+    config = TDAPolicyConfig(preset=preset.name, variant=variant)
+    return as_stored(_flat({"variant": variant, "stage": stage, "steps": steps, "preset": preset.name,
+                            "data_digest": digest, "world_model_digest": world_digest if variant != "act" else None,
+                            "init_digest": init_digest, "policy": config.to_json(),
+                            "model": asdict(replace(preset.model, tactile=variant != "act")),
+                            "train": asdict(preset.train), "trainer": asdict(options),
+                            "box_image_hw": list(preset.sim.image_hw)}))
+
+
+# ---------------------------------------------------------------------------------------------- sampling
+class GlobalBatchSampler:
+    """Global batches of sample indices from seeded epoch permutations (`DistributedSampler`'s scheme, resumable).
+
+    The global batch of step k does not depend on the number of processes; rank r of N takes the slice
+    ``[r·B/N, (r+1)·B/N)``. `position` (samples drawn so far) is the whole state.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        if n < 1:
+            raise ValueError("the training split holds no samples")
+        self.n, self.batch_size, self.seed, self.position = int(n), int(batch_size), int(seed), 0
+        self._perm: tuple[int, np.ndarray] | None = None
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        if self._perm is None or self._perm[0] != epoch:
+            self._perm = (epoch, np.random.default_rng([self.seed, epoch]).permutation(self.n))
+        return self._perm[1]
+
+    def next(self) -> np.ndarray:
+        out = []
+        while len(out) < self.batch_size:
+            epoch, offset = divmod(self.position, self.n)
+            take = min(self.batch_size - len(out), self.n - offset)
+            out.extend(self.permutation(epoch)[offset:offset + take].tolist())
+            self.position += take
+        return np.asarray(out, dtype=np.int64)
+
+
+def step_seed(seed: int, stage: int, step: int, rank: int = 0) -> int:
+    """The torch seed of one step on one rank (dropout): a pure function, so resumed runs repeat it."""
+    return int.from_bytes(hashlib.sha256(f"{seed}/{stage}/{step}/{rank}".encode()).digest()[:8], "little") >> 1
+
+
+def cvae_noise(seed: int, stage: int, step: int, batch_size: int, latent: int) -> torch.Tensor:
+    """The CVAE's N(0, I) draws of one global batch (B, latent), the same for any number of processes."""
+    g = torch.Generator().manual_seed(step_seed(seed, stage, step, rank=-1))
+    return torch.randn(batch_size, latent, generator=g)
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def make_batch(dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray, dream_horizon: int) -> dict:
+    """Samples `indices` of `dataset`, collated, with the cached frozen tokens in place of the images."""
+    batch = default_collate([dataset[int(i)] for i in indices])
+    return cache.attach(batch, dataset.files, dream_horizon)
+
+
+# ---------------------------------------------------------------------------------------------- optimiser
+def make_optimizer(policy: TDAPolicy, train) -> torch.optim.Optimizer:
+    """AdamW over the trainable parameters: `lr_encoder` for E_ψ's trainable parts, `lr` for the rest."""
+    named = [(n, p) for n, p in policy.model.named_parameters() if p.requires_grad]
+    enc = [p for n, p in named if n.startswith(ENCODER_PREFIXES)]
+    rest = [p for n, p in named if not n.startswith(ENCODER_PREFIXES)]
+    opt = adamw(rest, train.lr, train.weight_decay)
+    for group in adamw(enc, train.lr_encoder, train.weight_decay).param_groups:
+        opt.add_param_group(group)
+    for group in opt.param_groups:
+        group["peak_lr"] = group["lr"]
+    return opt
+
+
+# ---------------------------------------------------------------------------------------------- the run
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def on(self) -> bool:
+        return self.world > 1
+
+    def barrier(self) -> None:
+        if self.on:
+            torch.distributed.barrier()
+
+
+def _dist(device: str | None) -> _Dist:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+        if torch.distributed.get_backend() == "nccl":
+            local = int(os.environ.get("LOCAL_RANK", rank % max(torch.cuda.device_count(), 1)))
+            torch.cuda.set_device(local)
+            return _Dist(rank, world, torch.device("cuda", local))
+        return _Dist(rank, world, torch.device(device or "cpu"))
+    return _Dist(0, 1, torch.device(device or "cpu"))
+
+
+class _Log:
+    """`log.csv` of a stage: a row per step and per validation (rank 0 only)."""
+
+    def __init__(self, path: Path, history: list[dict], enabled: bool):
+        self.path, self.enabled = path, enabled
+        if enabled:  # rewritten from the checkpoint's history: rows of steps after it are dropped
+            buf = io.StringIO()
+            writer = csv.DictWriter(buf, LOG_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(history)
+            write_text_atomic(path, buf.getvalue())
+
+    def append(self, row: dict) -> None:
+        if self.enabled:
+            with open(self.path, "a", newline="") as fh:
+                csv.DictWriter(fh, LOG_COLUMNS, extrasaction="ignore").writerow(row)
+
+
+def _terms_row(values: torch.Tensor, names: list[str]) -> dict:
+    return {k: float(v) for k, v in zip(names, values.tolist(), strict=True)}
+
+
+def _validate(policy: TDAPolicy, dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray,
+              batch_size: int, device: torch.device) -> dict[str, float]:
+    """Mean loss terms over the validation samples (eval mode: no dropout, CVAE latent = μ)."""
+    sums: dict[str, float] = {}
+    policy.model.eval()
+    try:
+        with torch.no_grad():
+            for i in range(0, len(indices), batch_size):
+                chunk = indices[i:i + batch_size]
+                batch = _to(make_batch(dataset, cache, chunk, policy.model_cfg.dream_horizon), device)
+                for k, v in policy.compute_loss(batch).items():
+                    sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
+    finally:
+        policy.model.train()
+    return {k: v / len(indices) for k, v in sums.items()}
+
+
+def _stage1_policy(variant: str, preset: Preset, world_path: Path | None) -> TDAPolicy:
+    """A fresh Stage-1 policy, seeded by `TrainConfig.seed`, with W_φ from `world_path` (when given)."""
+    vit = world_model_vit(world_path, preset.model) if world_path is not None else None
+    torch.manual_seed(preset.train.seed)
+    return VARIANT_CLASSES[variant].build(preset.name, model_cfg=preset.model, train_cfg=preset.train,
+                                         box_image_hw=preset.sim.image_hw, world_model=vit)
+
+
+def check_init(variant: str, init: Path, want: dict) -> None:
+    """Refuse a Stage-1 folder `init` that is not the Stage 1 `variant` would run itself (recipe `want`), naming
+    what differs: another variant than its twins, another stage, data, world model or config."""
+    data = read_policy_json(init)
+    if data["policy"] not in STAGE1_TWINS[variant]:
+        raise ValueError(f"init {init} holds variant {data['policy']!r}; Stage 2 of {variant!r} starts from the "
+                         f"Stage 1 of one of {STAGE1_TWINS[variant]}")
+    if data.get("stage") != 1:
+        raise ValueError(f"init {init} is a Stage-{data.get('stage')} checkpoint; Stage 2 starts from a Stage-1 one")
+    have = (data.get("provenance") or {}).get("recipe")
+    if have is None:
+        raise ValueError(f"init {init} has no training recipe in policy.json: it was not written by train_policy")
+    diff = changed_fields(have, want, ignore=("variant", "policy.variant", "steps"))
+    if diff:
+        raise ValueError(f"init {init} was trained with another Stage-1 recipe than {variant!r} would use ({diff})")
+
+
+def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out: Path, stage: int, steps: int,
+               world_path: Path | None, init: Path | None, options: TrainerOptions, fresh: bool,
+               cache_root: Path | None, progress: bool, dist: _Dist) -> dict:
+    from tqdm.auto import tqdm
+
+    tc = preset.train
+    if tc.batch_size % dist.world:
+        raise ValueError(f"batch_size {tc.batch_size} must be divisible by the number of processes {dist.world}")
+    if steps < 1:
+        raise ValueError(f"steps must be ≥ 1, got {steps}")
+    world_digest = file_digest(world_path) if world_path is not None else None
+    init_digest = None
+    if stage == 2:
+        check_init(variant, init, recipe(variant, preset, 1, 0, options, digest, world_digest))
+        init_digest = file_digest(init / WEIGHTS)
+    now = recipe(variant, preset, stage, steps, options, digest, world_digest, init_digest)
+
+    # resume (or start over) before building anything
+    last, best = out / "last", out / "best"
+    if fresh and dist.rank == 0 and out.exists():
+        shutil.rmtree(out)
+    dist.barrier()
+    state = None
+    if (last / TRAINER_STATE).is_file():
+        state = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=False)
+        diff = changed_fields(state["recipe"], now, ignore=("steps",))
+        if diff:
+            raise ValueError(f"checkpoint {last} was trained with another recipe ({diff}); delete {out} or pass "
+                             f"--fresh to start over")
+        if state["step"] >= steps and (best / WEIGHTS).is_file():  # finished: nothing to read or build
+            return {"stage": stage, "steps": state["step"], "history": state["history"], "best": best, "last": last,
+                    "best_val": state["best_val"], "samples_per_s": float("nan"), "policy": TDAPolicy.load(best)}
+    if stage == 1:
+        policy = _stage1_policy(variant, preset, world_path)
+    else:  # the Stage-1 weights, statistics and W_φ, as this variant
+        policy = TDAPolicy.load(init, as_variant=variant)
+        policy.set_stage(2)
+
+    # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
+    stats = policy.normalizer.stats if policy.normalizer is not None else None
+    train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats)
+    val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats)
+    if policy.normalizer is None:
+        policy.normalizer = Normalizer(train_ds.stats)
+    encoders = policy.model.policy
+    if dist.rank == 0:
+        folder = build_token_cache(files, encoders, cache_root, progress=progress)
+    dist.barrier()
+    cache = TokenCache(folder if dist.rank == 0 else cache_dir_for(files, encoders, cache_root))
+    rng = np.random.default_rng([tc.seed, stage, 1])
+    n_val = min(len(val_ds), options.val_batches * tc.batch_size)
+    val_idx = np.sort(rng.choice(len(val_ds), n_val, replace=False)) if n_val else np.zeros(0, np.int64)
+
+    policy.model.to(dist.device)
+    opt = make_optimizer(policy, tc)
+    sampler = GlobalBatchSampler(len(train_ds), tc.batch_size, tc.seed + 1000 * stage)
+    step, history, best_val = 0, [], math.inf
+    if state is not None:
+        from safetensors.torch import load_file
+
+        policy.model.load_state_dict(load_file(str(last / WEIGHTS)), strict=False)
+        opt.load_state_dict(state["optimizer"])
+        sampler.position, step, best_val = state["position"], state["step"], state["best_val"]
+        history = state["history"]
+    policy.provenance = {"data_digest": digest, "world_model_digest": world_digest, "recipe": now, "stage": stage}
+    model = policy.model
+    module = model
+    if dist.on:
+        ids = [dist.device.index] if dist.device.type == "cuda" else None
+        module = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    params = [p for g in opt.param_groups for p in g["params"]]
+    warmup = max(1, round(options.warmup_fraction * steps))
+    val_every = options.val_every or max(1, steps // 10)
+    log = _Log(out / LOG, history, dist.rank == 0)
+    wall0 = history[-1]["wall_s"] if history else 0.0
+    b_local = tc.batch_size // dist.world
+
+    def save(kind: str) -> None:
+        policy.provenance.update(step=step, best_val=best_val)
+        with atomic_folder(out / kind) as tmp:
+            policy.write_into(tmp)
+            if kind == "last":
+                torch.save({"recipe": now, "step": step, "position": sampler.position, "history": history,
+                            "best_val": best_val, "optimizer": opt.state_dict()}, tmp / TRAINER_STATE)
+
+    model.train()
+    bar = tqdm(total=steps, initial=min(step, steps), desc=f"{variant} stage {stage}",
+               disable=not progress or dist.rank != 0)
+    t0 = time.perf_counter()
+    samples = 0
+    try:
+        while step < steps:
+            for g in opt.param_groups:
+                g["lr"] = warmup_cosine(step, g["peak_lr"], warmup, steps)
+            idx = sampler.next()
+            mine = idx[dist.rank * b_local:(dist.rank + 1) * b_local]
+            batch = make_batch(train_ds, cache, mine, policy.model_cfg.dream_horizon)
+            batch["cvae_noise"] = cvae_noise(tc.seed, stage, step, tc.batch_size,
+                                             policy.model_cfg.latent_dim)[dist.rank * b_local:(dist.rank + 1) * b_local]
+            batch = _to(batch, dist.device)
+            scale = None
+            if dist.on:  # this rank's share of the global batch's valid rows (exact global ℓ1 and L_W)
+                counts = torch.stack([(~batch["action_is_pad"]).sum(), (~batch["future/is_pad"]).sum()]).double()
+                total = counts.clone()
+                torch.distributed.all_reduce(total)
+                share = (counts * dist.world / total.clamp_min(1)).tolist()
+                scale = {"l1": share[0], "world": share[1]}
+            torch.manual_seed(step_seed(tc.seed, stage, step, dist.rank))
+            terms = policy.compute_loss(batch, module=module, scale=scale)
+            names = list(terms)
+            values = torch.stack([terms[k].detach().double() for k in names])
+            if dist.on:
+                torch.distributed.all_reduce(values)
+                values /= dist.world
+            if not bool(torch.isfinite(values).all()):
+                where = sorted({(str(train_ds.files[e]), t) for e, t in zip(batch["episode"].tolist(),
+                                                                             batch["t"].tolist(), strict=True)})
+                raise NonFiniteLossError(f"non-finite loss at step {step + 1} of {variant} stage {stage}: "
+                                         f"{_terms_row(values, names)}; the batch (this process's samples) came from "
+                                         f"episodes (file, t) {where}")
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            norm = torch.nn.utils.clip_grad_norm_(params, options.grad_clip if options.grad_clip > 0 else math.inf)
+            if not bool(torch.isfinite(norm)):
+                raise NonFiniteLossError(f"non-finite gradient norm at step {step + 1} of {variant} stage {stage} "
+                                         f"(loss {_terms_row(values, names)}); the weights were not updated")
+            opt.step()
+            step += 1
+            samples += tc.batch_size
+            row = {"step": step, "split": "train", "lr": opt.param_groups[0]["lr"], **_terms_row(values, names),
+                   "grad_norm": float(norm), "wall_s": wall0 + time.perf_counter() - t0}
+            history.append(row)
+            log.append(row)
+            bar.update(1)
+            bar.set_postfix({k: f"{row[k]:.3f}" for k in names})
+            if step % val_every == 0 or step == steps:
+                if dist.rank == 0:
+                    if len(val_idx):
+                        val = _validate(policy, val_ds, cache, val_idx, tc.batch_size, dist.device)
+                        vrow = {"step": step, "split": "val", "lr": row["lr"], **val, "wall_s": row["wall_s"]}
+                        history.append(vrow)
+                        log.append(vrow)
+                        if val["loss"] < best_val:
+                            best_val = val["loss"]
+                            save("best")
+                    save("last")
+                dist.barrier()
+    finally:
+        bar.close()
+    if dist.rank == 0 and (not len(val_idx) or not (best / WEIGHTS).is_file()):  # no held-out episodes: best = last
+        save("best")
+    dist.barrier()
+    wall = time.perf_counter() - t0
+    return {"stage": stage, "steps": step, "history": history, "best": best, "last": last, "best_val": best_val,
+            "samples_per_s": samples / wall if samples else float("nan"), "policy": policy}
+
+
+def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, out: str | os.PathLike, *,
+                 stage: int | None = None, steps: int | None = None, world_model: str | os.PathLike | None = None,
+                 init: str | os.PathLike | None = None, fresh: bool = False, options: TrainerOptions | None = None,
+                 cache_root: str | os.PathLike | None = None, progress: bool = True, threads: int | None = None,
+                 device: str | None = None) -> dict:
+    """Train `variant` on the episodes of `data` (a folder, or a manifest ``.txt``) into the run folder `out`.
+
+    `stage`: 1 or 2 (default: every stage of the variant; with `init`, Stage 2 only); `steps`: the steps of each
+    stage run (default `TrainConfig.stage1_steps` / `stage2_steps`); `world_model`: the world-model run folder
+    (or its ``encoder.pt``; default ``data/<preset>/world_model_tactile``), needed by the variants with touch;
+    `init`: Stage 2 starts from this run's (or policy folder's) Stage 1 instead of ``out/stage1/best``;
+    `fresh`: delete the stages' folders first; `cache_root`: where the token cache lives (default
+    ``data/cache/tokens``); `threads`: torch CPU threads. Returns ``{"stage<k>": summary, "policy": best folder}``.
+    Run inside an initialised `torch.distributed` process group, it trains data-parallel (module docstring).
+    """
+    from dtlib.data.clips import episode_files
+
+    check_variant(variant)
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    if not isinstance(preset, Preset):
+        raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
+    todo = stages(variant)
+    if stage is not None:
+        if stage not in todo:
+            raise ValueError(f"stage must be one of {todo} for variant {variant!r}, got {stage!r}")
+        todo = (stage,)
+    if init is not None:
+        if 2 not in todo:
+            raise ValueError(f"init gives a Stage-1 checkpoint to start Stage 2 from; variant {variant!r} "
+                             f"stage {todo} has no Stage 2")
+        todo = (2,)
+    options = options or TrainerOptions()
+    files = episode_files(Path(data))
+    check_episodes(files, preset, data)
+    try:
+        world_path = world_model_file(world_model, preset, data)
+    except ValueError:
+        if variant != "act":
+            raise
+        world_path = None  # act never reads touch: W_φ only lets it share the other variants' token cache
+    digest = data_digest(files)
+    out = Path(out)
+    dist = _dist(device)
+    result: dict[str, Any] = {}
+    with torch_threads(threads):
+        for s in todo:
+            n = steps if steps is not None else (preset.train.stage1_steps if s == 1 else preset.train.stage2_steps)
+            start = None
+            if s == 2:
+                start = resolve_init(init) if init is not None else out / "stage1" / "best"
+                if not (start / "policy.json").is_file():
+                    raise ValueError(f"Stage 2 of {variant!r} starts from a Stage-1 checkpoint and {start} has none: "
+                                     f"run `python -m dtlib train --variant {variant} --stage 1 ...` first, or pass "
+                                     f"--init RUN of one of {STAGE1_TWINS[variant]}")
+            summary = _run_stage(variant, preset, files, digest, out / f"stage{s}", s, n, world_path, start,
+                                 options, fresh, Path(cache_root) if cache_root else None, progress, dist)
+            result[f"stage{s}"] = summary
+            result["policy"] = summary["best"]
+    return result
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def _init_distributed() -> bool:
+    """Join the torchrun process group (gloo on CPU, nccl with CUDA) when WORLD_SIZE > 1; True if joined."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or torch.distributed.is_initialized():
+        return False
+    torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return True
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import sys
+
+    joined = _init_distributed()
+    try:
+        result = train_policy(args.variant, args.preset, args.data, args.out, stage=args.stage, steps=args.steps,
+                              world_model=args.world_model, init=args.init, fresh=args.fresh,
+                              cache_root=args.cache, threads=args.threads,
+                              options=TrainerOptions(val_every=args.val_every, val_batches=args.val_batches))
+    except ValueError as err:
+        print(f"python -m dtlib train: error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if joined:
+            torch.distributed.destroy_process_group()
+    if int(os.environ.get("RANK", "0")) == 0:
+        for key in ("stage1", "stage2"):
+            if key in result:
+                s = result[key]
+                print(f"{key}: {s['steps']} steps, best val loss {s['best_val']:.4f}, best {s['best']}")
+        print(f"policy: {result['policy']}")
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a policy variant (Stage 1 / Stage 2 of Alg. 1); torchrun for several "
+                                     "processes")
+    p.add_argument("--variant", required=True, help="act, act_tactile, hsa_only, dream_only or full")
+    p.add_argument("--preset", default="cpu", help="smoke / cpu / paper")
+    p.add_argument("--data", required=True, help="episode folder or manifest .txt (e.g. data/cpu/hybrid.txt)")
+    p.add_argument("--out", required=True, help="run folder (stage1/, stage2/ with best/, last/, log.csv)")
+    p.add_argument("--stage", type=int, default=None, help="1 or 2 (default: every stage of the variant)")
+    p.add_argument("--steps", type=int, default=None, help="steps of each stage run (default: the preset's)")
+    p.add_argument("--fresh", action="store_true", help="delete the stages' folders and start over")
+    p.add_argument("--init", default=None, help="Stage 2 from this run's Stage 1 (hsa_only → full, "
+                                                 "act_tactile → dream_only)")
+    p.add_argument("--world-model", default=None, help="world-model run folder (default data/<preset>/"
+                                                       "world_model_tactile)")
+    p.add_argument("--cache", default=None, help="token-cache root (default data/cache/tokens)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--val-every", type=int, default=TrainerOptions.val_every,
+                   help="steps between validations and `last` checkpoints (0: a tenth of the steps)")
+    p.add_argument("--val-batches", type=int, default=TrainerOptions.val_batches,
+                   help="batches of held-out samples per validation")
+    p.set_defaults(func=_cmd_train)

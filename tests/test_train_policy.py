@@ -1,0 +1,354 @@
+"""dtlib.policies.tda and dtlib.train.policy on the smoke preset: the five variants, Stage 1 / Stage 2 (Alg. 1),
+checkpoints, resume, recipe refusal, bad input, two processes, chunk queue and temporal ensembling."""
+
+import csv
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from conftest import first_observation
+
+from dtlib.core.config import get_preset
+from dtlib.data.dataset import EpisodeDataset
+from dtlib.data.episode import list_episodes, open_episode
+from dtlib.data.generate import ensure_dataset
+from dtlib.models.ensembling import offline_ensemble
+from dtlib.models.token_cache import TokenCache, cache_dir_for
+from dtlib.policies import Normalizer, load_policy, make_policy
+from dtlib.policies.tda import VARIANTS, WORLD_MODEL, FullPolicy, TDAPolicy
+from dtlib.train import policy as TP
+from dtlib.train.policy import NonFiniteLossError, TrainerOptions, make_batch, train_policy
+from dtlib.train.schedules import warmup_cosine
+from dtlib.train.world_model import pretrain_from_dataset
+
+SMOKE = get_preset("smoke")
+OPTIONS = TrainerOptions(val_every=3, val_batches=2)  # one validation per 3-step stage, 8 held-out samples
+ROOT = Path(__file__).resolve().parents[1]
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """The smoke dataset, a few-step world model and a token-cache root."""
+    root = tmp_path_factory.mktemp("policy")
+    data = ensure_dataset(SMOKE, progress=False)
+    pretrain_from_dataset(SMOKE, data, root / "wm", progress=False)
+    return {"root": root, "data": data, "wm": root / "wm", "cache": root / "cache"}
+
+
+def run(env, variant, out, **kw):
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], "progress": False, "options": OPTIONS, "threads": 1,
+          **kw}
+    return train_policy(variant, SMOKE, env["data"], env["root"] / out, **kw)
+
+
+@pytest.fixture(scope="module")
+def runs(env):
+    """Five variants for three Stage-1 runs: Stage 2 of dream_only / full starts from act_tactile / hsa_only."""
+    out = {v: run(env, v, v) for v in ("act", "act_tactile", "hsa_only")}
+    out["dream_only"] = run(env, "dream_only", "dream_only", init=env["root"] / "act_tactile")
+    out["full"] = run(env, "full", "full", init=env["root"] / "hsa_only")
+    return out
+
+
+@pytest.fixture(scope="module")
+def observation():
+    """One real observer dict: the MuJoCo twin rendered at the first control step of a peg-in-hole episode."""
+    return first_observation("peg_in_hole", 3)[0]
+
+
+def read_log(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def episode_obs(path, t):
+    """What the observer would hand a policy at step t of a stored episode (raw units, uint8 images)."""
+    with open_episode(path) as ep:
+        obs = {k: ep.read(k, t) for k in ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/joint_pos",
+                                          "obs/ee_pose", "obs/gripper")}
+        obs["instruction"] = ep.attrs["instruction"]
+    return obs
+
+
+# ----- every variant ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_trains_and_its_checkpoint_acts(env, runs, observation, variant):
+    result = runs[variant]
+    stage = 2 if variant in ("dream_only", "full") else 1
+    assert set(k for k in result if k.startswith("stage")) == {f"stage{stage}"}
+    folder = result["policy"]
+    assert folder == folder.parent.parent / f"stage{stage}" / "best"
+    policy = load_policy(folder, name=variant, preset="smoke")
+    assert isinstance(policy, TDAPolicy) and policy.name == variant and policy.stage == stage
+    assert policy.dreams == (stage == 2) and policy.touch == (variant != "act")
+    assert (folder / WORLD_MODEL).is_file() == (variant != "act")
+    assert policy.provenance["data_digest"] == TP.data_digest(list_episodes(env["data"]))
+    policy.reset()
+    action = policy.select_action(observation)
+    assert action.shape == (7,) and action.dtype == np.float32 and np.isfinite(action).all()
+    rows = read_log(folder.parent / "log.csv")
+    train = [r for r in rows if r["split"] == "train"]
+    assert [int(r["step"]) for r in train] == [1, 2, 3] and [r["split"] for r in rows].count("val") == 1
+    lr = SMOKE.train.lr
+    assert [float(r["lr"]) for r in train] == pytest.approx([warmup_cosine(k, lr, 1, 3) for k in range(3)])
+    terms = {"loss", "l1", "kl"} | ({"hsa"} if variant in ("hsa_only", "full") else set()) \
+        | ({"world"} if stage == 2 else set())
+    for r in rows:
+        assert {k for k in ("loss", "l1", "kl", "hsa", "world") if r[k]} == terms
+        assert all(np.isfinite(float(r[k])) for k in terms)
+
+
+def test_stage1_twins_are_the_same_run(env, runs):
+    """`full`'s own Stage 1 is exactly `hsa_only`'s, which is why Stage 2 may start from the twin."""
+    own = run(env, "full", "full_own", stage=1)
+    twin = read_log(runs["hsa_only"]["stage1"]["best"].parent / "log.csv")
+    mine = read_log(own["stage1"]["best"].parent / "log.csv")
+    key = [{k: v for k, v in r.items() if k != "wall_s"} for r in mine]
+    assert key == [{k: v for k, v in r.items() if k != "wall_s"} for r in twin]
+    with pytest.raises(ValueError, match="holds variant 'act'; Stage 2 of 'full' starts from"):
+        run(env, "full", "full_bad", init=env["root"] / "act")
+
+
+def test_checkpoint_refuses_another_variant_or_preset(runs):
+    folder = runs["hsa_only"]["policy"]
+    with pytest.raises(ValueError, match="holds variant 'hsa_only', not 'full'"):
+        FullPolicy.load(folder)
+    with pytest.raises(ValueError, match="holds policy 'hsa_only', not 'full'"):
+        load_policy(folder, name="full")
+    with pytest.raises(ValueError, match="preset 'smoke', not 'cpu'"):
+        load_policy(folder, preset="cpu")
+    chunked = load_policy(folder, inference="chunk", n_action_steps=2)  # deployment fields may change
+    assert chunked.config.inference == "chunk" and chunked.n_action_steps == 2 and chunked.variant == "hsa_only"
+    with pytest.raises(ValueError, match="overrides must be deployment fields"):
+        load_policy(folder, variant="full")
+
+
+# ----- deployment: image path vs the cache of training, chunk queue, ensembling --------------------------
+def test_image_path_gives_the_training_tokens_and_actions(env, runs):
+    policy = load_policy(runs["full"]["policy"])
+    files = list_episodes(env["data"])
+    ds = EpisodeDataset(files, SMOKE, split="all", stats=policy.normalizer.stats)
+    cache = TokenCache(cache_dir_for(files, policy.model.policy, env["cache"]))
+    e, t = 2, 17
+    obs = episode_obs(ds.files[e], t)
+    policy.model.eval()  # as select_action runs it (frozen BatchNorm statistics)
+    rgb, tac = policy.model.policy.frozen_features(policy.observation_batch(obs))
+    for cam, feat in zip(("tpv_rgb", "wrist_rgb"), rgb, strict=True):
+        torch.testing.assert_close(feat[0], torch.from_numpy(cache.episode(ds.files[e], cam)[t].astype(np.float32)),
+                                   rtol=2e-3, atol=2e-3)  # the cache stores float16
+    torch.testing.assert_close(tac[0], torch.from_numpy(cache.episode(ds.files[e], "tactile_rgb")[t]
+                                                        .astype(np.float32)), rtol=2e-3, atol=2e-3)
+    index = sum(len(EpisodeDataset([f], SMOKE, split="all", stats=ds.stats)) for f in ds.files[:e]) + t
+    batch = make_batch(ds, cache, np.array([index]), policy.model_cfg.dream_horizon)
+    assert int(batch["episode"][0]) == e and int(batch["t"][0]) == t
+    want = policy.normalizer.action(policy.model.act(batch)[0].double().numpy())
+    np.testing.assert_allclose(policy.predict_chunk(obs), want, rtol=1e-2, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def stats(env):
+    return EpisodeDataset(env["data"], SMOKE, split="train").stats
+
+
+def test_temporal_ensembling_matches_the_offline_average(env, stats):
+    policy = make_policy("act_tactile", "smoke", inference="ensemble", temporal_k=0.3)
+    policy.normalizer = Normalizer(stats)
+    path = list_episodes(env["data"])[0]
+    obs = [episode_obs(path, t) for t in range(0, 24, 2)]  # 12 steps: more than one chunk (8) of overlap
+    chunks = np.stack([policy.predict_chunk(o) for o in obs])
+    policy.reset()
+    got = np.stack([policy.select_action(o) for o in obs])
+    np.testing.assert_allclose(got, offline_ensemble(chunks, k=0.3), rtol=1e-5, atol=1e-7)
+    policy.reset()  # a new episode forgets the old predictions
+    np.testing.assert_allclose(policy.select_action(obs[5]), chunks[5, 0], rtol=1e-5, atol=1e-7)
+
+
+def test_chunk_queue_executes_n_action_steps_per_query(env, stats, monkeypatch):
+    policy = make_policy("act", "smoke", inference="chunk", n_action_steps=3)
+    policy.normalizer = Normalizer(stats)
+    path = list_episodes(env["data"])[1]
+    obs = [episode_obs(path, t) for t in range(7)]
+    chunks = [policy.predict_chunk(o) for o in obs]
+    queried = []
+    real = policy.predict_chunk
+    monkeypatch.setattr(policy, "predict_chunk", lambda o: queried.append(o) or real(o))
+    got = [policy.select_action(o) for o in obs]
+    assert len(queried) == 3  # steps 0, 3, 6
+    want = [chunks[0][0], chunks[0][1], chunks[0][2], chunks[3][0], chunks[3][1], chunks[3][2], chunks[6][0]]
+    np.testing.assert_allclose(np.stack(got), np.stack(want), rtol=1e-6)
+    policy.reset()
+    np.testing.assert_allclose(policy.select_action(obs[4]), chunks[4][0], rtol=1e-6)
+    assert make_policy("act", "smoke", inference="chunk").n_action_steps == SMOKE.model.chunk
+    with pytest.raises(ValueError, match="n_action_steps must be 0 or 1 with inference='ensemble'"):
+        make_policy("act", "smoke", inference="ensemble", n_action_steps=4)
+    with pytest.raises(ValueError, match="inference must be one of"):
+        make_policy("act", "smoke", inference="mean")
+    with pytest.raises(ValueError, match="n_action_steps must be ≤ the chunk length"):
+        make_policy("act", "smoke", inference="chunk", n_action_steps=SMOKE.model.chunk + 1)
+
+
+def test_optimizer_gives_the_encoders_their_own_learning_rate():
+    policy = make_policy("full", "smoke")
+    opt = TP.make_optimizer(policy, replace(SMOKE.train, lr=1e-3, lr_encoder=1e-5))
+    lr_of = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+    named = dict(policy.model.named_parameters())
+    assert lr_of[id(named["policy.tactile.heads.0.adapter.alpha"])] == 1e-5
+    assert lr_of[id(named["policy.rgb.tpv_rgb.proj.weight"])] == 1e-5
+    assert lr_of[id(named["policy.queries"])] == 1e-3
+    assert id(named["forecaster.net.0.weight"]) not in lr_of  # F_η trains in Stage 2 only
+    assert not any(id(p) in lr_of for n, p in named.items() if n.startswith("policy.tactile.vit."))
+    policy.set_stage(2)
+    assert id(named["forecaster.net.0.weight"]) in {id(p) for g in TP.make_optimizer(policy, SMOKE.train)
+                                                     .param_groups for p in g["params"]}
+
+
+# ----- the model options the variants need ---------------------------------------------------------------
+def test_act_has_no_touch_and_the_cvae_draw_can_come_from_the_batch(stats):
+    policy = make_policy("act", "smoke")
+    model = policy.model
+    assert not any(p.requires_grad for p in model.policy.tactile.parameters())
+    assert not any(p.requires_grad for p in model.policy.tactile_proj.parameters())
+    g = torch.Generator().manual_seed(0)
+    H, W = SMOKE.sim.image_hw
+    batch = {"obs/tpv_rgb": torch.randint(0, 256, (2, H, W, 3), dtype=torch.uint8, generator=g),
+             "obs/wrist_rgb": torch.randint(0, 256, (2, H, W, 3), dtype=torch.uint8, generator=g),
+             "obs/joint_pos": torch.randn(2, 6, generator=g), "obs/gripper": torch.rand(2, generator=g),
+             "lang_emb": torch.randn(2, 384, generator=g), "action": torch.randn(2, SMOKE.model.chunk, 7, generator=g),
+             "action_is_pad": torch.zeros(2, SMOKE.model.chunk, dtype=torch.bool)}
+    model.train()
+    eps = torch.randn(2, SMOKE.model.latent_dim, generator=g)
+    a1 = model(dict(batch, cvae_noise=eps), 1).actions  # no tactile key needed
+    a2 = model(dict(batch, cvae_noise=eps), 1).actions
+    a3 = model(dict(batch, cvae_noise=-eps), 1).actions
+    torch.testing.assert_close(a1, a2)
+    assert not torch.allclose(a1, a3)
+    with pytest.raises(ValueError, match="cvae_noise"):
+        model(dict(batch, cvae_noise=eps[:1]), 1)
+    model.eval()
+    h, w = SMOKE.sim.tactile_hw
+    touch = torch.randint(0, 256, (2, 2, h, w, 3), dtype=torch.uint8, generator=g)
+    torch.testing.assert_close(model.act(batch, dream=False), model.act(dict(batch, **{"obs/tactile_rgb": touch}),
+                                                                        dream=False))
+    with pytest.raises(ValueError, match="needs the tactile streams"):
+        model(batch, 2)
+    assert model.losses(batch | {"obs/box_wrist": torch.zeros(2, 2, 5), "obs/box_tpv": torch.zeros(2, 2, 5)},
+                        SMOKE.train, 1, SMOKE.sim.image_hw)["hsa"] == 0
+
+
+# ----- resume, recipe, bad input -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def act_run(env):
+    """An uninterrupted 4-step `act` run (validation and `last` every 2 steps), the reference of two tests."""
+    return run(env, "act", "act4", steps=4, options=TrainerOptions(val_every=2, val_batches=1))
+
+
+def _losses(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+def test_a_killed_run_resumes_and_reproduces_the_losses(env, act_run, monkeypatch):
+    real = TDAPolicy.compute_loss
+    calls = []
+
+    def killed_at_step_3(self, batch, **kw):
+        if torch.is_grad_enabled():
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt  # killed after the step-2 checkpoint
+        return real(self, batch, **kw)
+
+    opts = TrainerOptions(val_every=2, val_batches=1)
+    monkeypatch.setattr(TDAPolicy, "compute_loss", killed_at_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        run(env, "act", "act_killed", steps=4, options=opts)
+    monkeypatch.setattr(TDAPolicy, "compute_loss", real)
+    stage = env["root"] / "act_killed" / "stage1"
+    assert [r["step"] for r in read_log(stage / "log.csv")] == ["1", "2", "2"]  # train 1, 2 and val 2
+    run(env, "act", "act_killed", steps=4, options=opts)
+    reference = act_run["stage1"]["best"].parent
+    assert _losses(read_log(stage / "log.csv")) == _losses(read_log(reference / "log.csv"))
+    for kind in ("last", "best"):
+        weights = (stage / kind / "model.safetensors").read_bytes()
+        assert weights == (reference / kind / "model.safetensors").read_bytes()
+
+
+def test_another_recipe_is_refused_naming_the_fields(env, act_run):
+    other = replace(SMOKE, train=replace(SMOKE.train, lr=3e-4))
+    with pytest.raises(ValueError, match=r"another recipe \(train.lr: 0.0001 → 0.0003\); delete .* --fresh"):
+        train_policy("act", other, env["data"], env["root"] / "act4", world_model=env["wm"], cache_root=env["cache"],
+                     progress=False, steps=4, options=TrainerOptions(val_every=2, val_batches=1))
+    with pytest.raises(ValueError, match=r"trainer.val_batches: 1 → 8"):
+        run(env, "act", "act4", steps=4, options=TrainerOptions(val_every=2))
+    again = run(env, "act", "act4", steps=4, options=TrainerOptions(val_every=2, val_batches=1))  # finished: no work
+    assert again["stage1"]["history"] == act_run["stage1"]["history"] and np.isnan(again["stage1"]["samples_per_s"])
+
+
+def test_bad_input_is_named(env, tmp_path, monkeypatch, capsys):
+    with pytest.raises(ValueError, match=r"variant must be one of \('act', 'act_tactile', 'hsa_only', 'dream_only', "
+                                         r"'full'\), got 'dream'"):
+        run(env, "dream", "x")
+    with pytest.raises(ValueError, match="python -m dtlib pretrain-world-model --preset smoke"):
+        run(env, "hsa_only", "x", world_model=tmp_path / "no_world_model")
+    with pytest.raises(ValueError, match=r"stage must be one of \(1,\) for variant 'act'"):
+        run(env, "act", "x", stage=2)
+    from dtlib.cli import main
+
+    assert main(["train", "--variant", "dream", "--preset", "smoke", "--data", str(env["data"]),
+                 "--out", str(tmp_path / "cli")]) == 2
+    assert "python -m dtlib train: error: variant must be one of" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="run `python -m dtlib train --variant full --stage 1"):
+        run(env, "full", "never_trained", stage=2)
+    for attr, value, match in (("preset", "cpu", "holds episodes of preset 'cpu'"),
+                               ("schema_version", 2, "has schema_version 2")):
+        folder = tmp_path / attr
+        folder.mkdir()
+        for i, f in enumerate(list_episodes(env["data"])[:2]):
+            (folder / f.name).write_bytes(f.read_bytes())
+            if i == 1:
+                with h5py.File(folder / f.name, "a") as h:
+                    h.attrs[attr] = value
+        with pytest.raises(ValueError, match=match):
+            train_policy("act", SMOKE, folder, tmp_path / "out", progress=False)
+    real = TDAPolicy.compute_loss
+    calls = []
+
+    def nan_at_step_2(self, batch, **kw):
+        terms = real(self, batch, **kw)
+        if torch.is_grad_enabled():
+            calls.append(1)
+            if len(calls) == 2:
+                terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(TDAPolicy, "compute_loss", nan_at_step_2)
+    with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step 2 of act stage 1.*smoke/mujoco/.*\.h5"):
+        run(env, "act", "nan", fresh=True)
+
+
+# ----- two processes -------------------------------------------------------------------------------------
+def test_two_processes_follow_the_one_process_run(env, act_run):
+    """torchrun, 2 CPU processes (gloo), per-process batch 2 of the global 4: the same losses as 1 process."""
+    out = env["root"] / "act4_ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "dtlib",
+           "train", "--variant", "act", "--preset", "smoke", "--data", str(env["data"]), "--out", str(out),
+           "--steps", "4", "--cache", str(env["cache"]), "--world-model", str(env["wm"]),  # W_φ: the same token cache
+           "--val-every", "2", "--val-batches", "1"]
+    env_vars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=ROOT, env=env_vars, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    one = read_log(act_run["stage1"]["best"].parent / "log.csv")
+    two = read_log(out / "stage1" / "log.csv")
+    assert [(r["step"], r["split"]) for r in two] == [(r["step"], r["split"]) for r in one]
+    for a, b in zip(one, two, strict=True):
+        for k in ("loss", "l1", "kl", "grad_norm"):
+            if a[k]:
+                np.testing.assert_allclose(float(b[k]), float(a[k]), rtol=1e-4, err_msg=f"{k} at step {a['step']}")
