@@ -89,8 +89,8 @@ class TrainConfig:
     lr_encoder: float = 1e-5  # AdamW learning rate of trainable encoders (App. B: 1e-5)
     weight_decay: float = 1e-4  # AdamW weight decay
     batch_size: int = 32  # samples per optimisation step
-    stage1_steps: int = 2000  # Stage-1 steps (L_action + λ_HSA L_HSA)
-    stage2_steps: int = 1000  # Stage-2 steps (+ λ_W L_W)
+    stage1_steps: int = 1200  # Stage-1 steps (L_action + λ_HSA L_HSA); cpu: five variants in ≤ 25 min on 2 cores
+    stage2_steps: int = 600  # Stage-2 steps (+ λ_W L_W)
     lambda_action: float = 1.0  # λ_a
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
