@@ -19,6 +19,8 @@ COMMAND_MODULES = [
     "dtlib.models.token_cache",
     "dtlib.data.hybrid",
     "dtlib.train.policy",
+    "dtlib.eval.perception_probe",
+    "dtlib.eval.expert_study",
 ]
 
 

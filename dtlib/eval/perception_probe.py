@@ -16,6 +16,7 @@ Tool stabilisation has no fit to localise (its tolerance is a tilt under pushes)
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,3 +174,25 @@ def perception_probe(folder: str | Path, tasks: Sequence[str] = INSERTION_TASKS,
                                                                                     frames.images.shape[1:3])),
                          **res, "clearance_mm": clearance})
     return pd.DataFrame(rows)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    hw = tuple(int(x) for x in args.image_hw.split("x")) if args.image_hw else None
+    cfg = ProbeConfig(epochs=args.epochs, image_hw=hw)
+    table = perception_probe(args.data, args.task or INSERTION_TASKS, args.camera or CAMERAS, cfg, args.max_episodes)
+    print(table.to_string(index=False))
+    if args.out:
+        table.to_csv(args.out, index=False)
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("perception-probe", help="can the cameras localise the fit at approach? (held-out RMS, mm)")
+    p.add_argument("--data", required=True, help="an engine folder holding <task>/ episodes, e.g. data/cpu/mujoco")
+    p.add_argument("--task", nargs="*", help=f"among {INSERTION_TASKS} (default: all three)")
+    p.add_argument("--camera", nargs="*", help=f"among {CAMERAS} (default: both)")
+    p.add_argument("--max-episodes", type=int, default=0, help="first N episodes per task (0: all)")
+    p.add_argument("--epochs", type=int, default=ProbeConfig.epochs)
+    p.add_argument("--image-hw", default="", help="resize frames first, e.g. 36x64 (default: as stored)")
+    p.add_argument("--out", default="", help="also write the table to this CSV")
+    p.set_defaults(func=_cmd)
