@@ -42,7 +42,7 @@ SEARCH_PITCH = 0.0004  # m between turns of the search spiral (≈ the radial cl
 SEARCH_SPEED = 0.02  # m/s along the spiral (faster drags the object out of the grasp: seen at 0.04)
 SEARCH_RADIUS = 0.006  # m, the spiral's largest radius (3σ of a 2 mm estimate)
 SEARCH_INSIDE = 0.0012  # m below the fixture's face at which the object counts as in the fit
-SEARCH_PRESS = 0.0006  # m the flange is commanded below the blocked object while it sweeps (a light press)
+SEARCH_PRESS = 0.0006  # m the object is commanded below the face while it sweeps (a light press)
 
 
 def solve_ik(backend: SimBackend, T_target: np.ndarray, q0: np.ndarray, iters: int = 40,
@@ -257,20 +257,22 @@ class Expert:
     def _contact_search(self, target_depth: float) -> Iterator[tuple[np.ndarray, float]]:
         """Find the fit by contact from an inexact estimate (`fixture_offset`): descend on the estimated axis;
         while the fixture's face blocks the object (touch: the object stops sinking although commanded lower),
-        press lightly and sweep an outward spiral around the estimate; once the object sinks below the face it
-        is in the fit: stop correcting sideways (the walls guide it) and push it home.
+        press lightly (`SEARCH_PRESS`, fixed at first contact) and sweep an outward spiral around the estimate;
+        once the object sinks below the face it is in the fit: stop correcting sideways (the walls guide it) and
+        push it home.
 
-        Lateral information comes from the estimate alone; the vertical test (height of the object's tip above
-        the fixture's face) is what touch and proprioception reveal at contact."""
+        Lateral information comes from the estimate alone; contact and the object's height below the face are
+        what touch and proprioception reveal. The grasp is taken as touch measured it before contact, so a
+        slide in the grasp is not chased. Measured (`python -m dtlib expert-study --search`): it recovers part
+        of what an inexact estimate costs, and most remaining failures drop the object (the sweep drags it
+        out of the grasp)."""
         v = self.v
         z_cmd, theta = 0.003, 0.0
         speed = SEARCH_DESCENT / self.hz
         inside = False
         hold_xy = np.zeros(2)
+        z_floor = None  # lowest object height commanded while blocked: a fixed press, not one that ratchets down
         T_fo = self.T_flange_obj()  # the grasp as touch measured it before contact: not chased while sliding
-
-        def flange_at(T_obj_goal: np.ndarray) -> np.ndarray:
-            return T_obj_goal @ inv(T_fo)
         for _ in range(self.steps(SEARCH_SECONDS)):
             T_true = self.b.object_pose(v.fixture.name)
             z_obj = float((inv(T_true) @ self.b.object_pose(v.held.name))[2, 3])  # tip height above the face
@@ -286,13 +288,17 @@ class Expert:
                 blocked = z_obj > -SEARCH_INSIDE and z_cmd < z_obj - 0.5 * SEARCH_PRESS
                 if blocked:  # on the face: advance along an Archimedean spiral r = pitch θ / 2π
                     self.phase = "search"
+                    if z_floor is None:
+                        z_floor = z_obj - SEARCH_PRESS
                     r = SEARCH_PITCH * theta / (2 * math.pi)
                     theta += SEARCH_SPEED / self.hz / max(r, SEARCH_PITCH)
                 r = min(SEARCH_PITCH * theta / (2 * math.pi), SEARCH_RADIUS)
                 offset = r * np.array([math.cos(theta), math.sin(theta)])
             press = SEARCH_PRESS if not inside else 0.002
             z_cmd = max(min(z_cmd - speed, z_obj - 0.0002), z_obj - press, target_depth)
-            self.T_cmd = flange_at(self.obj_goal(z_cmd, offset))
+            if z_floor is not None and not inside:  # the object slid up in the grasp: do not chase it down
+                z_cmd = max(z_cmd, z_floor)
+            self.T_cmd = self.obj_goal(z_cmd, offset) @ inv(T_fo)
             yield self.T_cmd, self.opening
 
     def vertex_in_flange(self) -> np.ndarray:
