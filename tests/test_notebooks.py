@@ -32,6 +32,8 @@ OUTPUTS = {
     "05": ["05_training.png", "05_mask_temporal.png", "05_mask_spatial.png", "05_probes.csv", "05_probe_gains.csv",
            "05_probes_pixels.csv", "05_drift.csv", "05_probes_finetune.csv", "05_forecast.csv", "05_forecast.png",
            "05_heatmaps.png", "05_predictions.png"],
+    "06": ["06_loss_curves.csv", "06_loss_curves.png", "06_hsa_hit_rate.csv", "06_hsa_maps.png", "06_dream_trace.png",
+           "06_dream_retrieval.png", "06_action_errors.csv", "06_action_errors.png", "06_dream_errors.csv"],
     "09": ["09_scene.png", "09_action_paths.png"],
 }
 # Written on the other presets only: the side-by-side with the taxim reference is skipped on smoke.
@@ -41,7 +43,8 @@ NEEDS_CHROMIUM = {"09_scene.png", "09_action_paths.png"}
 # What a notebook leaves in the session's data root (`DTLIB_DATA`/smoke/) when it has run: proof that its kernel
 # read and wrote there (a notebook run alone builds what it needs, so each holds after its own run too).
 DATA_WRITTEN = {"02": ["mujoco/*/*.h5"], "03": ["pybullet/*/*.h5", "hybrid.txt"],
-                "05": ["world_model_tactile/encoder.pt", "world_model_rgb/encoder.pt"]}
+                "05": ["world_model_tactile/encoder.pt", "world_model_rgb/encoder.pt"],
+                "06": ["policies/*/stage*/best/policy.json"]}
 MTIME_SLACK_S = 0.5  # file timestamps come from a coarser clock than time.time()
 
 

@@ -37,7 +37,9 @@
   samples of a batch (HSA's in-batch negatives are per rank) or dropout is on (masks are drawn per rank).
 
 CLI: ``python -m dtlib train --variant V --preset P --data MANIFEST --out RUN [--stage 1|2] [--steps N]
-[--fresh] [--init RUN] [--world-model DIR] [--val-every K]``.
+[--fresh] [--init RUN] [--world-model DIR] [--val-every K]``. `ensure_policies(preset)` runs those commands for the
+variants still missing (``data/<preset>/policies/<variant>``, the hybrid dataset, the tactile world model), and
+`initial_policy` rebuilds a run's Stage-1 starting point.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ from dtlib.policies.tda import (
     STAGE1_TWINS,
     TERMS,
     VARIANT_CLASSES,
+    VARIANTS,
     WEIGHTS,
     TDAPolicy,
     TDAPolicyConfig,
@@ -555,6 +558,69 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
             result[f"stage{s}"] = summary
             result["policy"] = summary["best"]
     return result
+
+
+def initial_policy(variant: str, preset: Preset | str, world_model: str | os.PathLike | None = None) -> TDAPolicy:
+    """The Stage-1 policy of `variant` exactly as `train_policy` initialises it (seeded by `TrainConfig.seed`), with
+    W_φ from `world_model` (a world-model run folder or its ``encoder.pt``; default
+    ``data/<preset>/world_model_tactile``; `act` needs none): the "before" of a Stage-1 run (notebook 06)."""
+    check_variant(variant)
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    if not isinstance(preset, Preset):
+        raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
+    try:
+        world_path = world_model_file(world_model, preset, f"data/{preset.name}/hybrid.txt")
+    except ValueError:
+        if variant != "act":
+            raise
+        world_path = None
+    return _stage1_policy(variant, preset, world_path)
+
+
+def policy_runs(preset: Preset | str) -> Path:
+    """Where `ensure_policies` keeps the run folders: ``data/<preset>/policies/`` (one folder per variant)."""
+    from dtlib.core.paths import data_dir
+
+    name = preset.name if isinstance(preset, Preset) else get_preset(preset).name
+    return data_dir(name) / "policies"
+
+
+STAGE2_INIT = {"dream_only": "act_tactile", "full": "hsa_only"}  # whose Stage-1 run each Stage 2 starts from
+
+
+def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *, progress: bool = False,
+                    threads: int | None = None) -> dict[str, Path]:
+    """The run folder of each of `variants`, training whatever is missing exactly as the CLI would:
+
+    ``python -m dtlib train --variant V --preset P --data data/P/hybrid.txt --out data/P/policies/V``
+    (+ ``--init data/P/policies/act_tactile`` for dream_only, ``--init data/P/policies/hsa_only`` for full), on the
+    hybrid dataset (`dtlib.data.hybrid.ensure_hybrid`, built when missing) with the world model
+    ``data/P/world_model_tactile`` (pretrained by `dtlib.train.world_model.pretrain_from_dataset` when it has no
+    ``encoder.pt``). Finished runs are skipped and interrupted ones resumed (`train_policy`); the Stage-1 twin of a
+    requested dream_only / full is trained too. Returns ``{variant: run folder}`` in the order of `variants`.
+    """
+    from dtlib.core.paths import data_dir
+    from dtlib.data.hybrid import ensure_hybrid
+    from dtlib.train.world_model import pretrain_from_dataset
+
+    if isinstance(variants, str) or not variants:
+        raise ValueError(f"variants must be a non-empty list of {VARIANTS}, got {variants!r}")
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"variants must be drawn from {VARIANTS}, got {v!r}")
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    if not isinstance(preset, Preset):
+        raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
+    data = ensure_hybrid(preset).with_suffix(".txt")
+    world = data_dir(preset.name) / "world_model_tactile"
+    if not (world / ENCODER).is_file():
+        pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
+    runs = policy_runs(preset)
+    needed = set(variants) | {STAGE2_INIT[v] for v in variants if v in STAGE2_INIT}
+    for v in (v for v in VARIANTS if v in needed):
+        init = runs / STAGE2_INIT[v] if v in STAGE2_INIT else None
+        train_policy(v, preset, data, runs / v, init=init, world_model=world, progress=progress, threads=threads)
+    return {v: runs / v for v in variants}
 
 
 # ---------------------------------------------------------------------------------------------- CLI
