@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = [
     "dtlib.notebooks",
     "dtlib.data.generate",
+    "dtlib.data.lerobot_export",
     "dtlib.viewer",
     "dtlib.train.world_model",
     "dtlib.models.token_cache",
@@ -21,6 +22,7 @@ COMMAND_MODULES = [
     "dtlib.train.policy",
     "dtlib.eval.perception_probe",
     "dtlib.eval.expert_study",
+    "dtlib.eval.evaluate",
 ]
 
 

@@ -18,20 +18,14 @@ from collections import Counter
 from collections.abc import Sequence
 
 import pandas as pd
-from scipy.stats import binomtest
 from tqdm.auto import tqdm
 
 from dtlib.core.config import PRESET_NAMES, get_preset
 from dtlib.data.generate import attempt_seed
 from dtlib.eval.closed_loop import run_trial
 from dtlib.eval.perception_probe import INSERTION_TASKS
+from dtlib.eval.stats import wilson
 from dtlib.policies.registry import make_policy
-
-
-def wilson(k: int, n: int) -> tuple[float, float]:
-    """Wilson 95 % interval of k successes in n trials (scipy.stats.binomtest)."""
-    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return float(ci.low), float(ci.high)
 
 
 def expert_study(sigmas_mm: Sequence[float], trials: int, search: bool = False, tasks: Sequence[str] = INSERTION_TASKS,
