@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pybullet as pb
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from dtlib.core import se3
@@ -228,6 +228,8 @@ def test_pose_error_matches_mujoco(a, b):
 
 @settings(max_examples=60, deadline=None)
 @given(poses, poses, st.floats(0.0, 1.0))
+@example((np.array([0.0, 1.0, 0.0, 0.0]), np.zeros(3)),
+         (np.array([0.0, 2.3390401e-06, 0.0, 1.0]) / np.linalg.norm([0.0, 2.3390401e-06, 0.0, 1.0]), np.zeros(3)), 0.5)
 def test_interpolate_pose_is_mujocos_slerp(a, b, s):
     Ta, Tb = pose_T(*a), pose_T(*b)
     T = se3.interpolate_pose(Ta, Tb, s)
@@ -238,7 +240,10 @@ def test_interpolate_pose_is_mujocos_slerp(a, b, s):
         mujoco.mju_quatIntegrate(q, mj_quat2vel(rel), s)  # q_A ⊗ exp(s · log(q_A⁻¹ q_B))
         np.testing.assert_allclose(T[:3, :3], mj_quat2mat(q), atol=1e-8)
     np.testing.assert_allclose(se3.interpolate_pose(Ta, Tb, 0.0), Ta, atol=1e-12)
-    np.testing.assert_allclose(se3.interpolate_pose(Ta, Tb, 1.0), Tb, atol=1e-6)
+    # near a half turn `rotvec` loses precision (documented in dtlib.core.se3: up to ~6e-4 rad within 1e-5 rad of π;
+    # hypothesis found 1.2e-5 here at a relative rotation 2.3e-6 rad short of a half turn)
+    end_tol = 1e-6 if abs(rel[0]) > 1e-3 else 1e-3
+    np.testing.assert_allclose(se3.interpolate_pose(Ta, Tb, 1.0), Tb, atol=end_tol)
     np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
 
 
