@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
-from dtlib.core.io import atomic_path, write_json_atomic
+from dtlib.core.io import atomic_path, process_alive, write_json_atomic
 from dtlib.data.episode import (
     ENGINES,
     TASK_NAMES,
@@ -207,7 +207,7 @@ class _Lock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
             except FileExistsError:
                 pid = self._holder()
-                if pid is not None and _alive(pid):
+                if pid is not None and process_alive(pid):
                     raise ValueError(f"--out {out} is being written by another generator (pid {pid}); "
                                      f"wait for it or delete {self.path} if that process is gone") from None
                 self.path.unlink(missing_ok=True)  # stale lock of a killed run
@@ -228,14 +228,6 @@ class _Lock:
             self.path.unlink(missing_ok=True)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -621,7 +613,7 @@ def _live_lock(folder: Path) -> int | None:
         pid = int((folder / LOCK_NAME).read_text().strip())
     except (OSError, ValueError):
         return None
-    return pid if _alive(pid) else None
+    return pid if process_alive(pid) else None
 
 
 def merge_shards(shard_dirs: Sequence[str | os.PathLike] | str | os.PathLike, out: str | os.PathLike,

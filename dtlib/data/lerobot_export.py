@@ -66,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.io import atomic_folder
+from dtlib.core.io import atomic_folder, process_alive
 from dtlib.data.episode import open_episode, read_episode
 
 CODEBASE_VERSION = "v3.0"
@@ -240,7 +240,7 @@ def _stale_temps(out: Path) -> None:
     for p in out.parent.glob(f".{out.name}.*"):
         tail = p.name[len(out.name) + 2:]
         for tag in ("tmp", "old"):
-            if tail.startswith(tag) and tail[len(tag):].isdigit() and not _alive(int(tail[len(tag):])):
+            if tail.startswith(tag) and tail[len(tag):].isdigit() and not process_alive(int(tail[len(tag):])):
                 shutil.rmtree(p, ignore_errors=True)
 
 
@@ -251,14 +251,6 @@ def _is_export(folder: Path) -> bool:
         return False
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def export_lerobot(data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike,
