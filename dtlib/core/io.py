@@ -90,3 +90,8 @@ def process_alive(pid: int) -> bool:
         return True
     return True
 
+
+
+def write_table_atomic(table: Any, path: str | os.PathLike) -> Path:
+    """A pandas table as CSV (no index) at `path`, atomically."""
+    return write_text_atomic(path, table.to_csv(index=False))

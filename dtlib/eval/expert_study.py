@@ -21,6 +21,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from dtlib.core.config import PRESET_NAMES, get_preset
+from dtlib.core.io import write_table_atomic
 from dtlib.data.generate import attempt_seed
 from dtlib.eval.closed_loop import run_trial
 from dtlib.eval.perception_probe import INSERTION_TASKS
@@ -55,7 +56,7 @@ def _cmd(args: argparse.Namespace) -> int:
     table = expert_study(sigmas, args.trials, args.search, preset=args.preset, engine=args.engine)
     print(table.to_string(index=False))
     if args.out:
-        table.to_csv(args.out, index=False)
+        write_table_atomic(table, args.out)
     return 0
 
 

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dtlib.core.io import write_table_atomic
 from dtlib.data.episode import list_episodes, open_episode
 from dtlib.sim.tasks import variants
 
@@ -182,7 +183,7 @@ def _cmd(args: argparse.Namespace) -> int:
     table = perception_probe(args.data, args.task or INSERTION_TASKS, args.camera or CAMERAS, cfg, args.max_episodes)
     print(table.to_string(index=False))
     if args.out:
-        table.to_csv(args.out, index=False)
+        write_table_atomic(table, args.out)
     return 0
 
 
