@@ -6,7 +6,12 @@ backward, gradient clipping and the AdamW update. The batch is synthetic, with t
 `EpisodeDataset` batch (no dataset needed). The forward pass is `compute_loss` alone, under `torch.no_grad`.
 Figures are the minimum over the timed steps (timeit's convention on a machine whose cores are shared).
 
-    .venv/bin/python bench/train.py [--steps 10] [--threads 2]
+With ``--data MANIFEST`` (a built dataset and its token cache) it also times the batch a step reads: the
+`EpisodeDataset` samples with their frames (``images=True``, what the trainer read before) and without them
+(``images=False``: the token cache stands in for the frames, what the trainer reads now), each plus
+`TokenCache.attach`.
+
+    .venv/bin/python bench/train.py [--steps 10] [--threads 2] [--data data/cpu/hybrid.txt]
 """
 
 from __future__ import annotations
@@ -50,10 +55,34 @@ def best_ms(fn, steps: int, warmup: int = 2) -> float:
     return min(times)
 
 
+def batch_ms(manifest: str, policy, batch_size: int, steps: int) -> dict[str, float]:
+    """Best ms to assemble one training batch of `manifest` with and without reading the frames."""
+    import numpy as np
+
+    from dtlib.data.dataset import EpisodeDataset, resolve_files
+    from dtlib.models.token_cache import TokenCache, cache_dir_for
+    from dtlib.train.policy import make_batch
+
+    files = sorted(resolve_files(manifest))
+    folder = cache_dir_for(files, policy.model.policy, None)
+    if not (folder / "manifest.json").is_file():
+        raise SystemExit(f"--data {manifest}: no token cache at {folder} (train a policy on it first)")
+    cache = TokenCache(folder)
+    out = {}
+    for images in (True, False):
+        ds = EpisodeDataset(files, "cpu", split="train", images=images)
+        rng = np.random.default_rng(0)
+        out[f"images={images}"] = best_ms(lambda ds=ds, rng=rng: make_batch(
+            ds, cache, rng.choice(len(ds), batch_size, replace=False), policy.model_cfg.dream_horizon), steps)
+        ds.close()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10, help="timed steps per measurement")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--data", default="", help="manifest of a built dataset with a token cache: time its batches")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -89,6 +118,11 @@ def main() -> None:
         print(f"stage{stage}_samples_per_s: {b / step_ms * 1000:.1f}")
         print(f"stage{stage}_step_ms: {step_ms:.1f}")
         print(f"stage{stage}_train_over_forward_ratio: {step_ms / fwd_ms:.2f}")
+    if args.data:
+        ms = batch_ms(args.data, policy, b, args.steps)
+        for k, v in ms.items():
+            print(f"batch_ms[{k}]: {v:.1f}")
+        print(f"batch_with_over_without_images_ratio: {ms['images=True'] / ms['images=False']:.1f}")
 
 
 if __name__ == "__main__":

@@ -189,6 +189,21 @@ def test_worker_processes_give_the_same_batches(folder):
     assert all(torch.equal(x, y) for x, y in zip(ref, got, strict=True))
 
 
+def test_without_images_the_samples_are_the_rest_and_no_file_is_opened(folder):
+    """images=False (a trainer over the token cache) gives every non-image entry of the full sample, equal, and
+    never opens an episode file after the constructor."""
+    full, lean = _ds(folder, split="all"), _ds(folder, split="all", images=False)
+    image_keys = {*D.IMAGE_KEYS, "future/tactile_rgb"}
+    for i in np.random.default_rng(1).permutation(len(full))[:25]:
+        a, b = full[int(i)], lean[int(i)]
+        assert set(b) == set(a) - image_keys
+        for k, v in b.items():
+            assert torch.equal(v, a[k]) if isinstance(v, torch.Tensor) else v == a[k]
+    assert lean._handles == {}
+    with pytest.raises(ValueError, match="images must be True or False"):
+        _ds(folder, images="no")
+
+
 def test_open_file_cap(folder, monkeypatch):
     monkeypatch.setattr(D, "MAX_OPEN_FILES", 2)
     ds = _ds(folder, split="all")

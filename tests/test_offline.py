@@ -174,6 +174,22 @@ def test_mean_trajectory_chunk_is_the_brute_force_mean():
             np.testing.assert_allclose(got[j], want, rtol=1e-12)
 
 
+def test_mean_trajectory_chunk_on_the_absolute_clock():
+    """step=t aligns every training episode at its own step t (clamped to its last step), then averages."""
+    rng = np.random.default_rng(1)
+    train = [rng.normal(size=(n, 7)) for n in (9, 14, 20)]
+    for t, chunk in ((0, 4), (5, 6), (12, 5), (30, 3)):
+        got = O.mean_trajectory_chunk(train, None, chunk, step=t)
+        for j in range(chunk):
+            rows = [a[min(t, len(a) - 1) + j] for a in train if min(t, len(a) - 1) + j < len(a)]
+            want = np.mean(rows, 0) if rows else np.mean([a[-1] for a in train], 0)
+            np.testing.assert_allclose(got[j], want, rtol=1e-12)
+    with pytest.raises(ValueError, match="not both"):
+        O.mean_trajectory_chunk(train, 0.5, 4, step=3)
+    with pytest.raises(ValueError, match="step"):
+        O.mean_trajectory_chunk(train, None, 4)
+
+
 def test_mean_trajectory_errors_are_the_brute_force_baseline(tmp_path):
     files = []
     for i, (task, T) in enumerate([("peg_in_hole", 12), ("peg_in_hole", 17), ("peg_in_hole", 9), ("usb_insert", 14),
@@ -202,6 +218,10 @@ def test_mean_trajectory_errors_are_the_brute_force_baseline(tmp_path):
                                    [e[:, :3].mean() * 1000, np.degrees(e[:, 3:6]).mean(), e[:, 6].mean() * 1000],
                                    rtol=1e-9)
     assert set(got.model) == {O.BASELINE} and got.loc["all", "n_episodes"] == len(val)
+    absolute = O.mean_trajectory_errors(files, "smoke", chunk=chunk, stride=2, val_fraction=0.34, clock="absolute")
+    assert set(absolute.model) == {O.CLOCKS["absolute"]} and len(absolute) == len(got)
+    with pytest.raises(ValueError, match="clock must be one of"):
+        O.mean_trajectory_errors(files, "smoke", clock="wall")
 
 
 # ----- the dream --------------------------------------------------------------------------------------------

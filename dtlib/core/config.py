@@ -49,7 +49,7 @@ class ModelConfig:
     latent_dim: int = 32  # CVAE latent size
     chunk: int = 20  # action chunk length H
     action_dim: int = 7  # 6-D end-effector Δ-pose + gripper
-    dropout: float = 0.1  # transformer dropout
+    dropout: float = 0.0  # transformer dropout (paper 0.1; cpu 0: CPU masks cost ~40 % of a step, bench/train.py)
     kl_weight: float = 10.0  # β_KL of the CVAE
     rgb_backbone: str = "resnet18"  # torchvision trunk for the TPV and wrist cameras
     rgb_image_hw: tuple[int, int] = (36, 64)  # (H, W) fed to the RGB trunk (renders are resized to it)
@@ -70,7 +70,7 @@ class ModelConfig:
     tactile_heads: int = 4  # tactile ViT heads (ViT-L: 16)
     adapter_hidden: int = 512  # residual adapter MLP hidden width (App. B)
     adapter_depth: int = 3  # residual adapter MLP layers (App. B)
-    adapter_dropout: float = 0.1  # residual adapter dropout (App. B)
+    adapter_dropout: float = 0.0  # residual adapter dropout (App. B: 0.1, the paper preset; cpu 0, as `dropout`)
     adapter_alpha0: float = 0.1  # initial value of the learnable residual scale α (App. B)
     pool_heads: int = 8  # heads of the one-query attention pooling (App. B)
     hsa_layer: int = 1  # encoder layer whose tokens feed HSA (1-based, "intermediate layer")
@@ -202,7 +202,7 @@ def _paper() -> Preset:
                       pybullet_episodes_per_task=250, workers=8),
         model=ModelConfig(
             hidden_dim=512, ff_dim=3200, enc_layers=4, dec_layers=7, heads=8, latent_dim=32,
-            chunk=45, kl_weight=10.0, rgb_image_hw=(480, 640), rgb_frozen=True, rgb_layers=4,
+            chunk=45, kl_weight=10.0, dropout=0.1, rgb_image_hw=(480, 640), rgb_frozen=True, rgb_layers=4,
             cvae_layers=4, forecaster_hidden=1024,
             tactile_image_hw=(224, 224), tactile_patch=16, tactile_dim=1024, tactile_depth=24,
             tactile_heads=16, adapter_hidden=512, adapter_depth=3, adapter_dropout=0.1,

@@ -35,7 +35,9 @@ episode does not depend on which other files are present or on their order.
 
 Loading: the small per-step arrays of every episode are read and validated once (a bad file is
 reported by name); images are read one frame at a time from HDF5 files opened lazily, once per
-worker process.
+worker process. With ``images=False`` no frame is read and no file is opened after the constructor: a trainer
+that takes the frozen encoders' outputs from `dtlib.models.token_cache` needs only (episode, t), and reading the
+frames it would drop was half of a cpu-preset training step.
 """
 
 from __future__ import annotations
@@ -189,7 +191,7 @@ class EpisodeDataset(Dataset):
     def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str = "cpu",
                  split: str = "train", val_fraction: float = 0.1, stats: NormStats | str | os.PathLike | None = None,
                  normalize: bool = True, extra_keys: Sequence[str] = (), chunk: int | None = None,
-                 dream_horizon: int | None = None) -> None:
+                 dream_horizon: int | None = None, images: bool = True) -> None:
         from dtlib.data.generate import task_names
 
         if isinstance(preset, str):
@@ -205,6 +207,10 @@ class EpisodeDataset(Dataset):
             allowed = sorted(set(SCHEMA) - set(IMAGE_KEYS) - set(SMALL_KEYS))
             raise ValueError(f"extra_keys must be other schema fields ({allowed}), got {bad}")
         self.extra_keys = tuple(extra_keys)
+        if not isinstance(images, bool):
+            raise ValueError(f"images must be True or False (read the frames, or leave them to a token cache), "
+                             f"got {images!r}")
+        self.images = images
         self.task_names = task_names()
         all_files = resolve_files(source)
         small, attrs, dims = [], [], None
@@ -276,8 +282,9 @@ class EpisodeDataset(Dataset):
         e, t = (int(v) for v in self._index[i])
         small = self._small[e]
         T = len(small["action"])
-        ep = self._file(e)
-        sample: dict[str, Any] = {key: torch.from_numpy(ep.read(key, t, check=False)) for key in IMAGE_KEYS}
+        ep = self._file(e) if self.images or self.extra_keys else None
+        sample: dict[str, Any] = ({key: torch.from_numpy(ep.read(key, t, check=False)) for key in IMAGE_KEYS}
+                                  if self.images else {})
         for key in (*PROPRIO_KEYS, *BOX_KEYS):
             sample[key] = torch.from_numpy(np.array(small[key][t]))
         end = min(t + self.chunk, T)
@@ -288,7 +295,8 @@ class EpisodeDataset(Dataset):
         sample["action"] = torch.from_numpy(action)
         sample["action_is_pad"] = torch.from_numpy(pad)
         tf = t + self.dream_horizon
-        sample["future/tactile_rgb"] = torch.from_numpy(ep.read("obs/tactile_rgb", min(tf, T - 1), check=False))
+        if self.images:
+            sample["future/tactile_rgb"] = torch.from_numpy(ep.read("obs/tactile_rgb", min(tf, T - 1), check=False))
         sample["future/is_pad"] = torch.tensor(tf > T - 1)
         for key in self.extra_keys:
             sample[key] = torch.from_numpy(np.asarray(ep.read(key, t)))

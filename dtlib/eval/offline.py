@@ -59,6 +59,7 @@ ERROR_COLUMNS = ("model", "task", *UNITS, "n_episodes", "n_samples")
 DREAM_COLUMNS = ("model", "task", "dream_l2", "copy_l2", "dream_mse", "copy_mse", "dream_better_fraction",
                  "n_episodes", "n_samples")
 BASELINE = "mean trajectory"
+CLOCKS = {"normalised": BASELINE, "absolute": "mean trajectory (absolute t)"}  # baseline clock → model name
 ALL = "all"
 OBS_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/joint_pos", "obs/ee_pose", "obs/gripper")
 
@@ -298,19 +299,25 @@ def action_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.Path
     return errors.table(policy.name)
 
 
-def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float, chunk: int) -> np.ndarray:
-    """The mean-trajectory baseline's chunk (H, 7) at normalised time `u` = t / T ∈ [0, 1) from the training episodes'
-    action arrays (T', 7) of one task (module docstring)."""
+def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float | None, chunk: int, *,
+                          step: int | None = None) -> np.ndarray:
+    """The mean-trajectory baseline's chunk (H, 7) from the training episodes' action arrays (T', 7) of one task
+    (module docstring): at normalised time `u` = t / T ∈ [0, 1], or, with ``u=None``, at the absolute control step
+    `step` (the causal clock)."""
     if not train_actions:
         raise ValueError("train_actions must hold at least one training episode's actions")
-    if not 0.0 <= u <= 1.0:
+    if u is None:
+        _check_int("step", step, low=0)
+    elif step is not None:
+        raise ValueError(f"give u (normalised time) or step (absolute), not both: u={u!r}, step={step!r}")
+    elif not 0.0 <= u <= 1.0:
         raise ValueError(f"u must be a normalised time in [0, 1], got {u!r}")
     total = np.zeros((chunk, train_actions[0].shape[1]), np.float64)
     count = np.zeros(chunk, np.int64)
     last = np.zeros(train_actions[0].shape[1], np.float64)
     for a in train_actions:
         a = np.asarray(a, np.float64)
-        start = min(int(math.floor(u * len(a) + 0.5)), len(a) - 1)  # round half up
+        start = min(int(math.floor(u * len(a) + 0.5)) if u is not None else int(step), len(a) - 1)  # ½ up
         target, valid = chunk_target(a, start, chunk)
         total[valid] += target[valid]
         count += valid
@@ -320,9 +327,17 @@ def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float, chunk: 
 
 
 def mean_trajectory_errors(files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
-                           chunk: int | None = None, stride: int = 4, val_fraction: float = 0.1) -> pd.DataFrame:
+                           chunk: int | None = None, stride: int = 4, val_fraction: float = 0.1,
+                           clock: str = "normalised") -> pd.DataFrame:
     """The predict-the-mean-trajectory baseline scored like `action_errors` on the same held-out steps (`chunk`:
-    default the preset's; `val_fraction`: the trainer's split, `TrainerOptions.val_fraction` by default)."""
+    default the preset's; `val_fraction`: the trainer's split, `TrainerOptions.val_fraction` by default).
+
+    `clock`: ``"normalised"`` aligns episodes at t / T, which reads the held-out episode's length T — when it ends,
+    i.e. when its insertion finished: an oracle on timing no policy has (model ``"mean trajectory"``);
+    ``"absolute"`` aligns them at step t, what a policy that ignored its inputs could do (model
+    ``"mean trajectory (absolute t)"``)."""
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {tuple(CLOCKS)}, got {clock!r}")
     preset = _preset(preset)
     chunk = _check_int("chunk", chunk if chunk is not None else preset.model.chunk)
     _check_int("stride", stride)
@@ -344,9 +359,10 @@ def mean_trajectory_errors(files: str | os.PathLike | Sequence[str | os.PathLike
             actions = np.asarray(ep.read("action"), np.float64)
         for t in sampled_steps(info.steps, stride):
             target, valid = chunk_target(actions, int(t), chunk)
-            errors.add(info.task, info.path, mean_trajectory_chunk(train[info.task], t / info.steps, chunk), target,
-                       valid)
-    return errors.table(BASELINE)
+            pred = (mean_trajectory_chunk(train[info.task], t / info.steps, chunk) if clock == "normalised" else
+                    mean_trajectory_chunk(train[info.task], None, chunk, step=int(t)))
+            errors.add(info.task, info.path, pred, target, valid)
+    return errors.table(CLOCKS[clock])
 
 
 def dream_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,

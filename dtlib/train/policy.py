@@ -382,8 +382,10 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
 
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
-    train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats)
-    val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats)
+    train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats,
+                              images=False)  # the token cache stands in for every frame
+    val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats,
+                            images=False)
     if policy.normalizer is None:
         policy.normalizer = Normalizer(train_ds.stats)
     encoders = policy.model.policy
