@@ -1,7 +1,7 @@
 """Closed-loop evaluation throughput: episodes per minute in MuJoCo and PyBullet, 1 and 2 workers (§4.2, App. E).
 
     .venv/bin/python bench/evaluate.py [--checkpoint FOLDER] [--expert-trials 8] [--learned-trials 2]
-                                       [--engines mujoco,pybullet] [--no-parallel] [--profile]
+                                       [--engines mujoco,pybullet] [--no-parallel] [--profile] [--envs 8]
 
 Every number goes through `dtlib.eval.evaluate.evaluate` (the `python -m dtlib evaluate` path: results CSV,
 resume bookkeeping, worker processes) on the cpu preset:
@@ -21,7 +21,10 @@ resets (the twin's and the policy's: the expert plans there) and the rest (CSV w
 With 2 workers, `*_w2_episodes_per_min` is the steady rate 2 / (mean trial wall time) of two busy workers; the
 rate over the whole call, with the spawning of two processes that import torch and build a twin, is
 `*_episodes_per_min_incl_startup` (and `startup_s` the time to the first result less that trial's own). The issue's
-targets on the cpu preset: ≥ 60 episodes/min in MuJoCo and ≥ 20 in PyBullet for the full model. The machine's
+targets on the cpu preset: ≥ 60 episodes/min in MuJoCo and ≥ 20 in PyBullet for the full model. With
+``--envs N`` the learned policy also runs N episodes side by side in one process, its model queries batched into
+one pass per control step (`dtlib.eval.closed_loop.run_trials`): ``full_envsN_*`` and ``full_chunk_envsN_*``
+(`--learned-trials` × N trials each, no time split). The machine's
 load average is printed: its two cores are shared, so the wall rates are lower bounds.
 """
 
@@ -98,14 +101,14 @@ class Timers:
 
 
 def run(label: str, policy: str | Path, engine: str, trials: int, workers: int, out_dir: Path,
-        inference: str | None = None) -> dict[str, float]:
+        inference: str | None = None, envs: int = 1) -> dict[str, float]:
     """Evaluate `trials` seeds spread over the four tasks; print and return the rates."""
     tasks = list(TASKS)
     per_task = max(1, -(-trials // len(tasks)))
     tasks = tasks[: min(len(tasks), trials)]
     done: list[float] = []
     timers = Timers()
-    if workers == 1:
+    if workers == 1 and envs == 1:
         cls = ExpertPolicy if str(policy) == "expert" else TDAPolicy
         timers.wrap(cls, "select_action", "policy")
         timers.wrap(cls, "reset", "reset")
@@ -118,22 +121,23 @@ def run(label: str, policy: str | Path, engine: str, trials: int, workers: int, 
     try:
         rows = E.evaluate(policy, engine, tasks, trials=per_task, seed=0,
                           out=out_dir / f"{label}_{engine}_{workers}.csv", preset=PRESET, workers=workers, threads=1,
-                          inference=inference, progress=False,
+                          inference=inference, progress=False, envs=envs,
                           on_trial=lambda row, n: done.append(time.perf_counter()))
     finally:
         timers.restore()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = len(rows)
     steps = int(rows["steps"].sum())
-    tag = f"{label}_{engine}" + ("" if workers == 1 else f"_w{workers}")
+    tag = f"{label}_{engine}" + ("" if workers == 1 else f"_w{workers}") + ("" if envs == 1 else f"_envs{envs}")
     res = {"episodes": n, "steps": steps, "mean_steps": steps / n, "success": float(rows["success"].mean())}
     if workers == 1:
         res["episodes_per_min"] = 60 * n / wall
         res["steps_per_s"] = steps / wall
         res["cpu_s_per_episode"] = cpu / n
-        for part in ("policy", "observer", "physics", "ik", "reset"):
-            res[f"share_{part}"] = timers.total[part] / wall
-        res["share_other"] = 1 - sum(timers.total.values()) / wall
+        if envs == 1:
+            for part in ("policy", "observer", "physics", "ik", "reset"):
+                res[f"share_{part}"] = timers.total[part] / wall
+            res["share_other"] = 1 - sum(timers.total.values()) / wall
     else:  # each worker runs its trials one after another: W / (mean trial time) once they have started
         res["episodes_per_min"] = 60 * workers / float(rows["wall_s"].mean())
         res["episodes_per_min_incl_startup"] = 60 * n / wall
@@ -163,6 +167,7 @@ def main() -> None:
     ap.add_argument("--engines", default="mujoco,pybullet", help="comma-separated engines")
     ap.add_argument("--no-parallel", action="store_true", help="skip the 2-worker runs")
     ap.add_argument("--profile", action="store_true", help="also cProfile one learned trial per engine")
+    ap.add_argument("--envs", type=int, default=1, help="also run the learned policy N episodes side by side")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"load_average_1min: {os.getloadavg()[0]:.2f}")
@@ -179,6 +184,12 @@ def main() -> None:
             chunk = run("full_chunk", learned, engine, args.learned_trials, 1, out, inference="chunk")
             print(f"full_chunk_{engine}_episodes_per_min_at_expert_length: "
                   f"{60 * chunk['steps_per_s'] / expert['mean_steps']:.3f}")
+            if args.envs > 1:
+                for label, inference in (("full", None), ("full_chunk", "chunk")):
+                    r = run(label, learned, engine, args.envs * args.learned_trials, 1, out, inference=inference,
+                            envs=args.envs)
+                    print(f"{label}_{engine}_envs{args.envs}_episodes_per_min_at_expert_length: "
+                          f"{60 * r['steps_per_s'] / expert['mean_steps']:.3f}")
             if not args.no_parallel:
                 run("expert", "expert", engine, args.expert_trials, 2, out)
                 w2 = run("full", learned, engine, 2 * args.learned_trials, 2, out)

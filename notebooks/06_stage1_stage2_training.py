@@ -171,14 +171,17 @@ fig.savefig(FIG / "06_dream_retrieval.png", dpi=120)
 # At every `STRIDE`-th step of every held-out episode (the trainer's validation split), each policy predicts a chunk
 # from the stored observation in inference mode (eval, no gradient, CVAE latent 0; Think–Dream–Act for
 # `dream_only` and `full`), and we take the mean absolute error against the expert's chunk: position (mm),
-# rotation-vector components (deg), gripper opening (mm). The reference is the **mean trajectory**: per task,
-# the training episodes' mean chunk at the same normalised time $t/T$, which ignores the observation. A policy
-# that does not beat it has learned nothing an open-loop replay would not give.
+# rotation-vector components (deg), gripper opening (mm). The references ignore the observation: per task, the
+# training episodes' mean chunk at the same **normalised time** $t/T$ (`mean trajectory`: it reads the held-out
+# episode's length $T$, i.e. when the expert finished, an oracle on timing) and at the same **absolute step** $t$
+# (`mean trajectory (absolute t)`: what a replay of the average demonstration gives). A policy that does not beat
+# the second has learned nothing an open-loop replay would not give.
 
 # %%
 errors = pd.concat([offline.action_errors(p, data, PRESET, stride=STRIDE) for p in policies.values()]
                    + [offline.mean_trajectory_errors(data, PRESET, chunk=preset.model.chunk, stride=STRIDE,
-                                                     val_fraction=val_fraction)], ignore_index=True)
+                                                     val_fraction=val_fraction, clock=clock)
+                      for clock in offline.CLOCKS], ignore_index=True)
 errors.to_csv(FIG / "06_action_errors.csv", index=False)
 fig = offline.plot_action_errors(errors)
 fig.savefig(FIG / "06_action_errors.png", dpi=120)
@@ -186,11 +189,12 @@ errors.pivot(index="task", columns="model", values="pos_mm").round(3)
 
 # %%
 overall = errors[errors.task == "all"].set_index("model")[list(offline.UNITS)]
-ratio = overall / overall.loc[offline.BASELINE]
-for model, row in ratio.drop(index=offline.BASELINE).iterrows():
-    verdict = "beats" if (row < 1).all() else "does NOT beat"
-    print(f"{model:12s} {verdict} the mean trajectory: error ÷ baseline " +
-          ", ".join(f"{c} {row[c]:.2f}" for c in offline.UNITS))
+for name in offline.CLOCKS.values():
+    ratio = overall / overall.loc[name]
+    for model, row in ratio.drop(index=list(offline.CLOCKS.values())).iterrows():
+        verdict = "beats" if (row < 1).all() else "does NOT beat"
+        print(f"{model:12s} {verdict} {name}: error ÷ baseline "
+              + ", ".join(f"{c} {row[c]:.2f}" for c in offline.UNITS))
 overall.round(3)
 
 # %% [markdown]

@@ -108,6 +108,52 @@ def test_non_finite_actions_are_recorded_failures_and_the_evaluation_goes_on(tmp
     assert E.summarise(rows).set_index("task").loc["all", "non_finite_action"] == 2
 
 
+# ----- several episodes side by side ------------------------------------------------------------------------
+def test_side_by_side_expert_trials_are_the_sequential_ones(tmp_path):
+    """The expert (no model, per-slot state via Policy.fork) gives the same rows with envs=3 as one by one,
+    including a slot that starts a second job."""
+    one = E.evaluate("expert", "mujoco", TWO, trials=2, seed=3, out=tmp_path / "one.csv", preset="smoke",
+                     progress=False)
+    three = E.evaluate("expert", "mujoco", TWO, trials=2, seed=3, out=tmp_path / "three.csv", preset="smoke",
+                       progress=False, envs=3)
+    assert csv_without_wall(tmp_path / "one.csv") == csv_without_wall(tmp_path / "three.csv")
+    assert len(one) == len(three) == 4
+
+
+def test_batched_queries_are_the_single_ones_and_the_rows_complete(tmp_path, act_run):
+    """A learned policy's forks share its model: one batched pass gives each fork's chunk (float rounding), and an
+    evaluation with envs=2 (here also through 2 workers) writes every trial once."""
+    from dtlib.eval.closed_loop import batched_actions
+    from dtlib.sim.observer import Observer
+    from dtlib.sim.rollout import get_backend
+    from dtlib.sim.tasks import sample_episode
+
+    policy = load_policy(act_run / "stage1" / "best", inference="chunk")
+    forks = [policy] + [policy.fork() for _ in range(2)]
+    assert all(f.model is policy.model and f.queue is not policy.queue for f in forks[1:])
+    observations = []
+    for i, task in enumerate(TWO + TWO[:1]):
+        backend = get_backend("mujoco", SHORT, slot=i)
+        backend.render_enabled = True  # slot 0 is shared: an expert evaluation before this one turned it off
+        spec = sample_episode(task, 11 + i)
+        backend.reset(spec)
+        observer = Observer(backend, SHORT)
+        observer.reset(spec, 11 + i)
+        observations.append(observer.observe()[0])
+    for f in forks:
+        f.reset()
+    got = batched_actions(forks, observations)
+    for action, obs in zip(got, observations, strict=True):
+        np.testing.assert_allclose(action, policy.predict_chunk(obs)[0], rtol=1e-4, atol=1e-6)
+    assert all(len(f.queue) == policy.n_action_steps - 1 for f in forks)  # each fork queued its own chunk
+    rows = E.evaluate(act_run, "mujoco", TWO, trials=3, seed=0, out=tmp_path / "r.csv", preset=SHORT,
+                      progress=False, envs=2, workers=2)
+    assert len(rows) == 6 and len(E.read_results(tmp_path / "r.csv")) == 6
+    assert sorted(rows["seed"]) == sorted(s for t in TWO for s in E.eval_seeds(0, t, 3))
+    with pytest.raises(ValueError, match="envs must be an integer"):
+        E.evaluate(act_run, "mujoco", TWO, trials=1, out=tmp_path / "x.csv", preset=SHORT, envs=0)
+
+
 # ----- resume -----------------------------------------------------------------------------------------------
 KILL_SCRIPT = """
 import os, sys

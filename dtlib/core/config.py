@@ -85,12 +85,12 @@ class ModelConfig:
 class TrainConfig:
     """Two-stage training (§3.1–3.2, Alg. 1, App. B)."""
 
-    lr: float = 1e-4  # AdamW learning rate of the policy
+    lr: float = 5e-4  # AdamW learning rate of the policy (cpu: 1e-4 left val ℓ1 at 1.97 after 1200 steps, 5e-4 at 1.75)
     lr_encoder: float = 1e-5  # AdamW learning rate of trainable encoders (App. B: 1e-5)
     weight_decay: float = 1e-4  # AdamW weight decay
     batch_size: int = 32  # samples per optimisation step
-    stage1_steps: int = 1200  # Stage-1 steps (L_action + λ_HSA L_HSA); cpu: five variants in ≤ 25 min on 2 cores
-    stage2_steps: int = 600  # Stage-2 steps (+ λ_W L_W)
+    stage1_steps: int = 3000  # Stage-1 steps (L_action + λ_HSA L_HSA); cpu: short of convergence (docs/TRAINING.md)
+    stage2_steps: int = 800  # Stage-2 steps (+ λ_W L_W)
     lambda_action: float = 1.0  # λ_a
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W

@@ -24,6 +24,7 @@ Every failed trial gets one cause from `FAILURES`, checked in this order:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -73,65 +74,185 @@ def failure_cause(task: str, oks: list[bool], in_hand_drift: float, tilt_end: fl
     return "timeout"
 
 
-def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco",
-              record: bool = False, render: bool = True) -> tuple[Trial, dict[str, np.ndarray] | None]:
-    """Roll `policy` out for one seed (module docstring); with `record`, also the frames it saw
-    (``obs/tpv_rgb``, ``obs/wrist_rgb``, ``obs/tactile_rgb`` per step) for videos. `render=False` skips images
-    and touch (physics and proprioception only): for policies that read neither, i.e. the expert."""
+class _Episode:
+    """One trial in progress on one backend: `observe` the step, `apply` the policy's action, `result` at the end
+    (the loop of `run_trial`, split so that `run_trials` can step several side by side)."""
+
+    def __init__(self, policy: Policy, task: str, seed: int, preset: Preset, engine: str, backend: Any,
+                 record: bool, render: bool):
+        self.t0 = time.perf_counter()
+        self.policy, self.task, self.seed, self.preset, self.engine = policy, task, int(seed), preset, engine
+        self.backend, self.record, self.render = backend, bool(record), bool(render)
+        backend.render_enabled = self.render
+        self.spec = spec = sample_episode(task, seed)
+        backend.reset(spec)
+        self.observer = Observer(backend, preset)
+        self.observer.reset(spec, seed)
+        policy.reset(EpisodeContext(spec=spec, backend=backend, preset=preset, seed=int(seed)))
+        self.held, self.fixture = spec.variant.held.name, spec.variant.fixture.name
+        self.T_grasp = inv(backend.flange_pose()) @ backend.object_pose(self.held)
+        self.frames: dict[str, list[np.ndarray]] = {"obs/tpv_rgb": [], "obs/wrist_rgb": [], "obs/tactile_rgb": []}
+        self.oks: list[bool] = []
+        self.supports: list[float] = []
+        self.failure = ""
+        self.t = 0
+        self.done = preset.sim.max_steps <= 0
+
+    def observe(self) -> dict[str, Any]:
+        """What the policy sees at this step (and the state the step's test reads)."""
+        obs, _ = self.observer.observe()
+        if self.record and self.render:
+            for key in self.frames:
+                self.frames[key].append(obs[key])
+        self._T_held, self._T_fix = self.backend.object_pose(self.held), self.backend.object_pose(self.fixture)
+        self._support = self.backend.support_force()
+        return obs
+
+    def apply(self, action: Any) -> None:
+        """Check `action` (or the exception the policy raised), score the step, move the twin one control step."""
+        backend = self.backend
+        try:
+            if isinstance(action, Exception):
+                raise action
+            action = check_action(action, self.policy.name)
+        except ValueError:
+            self.failure, self.done = "non_finite_action", True
+            return
+        if getattr(self.policy, "episode_done", False):
+            self.done = True
+            return
+        self.oks.append(step_ok(self.spec, self._T_held, self._T_fix,
+                                self._support if self.task == "tool_stabilization" else 0.0))
+        self.supports.append(self._support)
+        T_cmd, opening = target_from_action(action, backend.flange_pose())
+        q = backend.joint_pos()
+        q_target, ok, _ = solve_ik(backend, T_cmd, q)
+        if not ok:
+            q_target, ok, _ = solve_ik(backend, T_cmd, q, iters=300, damping=0.005)
+        if not ok:
+            self.failure, self.done = "unreachable", True
+            return
+        backend.step(q_target, opening, self.t)
+        self.t += 1
+        self.done = self.t >= self.preset.sim.max_steps
+
+    def result(self) -> tuple[Trial, dict[str, np.ndarray] | None]:
+        backend, task = self.backend, self.task
+        success = not self.failure and success_window(task, self.oks)
+        failure = self.failure
+        if not success and not failure:
+            T_flange, T_held = backend.flange_pose(), backend.object_pose(self.held)
+            T_fix = backend.object_pose(self.fixture)
+            drift = float(np.linalg.norm((inv(T_flange) @ T_held)[:3, 3] - self.T_grasp[:3, 3]))
+            window = self.supports[-10:] or [0.0]
+            distance = float(np.linalg.norm(T_held[:3, 3] - T_fix[:3, 3]))
+            failure = failure_cause(task, self.oks, drift, tilt_of(T_fix), self.spec.variant.insert_depth,
+                                    float(np.median(window)), distance)
+        trial = Trial(engine=self.engine, task=task, seed=self.seed, policy=self.policy.name, success=bool(success),
+                      steps=len(self.oks), failure=failure, wall_s=round(time.perf_counter() - self.t0, 3))
+        return trial, ({k: np.stack(v) for k, v in self.frames.items() if v} if self.record else None)
+
+
+def _checked(policy: Any, task: str, preset: Preset | str) -> Preset:
     check_task(task)
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(preset, Preset):
         raise ValueError(f"preset must be a Preset or a preset name, got {preset!r}")
     if not isinstance(policy, Policy):
         raise ValueError(f"policy must be a dtlib.policies.Policy, got {type(policy).__name__}")
-    t0 = time.perf_counter()
-    backend = get_backend(engine, preset)
-    backend.render_enabled = bool(render)
-    spec = sample_episode(task, seed)
-    backend.reset(spec)
-    observer = Observer(backend, preset)
-    observer.reset(spec, seed)
-    policy.reset(EpisodeContext(spec=spec, backend=backend, preset=preset, seed=int(seed)))
-    held, fixture = spec.variant.held.name, spec.variant.fixture.name
-    T_grasp = inv(backend.flange_pose()) @ backend.object_pose(held)
-    frames: dict[str, list[np.ndarray]] = {"obs/tpv_rgb": [], "obs/wrist_rgb": [], "obs/tactile_rgb": []}
-    oks: list[bool] = []
-    supports: list[float] = []
-    failure = ""
-    for t in range(preset.sim.max_steps):
-        obs, _ = observer.observe()
-        if record and render:
-            for key in frames:
-                frames[key].append(obs[key])
-        T_held, T_fix = backend.object_pose(held), backend.object_pose(fixture)
-        support = backend.support_force()
+    return preset
+
+
+def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco",
+              record: bool = False, render: bool = True) -> tuple[Trial, dict[str, np.ndarray] | None]:
+    """Roll `policy` out for one seed (module docstring); with `record`, also the frames it saw
+    (``obs/tpv_rgb``, ``obs/wrist_rgb``, ``obs/tactile_rgb`` per step) for videos. `render=False` skips images
+    and touch (physics and proprioception only): for policies that read neither, i.e. the expert."""
+    preset = _checked(policy, task, preset)
+    episode = _Episode(policy, task, seed, preset, engine, get_backend(engine, preset), record, render)
+    while not episode.done:
+        obs = episode.observe()
         try:
-            action = check_action(policy.select_action(obs), policy.name)
-        except ValueError:
-            failure = "non_finite_action"
-            break
-        if getattr(policy, "episode_done", False):
-            break
-        oks.append(step_ok(spec, T_held, T_fix, support if task == "tool_stabilization" else 0.0))
-        supports.append(support)
-        T_flange = backend.flange_pose()
-        T_cmd, opening = target_from_action(action, T_flange)
-        q = backend.joint_pos()
-        q_target, ok, _ = solve_ik(backend, T_cmd, q)
-        if not ok:
-            q_target, ok, _ = solve_ik(backend, T_cmd, q, iters=300, damping=0.005)
-        if not ok:
-            failure = "unreachable"
-            break
-        backend.step(q_target, opening, t)
-    success = not failure and success_window(task, oks)
-    if not success and not failure:
-        T_flange, T_held, T_fix = backend.flange_pose(), backend.object_pose(held), backend.object_pose(fixture)
-        drift = float(np.linalg.norm((inv(T_flange) @ T_held)[:3, 3] - T_grasp[:3, 3]))
-        window = supports[-10:] or [0.0]
-        distance = float(np.linalg.norm(T_held[:3, 3] - T_fix[:3, 3]))
-        failure = failure_cause(task, oks, drift, tilt_of(T_fix), spec.variant.insert_depth, float(np.median(window)),
-                                distance)
-    trial = Trial(engine=engine, task=task, seed=int(seed), policy=policy.name, success=bool(success),
-                  steps=len(oks), failure=failure, wall_s=round(time.perf_counter() - t0, 3))
-    return trial, ({k: np.stack(v) for k, v in frames.items() if v} if record else None)
+            action = policy.select_action(obs)
+        except ValueError as err:
+            action = err
+        episode.apply(action)
+    return episode.result()
+
+
+def batched_actions(policies: Sequence[Policy], observations: Sequence[dict[str, Any]]) -> list[Any]:
+    """This step's action of each policy for its observation, the model queries of all of them in ONE pass when
+    they are forks of one learned policy (`TDAPolicy.needs_chunk` / `predict_chunks` / `act_on_chunk`); a policy's
+    ValueError (e.g. a non-finite action) is returned in its place."""
+    out: list[Any] = [None] * len(policies)
+    lead = policies[0] if policies else None
+    if lead is not None and all(hasattr(p, "needs_chunk") and p.model is lead.model for p in policies):
+        query = [i for i, p in enumerate(policies) if p.needs_chunk()]
+        chunks = dict(zip(query, lead.predict_chunks([observations[i] for i in query]), strict=True)) if query else {}
+        for i, p in enumerate(policies):
+            try:
+                out[i] = p.act_on_chunk(chunks.get(i))
+            except ValueError as err:
+                out[i] = err
+        return out
+    for i, (p, obs) in enumerate(zip(policies, observations, strict=True)):
+        try:
+            out[i] = p.select_action(obs)
+        except ValueError as err:
+            out[i] = err
+    return out
+
+
+def run_trials(policy: Policy, jobs: Sequence[tuple[str, int]], preset: Preset | str = "cpu", engine: str = "mujoco",
+               envs: int = 4, render: bool = True,
+               on_result: Callable[[int, Trial], None] | None = None) -> list[Trial]:
+    """`run_trial` of every (task, seed) of `jobs`, `envs` episodes side by side in this process (each on its own
+    backend, `get_backend(..., slot=i)`, and its own `Policy.fork`), the learned policy's queries batched into one
+    model pass per control step (`batched_actions`). A slot that finishes starts the next job. Returns the trials in
+    the order of `jobs`; `on_result(index, trial)` is called as each one ends. With ``envs=1`` every trial is
+    `run_trial`'s; with more, a learned policy's actions differ from it by float rounding (batched matrix products),
+    which a contact-rich rollout may amplify."""
+    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+        raise ValueError(f"envs must be an integer >= 1, got {envs!r}")
+    jobs = list(jobs)
+    for task, _ in jobs:
+        preset = _checked(policy, task, preset)
+    if not jobs:
+        return []
+    slots = min(envs, len(jobs))
+    forks = [policy] + [policy.fork() for _ in range(slots - 1)]
+    results: list[Trial | None] = [None] * len(jobs)
+    pending = list(range(len(jobs)))
+    active: dict[int, tuple[int, _Episode]] = {}
+
+    def start(slot: int) -> None:
+        while pending:
+            j = pending.pop(0)
+            task, seed = jobs[j]
+            episode = _Episode(forks[slot], task, seed, preset, engine, get_backend(engine, preset, slot), False,
+                               render)
+            if not episode.done:
+                active[slot] = (j, episode)
+                return
+            finish(j, episode)
+
+    def finish(j: int, episode: _Episode) -> None:
+        trial, _ = episode.result()
+        results[j] = trial
+        if on_result is not None:
+            on_result(j, trial)
+
+    for slot in range(slots):
+        start(slot)
+    while active:
+        order = sorted(active)
+        observations = [active[s][1].observe() for s in order]
+        actions = batched_actions([forks[s] for s in order], observations)
+        for s, action in zip(order, actions, strict=True):
+            j, episode = active[s]
+            episode.apply(action)
+            if episode.done:
+                del active[s]
+                finish(j, episode)
+                start(s)
+    return [r for r in results if r is not None]

@@ -31,6 +31,11 @@ rows into success rates with Wilson intervals and failure-cause counts (`dtlib.e
   cached twin (`dtlib.sim.rollout.get_backend`); the parent writes. Every process that runs trials (this one
   with one worker) uses `threads` torch threads (default 1: small models run fastest on one, and a trial's
   floats then do not depend on the worker count).
+* **Episodes side by side.** ``--envs E`` > 1 steps E episodes in each process, each on its own twin instance
+  and `Policy.fork`, with the learned policy's queries of a control step batched into one model pass
+  (`dtlib.eval.closed_loop.run_trials`); a slot that finishes takes the next trial. The expert's rows are the
+  same for any E; a learned policy's actions then differ by float rounding from E = 1 (batched products), which
+  a contact-rich rollout may amplify, so a table states its E.
 * **Inference.** ``--inference chunk|ensemble`` and ``--n-action-steps K`` override the checkpoint's deployment
   fields (`dtlib.policies.tda.DEPLOYMENT_FIELDS`); the ``inference`` column says what ran: ``scripted`` (the
   expert), ``ensemble``, ``chunk`` (whole chunks) or ``chunk:K``.
@@ -41,7 +46,8 @@ rows into success rates with Wilson intervals and failure-cause counts (`dtlib.e
 Command line::
 
     python -m dtlib evaluate --policy RUN_OR_NAME --engine mujoco --task all --trials 100 --seed 0 \\
-        --out results.csv [--preset cpu] [--variant full] [--workers 2] [--inference chunk] [--n-action-steps K]
+        --out results.csv [--preset cpu] [--variant full] [--workers 2] [--envs 8] [--inference chunk] \\
+        [--n-action-steps K]
 """
 
 from __future__ import annotations
@@ -65,7 +71,7 @@ import pandas as pd
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
 from dtlib.core.io import write_text_atomic
 from dtlib.data.generate import attempt_seed, read_attempts
-from dtlib.eval.closed_loop import FAILURES, run_trial
+from dtlib.eval.closed_loop import FAILURES, run_trial, run_trials
 from dtlib.eval.stats import binomial_floor, wilson
 from dtlib.policies.base import Policy
 from dtlib.policies.expert import ExpertPolicy
@@ -300,6 +306,22 @@ def _worker_trial(engine: str, task: str, seed: int) -> dict[str, Any]:
     return _one_trial(_WORKER["policy"], _WORKER["preset"], engine, task, seed)
 
 
+def _some_trials(policy: Policy, preset: Preset, engine: str, jobs: Sequence[tuple[str, int]], envs: int,
+                 on_row: Callable[[int, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """`run_trials` of (task, seed) `jobs`, `envs` side by side; rows in the order of `jobs`."""
+    try:
+        trials = run_trials(policy, jobs, preset, engine, envs=envs, render=not isinstance(policy, ExpertPolicy),
+                            on_result=None if on_row is None else (lambda j, t: on_row(j, t.as_row())))
+    except Exception as err:
+        raise RuntimeError(f"trials {list(jobs)} on {engine} raised {err!r}; reproduce one with "
+                           f"dtlib.eval.closed_loop.run_trial(policy, task, seed, preset, engine={engine!r})") from err
+    return [t.as_row() for t in trials]
+
+
+def _worker_trials(engine: str, jobs: list[tuple[str, int]], envs: int) -> list[dict[str, Any]]:
+    return _some_trials(_WORKER["policy"], _WORKER["preset"], engine, jobs, envs)
+
+
 def _tasks(tasks: Sequence[str] | str) -> list[str]:
     if isinstance(tasks, str):
         tasks = list(TASKS) if tasks == "all" else [t.strip() for t in tasks.split(",")]
@@ -321,7 +343,7 @@ def _positive(name: str, value: Any) -> int:
 def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str = "all", trials: int = 100,
              seed: int = 0, out: str | os.PathLike = "results.csv", preset: Preset | str = "cpu", workers: int = 1,
              inference: str | None = None, n_action_steps: int | None = None, variant: str | None = None,
-             threads: int = 1, progress: bool = True, on_trial: OnTrial | None = None) -> pd.DataFrame:
+             threads: int = 1, progress: bool = True, on_trial: OnTrial | None = None, envs: int = 1) -> pd.DataFrame:
     """Run the trials of `policy` on `engine` not yet in the results CSV `out` and return this evaluation's rows
     (those run now and those found), typed as `read_results` types them.
 
@@ -329,7 +351,8 @@ def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str 
     string or ``"all"``; `trials` seeds per task (`eval_seeds`); `preset`: a name or a `Preset` (its name must be
     the checkpoint's); `variant`: the registry name the checkpoint must hold; `inference` / `n_action_steps`:
     deployment overrides; `workers` > 1: spawned processes; `threads`: torch threads of each process running
-    trials (this one with one worker); `on_trial(row, n_done)` is called after each row is written.
+    trials (this one with one worker); `on_trial(row, n_done)` is called after each row is written; `envs` > 1:
+    episodes stepped side by side in each process with the policy's queries batched (`run_trials`).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -337,6 +360,7 @@ def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str 
     _positive("trials", trials)
     _positive("workers", workers)
     _positive("threads", threads)
+    _positive("envs", envs)
     eval_seed(seed, task_list[0], 0)  # validates the seed
     spec = policy_spec(policy, preset, variant, inference, n_action_steps)
     out = Path(out)
@@ -355,7 +379,7 @@ def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str 
         _check_compatible(out, rows, name, label, spec.checkpoint, spec.preset.name)
         done = {tuple(r[k] for k in KEY) for r in rows}
         todo = [(t, i, s) for t, i, s in jobs if (engine, t, name, label, s) not in done]
-        _run(built, spec, engine, todo, base, rows, out, workers, threads, progress, on_trial)
+        _run(built, spec, engine, todo, base, rows, out, workers, threads, progress, on_trial, envs)
         mine = {(engine, t, name, label, s) for t, _, s in jobs}
         result = [r for r in read_results(out) if tuple(r[k] for k in KEY) in mine]
     return pd.DataFrame(result, columns=list(COLUMNS))
@@ -363,7 +387,7 @@ def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str 
 
 def _run(policy: Policy, spec: PolicySpec, engine: str, todo: list[tuple[str, int, int]], base: dict[str, Any],
          rows: list[dict[str, Any]], out: Path, workers: int, threads: int, progress: bool,
-         on_trial: OnTrial | None) -> None:
+         on_trial: OnTrial | None, envs: int = 1) -> None:
     from tqdm.auto import tqdm
 
     from dtlib.models.encoders import torch_threads
@@ -385,6 +409,11 @@ def _run(policy: Policy, spec: PolicySpec, engine: str, todo: list[tuple[str, in
             on_trial(row, count["done"])
 
     try:
+        if (workers == 1 or len(todo) <= 1) and envs > 1:
+            with torch_threads(threads):
+                _some_trials(policy, spec.preset, engine, [(t, s) for t, _, s in todo], envs,
+                             on_row=lambda j, row: record(todo[j][0], todo[j][1], row))
+            return
         if workers == 1 or len(todo) <= 1:
             with torch_threads(threads):
                 for task, i, s in todo:
@@ -394,17 +423,23 @@ def _run(policy: Policy, spec: PolicySpec, engine: str, todo: list[tuple[str, in
 
         pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init, initargs=(spec, threads))
-        pending: dict[Future, tuple[str, int]] = {}
+        pending: dict[Future, list[tuple[str, int]]] = {}
         queue = list(todo)
         try:
             while queue or pending:
                 while queue and len(pending) < 2 * workers:
-                    task, i, s = queue.pop(0)
-                    pending[pool.submit(_worker_trial, engine, task, s)] = (task, i)
+                    batch, queue = queue[:envs], queue[envs:]
+                    if envs == 1:
+                        task, i, s = batch[0]
+                        fut = pool.submit(_worker_trial, engine, task, s)
+                    else:
+                        fut = pool.submit(_worker_trials, engine, [(t, s) for t, _, s in batch], envs)
+                    pending[fut] = [(t, i) for t, i, _ in batch]
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
-                    task, i = pending.pop(fut)
-                    record(task, i, fut.result())
+                    keys, result = pending.pop(fut), fut.result()
+                    for (task, i), row in zip(keys, result if isinstance(result, list) else [result], strict=True):
+                        record(task, i, row)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
     finally:
@@ -453,7 +488,7 @@ def _cmd(args: argparse.Namespace) -> int:
     try:
         rows = evaluate(args.policy, args.engine, args.task, args.trials, args.seed, args.out, preset=args.preset,
                         workers=args.workers, inference=args.inference, n_action_steps=args.n_action_steps,
-                        variant=args.variant, threads=args.threads)
+                        variant=args.variant, threads=args.threads, envs=args.envs)
     except ValueError as err:  # bad arguments, another checkpoint or a bad CSV: say so without a traceback
         print(f"python -m dtlib evaluate: error: {err}", file=sys.stderr)
         return 2
@@ -476,6 +511,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variant", default=None, help="refuse a checkpoint that holds another policy than this")
     p.add_argument("--workers", type=int, default=1, help="trial processes")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads of each process running trials")
+    p.add_argument("--envs", type=int, default=1,
+                   help="episodes stepped side by side per process, the policy queries batched across them")
     p.add_argument("--inference", default=None, help="chunk or ensemble (default: the checkpoint's)")
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="actions executed per chunk with --inference chunk (0: the whole chunk)")

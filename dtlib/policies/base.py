@@ -25,6 +25,7 @@ Each policy has a frozen config dataclass (a subclass of `PolicyConfig`) whose c
 from __future__ import annotations
 
 import abc
+import copy
 import dataclasses
 import typing
 from collections.abc import Mapping
@@ -97,6 +98,12 @@ class Policy(abc.ABC):
     @abc.abstractmethod
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
         """The (7,) float32 action for this control step, unnormalised."""
+
+    def fork(self) -> Policy:
+        """A policy for one more episode run side by side with this one (`dtlib.eval.closed_loop.run_trials`): the
+        same config and weights, its own per-episode state. The default is a deep copy; a learned policy shares its
+        weights instead (`dtlib.policies.tda.TDAPolicy.fork`)."""
+        return copy.deepcopy(self)
 
     @abc.abstractmethod
     def compute_loss(self, batch: Mapping[str, Any]) -> dict[str, Any]:

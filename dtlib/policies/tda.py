@@ -39,10 +39,11 @@ preset, naming what differs; `dtlib.policies.registry.load_policy` reads any of 
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import hashlib
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -368,18 +369,46 @@ class TDAPolicy(Policy):
 
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
         """The action chunk (H, 7) in dataset units for one observation (eval mode, no gradient, latent 0)."""
-        batch = self.observation_batch(obs)
+        return self.predict_chunks([obs])[0]
+
+    def predict_chunks(self, observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """The action chunks (B, H, 7) in dataset units of B observations in one model pass (batched evaluation);
+        each row is `predict_chunk` of its observation up to float rounding."""
+        if not observations:
+            raise ValueError("observations must hold at least one observation")
+        rows = [self.observation_batch(o) for o in observations]
+        batch = {k: [s for r in rows for s in r[k]] if k == "instruction" else torch.cat([r[k] for r in rows])
+                 for k in rows[0]}
         self.model.eval()
         with torch.no_grad():
-            chunk = self.model.act(batch, dream=self.dreams)[0]
-        return np.asarray(self.normalizer.action(chunk.double().cpu().numpy()), np.float64)
+            chunks = self.model.act(batch, dream=self.dreams)
+        return np.asarray(self.normalizer.action(chunks.double().cpu().numpy()), np.float64)
+
+    def needs_chunk(self) -> bool:
+        """Whether this control step's action needs a model query: every step when ensembling, else when the
+        chunk queue is empty."""
+        return self.config.inference == "ensemble" or not self.queue
+
+    def act_on_chunk(self, chunk: np.ndarray | None) -> np.ndarray:
+        """This step's action from a freshly predicted `chunk` (when `needs_chunk`), else (None) from the queue."""
+        if chunk is not None:
+            if self.config.inference == "ensemble":
+                return check_action(self.ensembler.step(chunk), self.name)
+            self.queue.extend(chunk[: self.n_action_steps])
+        if not self.queue:
+            raise ValueError(f"policy {self.name!r}: act_on_chunk(None) with an empty queue (call needs_chunk first)")
+        return check_action(self.queue.popleft(), self.name)
 
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
-        if self.config.inference == "ensemble":
-            return check_action(self.ensembler.step(self.predict_chunk(obs)), self.name)
-        if not self.queue:
-            self.queue.extend(self.predict_chunk(obs)[: self.n_action_steps])
-        return check_action(self.queue.popleft(), self.name)
+        return self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None)
+
+    def fork(self) -> TDAPolicy:
+        """The same policy (shared model, normaliser and config) with its own chunk queue and ensembler."""
+        twin = copy.copy(self)
+        twin.queue = collections.deque()
+        twin.ensembler = copy.deepcopy(self.ensembler)
+        twin.ensembler.reset()
+        return twin
 
 
 class ActPolicy(TDAPolicy):

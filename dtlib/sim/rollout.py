@@ -37,13 +37,18 @@ ENGINES = ("mujoco", "pybullet")
 _BACKENDS: dict[tuple, Any] = {}
 
 
-def get_backend(engine: str, preset: Preset):
-    """A cached backend of `engine` at the preset's resolutions (models compile once per process)."""
+def get_backend(engine: str, preset: Preset, slot: int = 0):
+    """A cached backend of `engine` at the preset's resolutions (models compile once per process). `slot` > 0 gives
+    another, independent instance (its own model, data and renderer): batched evaluation steps several episodes
+    side by side (`dtlib.eval.closed_loop.run_trials`); slot 0 is the one every other caller shares."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
+        raise ValueError(f"slot must be an integer >= 0, got {slot!r}")
     key = (engine, preset.sim.image_hw, preset.sim.tactile_hw, preset.sim.control_hz, preset.sim.mujoco_dt)
     if engine == "pybullet":  # the "real" twin (dtlib.sim.pybullet_twin)
         key = key[:4] + (preset.sim.pybullet_dt,)
+    key = key + ((slot,) if slot else ())
     if key not in _BACKENDS and engine == "pybullet":
         from dtlib.sim.pybullet_twin import PybulletBackend
 
