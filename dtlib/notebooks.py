@@ -90,11 +90,12 @@ def _environment(env: Mapping[str, str]) -> Iterator[None]:
 
 
 def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None,
-                 env: Mapping[str, str] | None = None) -> Path:
+                 env: Mapping[str, str] | None = None, parameters: Mapping[str, object] | None = None) -> Path:
     """Execute one notebook top to bottom with papermill on `preset`; return the executed copy.
 
     `env`: environment variables set for the notebook's kernel only (e.g. ``{"DTLIB_DATA": folder}``, a data root
-    of its own); the caller's environment is restored when the run ends.
+    of its own); the caller's environment is restored when the run ends. `parameters`: other names of the
+    notebook's `parameters` cell to set (e.g. notebook 07's trial counts).
     """
     import papermill
 
@@ -113,7 +114,7 @@ def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None,
     )
     with _environment(env):
         papermill.execute_notebook(
-            str(ipynb), str(out), parameters={"PRESET": preset}, kernel_name="python3",
+            str(ipynb), str(out), parameters={**dict(parameters or {}), "PRESET": preset}, kernel_name="python3",
             cwd=str(py_path.parent), progress_bar=False,
         )
     return out

@@ -34,6 +34,9 @@ OUTPUTS = {
            "05_heatmaps.png", "05_predictions.png"],
     "06": ["06_loss_curves.csv", "06_loss_curves.png", "06_hsa_hit_rate.csv", "06_hsa_maps.png", "06_dream_trace.png",
            "06_dream_retrieval.png", "06_action_errors.csv", "06_action_errors.png", "06_dream_errors.csv"],
+    "07": ["07_summary.csv", "07_table_mujoco.csv", "07_table_pybullet.csv", "07_paired.csv", "07_success_mujoco.png",
+           "07_success_pybullet.png", "07_failures_mujoco.png", "07_failures_pybullet.png", "07_chunk_vs_ensemble.csv",
+           "07_videos.csv"],
     "09": ["09_scene.png", "09_action_paths.png"],
 }
 # Written on the other presets only: the side-by-side with the taxim reference is skipped on smoke.
@@ -44,7 +47,7 @@ NEEDS_CHROMIUM = {"09_scene.png", "09_action_paths.png"}
 # read and wrote there (a notebook run alone builds what it needs, so each holds after its own run too).
 DATA_WRITTEN = {"02": ["mujoco/*/*.h5"], "03": ["pybullet/*/*.h5", "hybrid.txt"],
                 "05": ["world_model_tactile/encoder.pt", "world_model_rgb/encoder.pt"],
-                "06": ["policies/*/stage*/best/policy.json"]}
+                "06": ["policies/*/stage*/best/policy.json"], "07": ["eval/results.csv"]}
 MTIME_SLACK_S = 0.5  # file timestamps come from a coarser clock than time.time()
 
 
