@@ -195,7 +195,7 @@ for v in ("full", "act"):
                            "outcome": "success" if trial.success else trial.failure, "file": f"videos/{name}.mp4"})
             if smoke:
                 break
-videos = pd.DataFrame(videos)
+videos = pd.DataFrame(videos).astype({"seed": "Int64"})
 videos.to_csv(FIG / "07_videos.csv", index=False)
 videos
 
