@@ -40,7 +40,8 @@ PRESET = "cpu"
 TRIALS_MUJOCO = 50  # trials per task per row in MuJoCo (the minimum on cpu)
 TRIALS_PYBULLET = 25  # trials per task per row on the PyBullet twin
 TRIALS_ENSEMBLE = 10  # MuJoCo trials per task of act and full with temporal ensembling (the other inference mode)
-ENVS = 8  # episodes side by side per process
+ENVS = 4  # episodes side by side per process
+WORKERS = 2  # trial processes (one per core)
 
 # %%
 import matplotlib.pyplot as plt
@@ -83,14 +84,15 @@ print({e: f"{n} trials per task" for e, n in trials.items()}, "tasks:", tasks)
 
 # %%
 for engine in ("mujoco", "pybullet"):
-    E.evaluate("expert", engine, tasks, trials=trials[engine], seed=0, out=RESULTS, preset=PRESET, progress=False)
+    E.evaluate("expert", engine, tasks, trials=trials[engine], seed=0, out=RESULTS, preset=PRESET, progress=False,
+               workers=1 if smoke else WORKERS)
     for v in VARIANTS:
         E.evaluate(checkpoints[v], engine, tasks, trials=trials[engine], seed=0, out=RESULTS, preset=PRESET,
-                   inference="chunk", envs=ENVS, progress=not smoke)
+                   inference="chunk", envs=ENVS, workers=1 if smoke else WORKERS, progress=not smoke)
 ens = 1 if smoke else TRIALS_ENSEMBLE
 for v in ("act", "full"):
     E.evaluate(checkpoints[v], "mujoco", tasks, trials=ens, seed=0, out=RESULTS, preset=PRESET, inference="ensemble",
-               envs=ENVS, progress=not smoke)
+               envs=ENVS, workers=1 if smoke else WORKERS, progress=not smoke)
 results = pd.DataFrame(E.read_results(RESULTS))
 results = results[results.task.isin(tasks) & (results.preset == PRESET)]
 summary = E.summarise(results)

@@ -98,7 +98,7 @@ def test_every_variant_trains_and_its_checkpoint_acts(env, runs, observation, va
     rows = read_log(folder.parent / "log.csv")
     train = [r for r in rows if r["split"] == "train"]
     assert [int(r["step"]) for r in train] == [1, 2, 3] and [r["split"] for r in rows].count("val") == 1
-    lr = SMOKE.train.lr
+    lr = SMOKE.train.lr * (TP.STAGE2_FINETUNE if stage == 2 else 1.0)  # the log shows the policy's group
     assert [float(r["lr"]) for r in train] == pytest.approx([warmup_cosine(k, lr, 1, 3) for k in range(3)])
     terms = {"loss", "l1", "kl"} | ({"hsa"} if variant in ("hsa_only", "full") else set()) \
         | ({"world"} if stage == 2 else set())
@@ -116,6 +116,15 @@ def test_stage1_twins_are_the_same_run(env, runs):
     assert key == [{k: v for k, v in r.items() if k != "wall_s"} for r in twin]
     with pytest.raises(ValueError, match="holds variant 'act'; Stage 2 of 'full' starts from"):
         run(env, "full", "full_bad", init=env["root"] / "act")
+
+
+def test_stage2_starts_where_stage1_ended(env, runs, observation):
+    """With the dream's projection zeroed, the Stage-2 starting point acts exactly like its Stage-1 folder: the
+    final chunk is the draft, whatever the dream."""
+    start = TP.stage2_start(runs["hsa_only"]["stage1"]["best"], "full")
+    assert start.stage == 2 and start.dreams and not start.model.policy.dream_proj.weight.any()
+    stage1 = load_policy(runs["hsa_only"]["stage1"]["best"])
+    np.testing.assert_allclose(start.predict_chunk(observation), stage1.predict_chunk(observation), atol=1e-6)
 
 
 def test_checkpoint_refuses_another_variant_or_preset(runs):
@@ -209,6 +218,14 @@ def test_optimizer_gives_the_encoders_their_own_learning_rate():
     policy.set_stage(2)
     assert id(named["forecaster.net.0.weight"]) in {id(p) for g in TP.make_optimizer(policy, SMOKE.train)
                                                      .param_groups for p in g["params"]}
+    tuned = TP.make_optimizer(policy, replace(SMOKE.train, lr=1e-3, lr_encoder=1e-5), TP.STAGE2_FINETUNE)
+    lr_of = {id(p): g["lr"] for g in tuned.param_groups for p in g["params"]}
+    assert lr_of[id(named["policy.queries"])] == pytest.approx(1e-3 * TP.STAGE2_FINETUNE)  # Stage 1's floor
+    assert lr_of[id(named["policy.rgb.tpv_rgb.proj.weight"])] == pytest.approx(1e-5 * TP.STAGE2_FINETUNE)
+    assert lr_of[id(named["forecaster.net.0.weight"])] == lr_of[id(named["policy.dream_proj.weight"])] == 1e-3  # new
+    assert all(g["peak_lr"] == g["lr"] for g in tuned.param_groups)
+    with pytest.raises(ValueError, match="finetune must be"):
+        TP.make_optimizer(policy, SMOKE.train, 0.0)
 
 
 # ----- the model options the variants need ---------------------------------------------------------------

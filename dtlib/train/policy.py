@@ -17,9 +17,18 @@
   is there it is loaded all the same, so that every variant shares one token cache (its tactile tokens unused).
 * Optimiser (`dtlib.train.schedules`): AdamW, `TrainConfig.lr` for the policy, `TrainConfig.lr_encoder` for the
   trainable encoder parts (`policy.rgb.*` projections, `policy.tactile.*` adapters and pooling); linear warm-up
-  over `TrainerOptions.warmup_fraction` of the stage, cosine to 10 %; gradient-norm clipping.
+  over `TrainerOptions.warmup_fraction` of the stage, cosine to 10 %; gradient-norm clipping. Stage 2 fine-tunes
+  the Stage-1 weights at `STAGE2_FINETUNE` (10 %) of those rates, where Stage 1's cosine ended, and trains what
+  is new at `lr`: F_η and the dream token's projection. That projection starts at zero: Stage 1 fed it only
+  H_null = 0, so its weight was still its random initialisation, and the first dream then entered the decoder as
+  a large random token. Zeroed, a_final = a_draft at Stage 2's first step, and the dream enters only as fast as
+  it helps (ControlNet's zero-initialised layers do the same). On the cpu preset the random projection at the
+  full rate cost `dream_only` 0.19 of held-out ℓ1 within 80 steps (1.81 against its Stage-1 weights' 1.62 on
+  the same samples), the zeroed one at 10 % cost 0.02 (docs/TRAINING.md).
 * Validation: every `val_every` steps (and at the end) the total loss of a fixed, seeded subset of held-out
-  episodes' samples in eval mode; the lowest gives `best/`, every validation rewrites `last/`.
+  episodes' samples in eval mode; the lowest gives `best/`, every validation rewrites `last/`. Both stages score
+  the same subset. It used to be drawn per stage, and the Stage-1 weights of `act_tactile` scored 1.30 on Stage
+  1's subset and 1.62 on Stage 2's: a difference of samples, which we had read as Stage 2 "making things worse".
 * Run folder: ``RUN/stage<k>/{log.csv, best/, last/}``; `best` and `last` are policy folders
   (`dtlib.policies.tda`, `load_policy`), `last` also holds ``trainer.pt`` (optimiser, sampler position, step,
   history, recipe). `log.csv` has a row per step (``split=train``) and per validation (``split=val``) with every
@@ -89,6 +98,8 @@ TRAINER_STATE = "trainer.pt"
 LOG = "log.csv"
 LOG_COLUMNS = ("step", "split", "lr", *TERMS, "grad_norm", "wall_s")
 ENCODER_PREFIXES = ("policy.rgb.", "policy.tactile.")  # trainable parts of E_ψ: lr_encoder
+STAGE2_NEW = ("forecaster.", "policy.dream_proj.")  # new in Stage 2 (F_η, the dream's projection): the full rate
+STAGE2_FINETUNE = 0.1  # Stage 2 fine-tunes the Stage-1 weights at this share of their rates: Stage 1's cosine floor
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -184,7 +195,9 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                             "init_digest": init_digest, "policy": config.to_json(),
                             "model": asdict(replace(preset.model, tactile=variant != "act")),
                             "train": asdict(preset.train), "trainer": asdict(options),
-                            "box_image_hw": list(preset.sim.image_hw)}))
+                            "box_image_hw": list(preset.sim.image_hw),
+                            **({"stage2_finetune": STAGE2_FINETUNE, "stage2_dream_proj": "zero"} if stage == 2
+                               else {})}))
 
 
 # ---------------------------------------------------------------------------------------------- sampling
@@ -238,14 +251,21 @@ def make_batch(dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray, 
 
 
 # ---------------------------------------------------------------------------------------------- optimiser
-def make_optimizer(policy: TDAPolicy, train) -> torch.optim.Optimizer:
-    """AdamW over the trainable parameters: `lr_encoder` for E_ψ's trainable parts, `lr` for the rest."""
+def make_optimizer(policy: TDAPolicy, train, finetune: float = 1.0) -> torch.optim.Optimizer:
+    """AdamW over the trainable parameters: `lr_encoder` for E_ψ's trainable parts, `lr` for the rest, both times
+    `finetune` (Stage 2: `STAGE2_FINETUNE`), and `lr` for what Stage 2 adds (`STAGE2_NEW`: F_η and the dream's
+    projection, which Stage 1 never fed a non-zero input)."""
+    if not (isinstance(finetune, (int, float)) and 0.0 < finetune <= 1.0):
+        raise ValueError(f"finetune must be a share of the learning rates in (0, 1], got {finetune!r}")
     named = [(n, p) for n, p in policy.model.named_parameters() if p.requires_grad]
     enc = [p for n, p in named if n.startswith(ENCODER_PREFIXES)]
-    rest = [p for n, p in named if not n.startswith(ENCODER_PREFIXES)]
-    opt = adamw(rest, train.lr, train.weight_decay)
-    for group in adamw(enc, train.lr_encoder, train.weight_decay).param_groups:
-        opt.add_param_group(group)
+    new = [p for n, p in named if n.startswith(STAGE2_NEW)]
+    rest = [p for n, p in named if not n.startswith((*ENCODER_PREFIXES, *STAGE2_NEW))]
+    opt = adamw(rest, train.lr * finetune, train.weight_decay)
+    for params, lr in ((enc, train.lr_encoder * finetune), (new, train.lr)):
+        if params:
+            for group in adamw(params, lr, train.weight_decay).param_groups:
+                opt.add_param_group(group)
     for group in opt.param_groups:
         group["peak_lr"] = group["lr"]
     return opt
@@ -325,6 +345,17 @@ def _stage1_policy(variant: str, preset: Preset, world_path: Path | None) -> TDA
                                          box_image_hw=preset.sim.image_hw, world_model=vit)
 
 
+def stage2_start(init: str | os.PathLike, variant: str) -> TDAPolicy:
+    """Stage 2's starting point: the Stage-1 policy folder `init` as `variant` in Stage 2, with the dream token's
+    projection zeroed (Stage 1 fed it only H_null = 0, so its weight was still random: module docstring). Its
+    final action then equals its draft until Stage 2 trains the projection."""
+    policy = TDAPolicy.load(init, as_variant=variant)
+    policy.set_stage(2)
+    with torch.no_grad():
+        policy.model.policy.dream_proj.weight.zero_()
+    return policy
+
+
 def check_init(variant: str, init: Path, want: dict) -> None:
     """Refuse a Stage-1 folder `init` that is not the Stage 1 `variant` would run itself (recipe `want`), naming
     what differs: another variant than its twins, another stage, data, world model or config."""
@@ -377,8 +408,7 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     if stage == 1:
         policy = _stage1_policy(variant, preset, world_path)
     else:  # the Stage-1 weights, statistics and W_φ, as this variant
-        policy = TDAPolicy.load(init, as_variant=variant)
-        policy.set_stage(2)
+        policy = stage2_start(init, variant)
 
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
@@ -393,12 +423,12 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
         folder = build_token_cache(files, encoders, cache_root, progress=progress)
     dist.barrier()
     cache = TokenCache(folder if dist.rank == 0 else cache_dir_for(files, encoders, cache_root))
-    rng = np.random.default_rng([tc.seed, stage, 1])
+    rng = np.random.default_rng([tc.seed, 1, 1])  # the same held-out samples in both stages: comparable losses
     n_val = min(len(val_ds), options.val_batches * tc.batch_size)
     val_idx = np.sort(rng.choice(len(val_ds), n_val, replace=False)) if n_val else np.zeros(0, np.int64)
 
     policy.model.to(dist.device)
-    opt = make_optimizer(policy, tc)
+    opt = make_optimizer(policy, tc, STAGE2_FINETUNE if stage == 2 else 1.0)
     sampler = GlobalBatchSampler(len(train_ds), tc.batch_size, tc.seed + 1000 * stage)
     step, history, best_val = 0, [], math.inf
     if state is not None:
