@@ -3,6 +3,7 @@ checkpoints, resume, recipe refusal, bad input, two processes, chunk queue and t
 
 import csv
 import os
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -300,7 +301,8 @@ def test_a_killed_run_resumes_and_reproduces_the_losses(env, act_run, monkeypatc
 
 def test_another_recipe_is_refused_naming_the_fields(env, act_run):
     other = replace(SMOKE, train=replace(SMOKE.train, lr=3e-4))
-    with pytest.raises(ValueError, match=r"another recipe \(train.lr: 0.0001 → 0.0003\); delete .* --fresh"):
+    with pytest.raises(ValueError, match=re.escape(f"another recipe (train.lr: {SMOKE.train.lr} → 0.0003); delete")
+                       + ".* --fresh"):
         train_policy("act", other, env["data"], env["root"] / "act4", world_model=env["wm"], cache_root=env["cache"],
                      progress=False, steps=4, options=TrainerOptions(val_every=2, val_batches=1))
     with pytest.raises(ValueError, match=r"trainer.val_batches: 1 → 8"):
