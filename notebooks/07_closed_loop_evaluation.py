@@ -53,7 +53,6 @@ from dtlib.core.config import get_preset
 from dtlib.core.paths import data_dir, figures_dir
 from dtlib.eval import evaluate as E
 from dtlib.eval import offline, tables
-from dtlib.eval.closed_loop import run_trial
 from dtlib.eval.stats import binomial_floor
 from dtlib.figures import rollouts
 from dtlib.policies import load_policy
@@ -179,24 +178,7 @@ videos = []
 for v in ("full", "act"):
     policy = load_policy(checkpoints[v], inference="chunk")
     for task in tasks[:1] if smoke else tasks:
-        mine = results[(results.policy == v) & (results.inference == "chunk") & (results.engine == "mujoco")
-                       & (results.task == task)]
-        for want in (True, False):
-            seeds = mine[mine.success == want].seed.tolist()
-            if not seeds:
-                videos.append({"policy": v, "task": task, "wanted": want, "seed": None, "outcome": "none in the CSV"})
-                continue
-            trial, frames = run_trial(policy, task, int(seeds[0]), preset, record=True)
-            name = f"07_video_{v}_{task}_{'success' if trial.success else 'failure'}"
-            rollouts.write_video(FIG / "videos" / f"{name}.mp4", frames, fps=20, every=2)
-            fig = rollouts.keyframe_strip(frames, 5, f"{v} on {task}, seed {trial.seed}: "
-                                                     f"{'success' if trial.success else trial.failure}")
-            fig.savefig(FIG / "videos" / f"{name}.png", dpi=100)
-            plt.close(fig)
-            videos.append({"policy": v, "task": task, "wanted": want, "seed": trial.seed,
-                           "outcome": "success" if trial.success else trial.failure, "file": f"videos/{name}.mp4"})
-            if smoke:
-                break
+        videos += rollouts.example_videos(policy, results, task, preset, FIG / "videos")  # smoke: 1 trial each
 videos = pd.DataFrame(videos).astype({"seed": "Int64"})
 videos.to_csv(FIG / "07_videos.csv", index=False)
 videos

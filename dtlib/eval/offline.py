@@ -51,6 +51,7 @@ import torch
 from dtlib.core.config import Preset, get_preset
 from dtlib.data.dataset import resolve_files, split_indices
 from dtlib.data.episode import open_episode
+from dtlib.models.batch import concat_batches
 
 # error columns: (action dimensions, factor from the dataset's units m / rad / m)
 UNITS: dict[str, tuple[slice, float]] = {"pos_mm": (slice(0, 3), 1000.0), "rot_deg": (slice(3, 6), 180.0 / math.pi),
@@ -171,11 +172,7 @@ def _check_policy(policy: Any, preset: Preset, infos: Sequence[EpisodeInfo]) -> 
 def observation_batch(policy: Any, observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Stored observations (one dict per step, raw like the observer's) → one batch, each row exactly as
     `TDAPolicy.observation_batch` builds it for deployment (proprioception normalised)."""
-    if not observations:
-        raise ValueError("observations must hold at least one observation")
-    rows = [policy.observation_batch(o) for o in observations]
-    return {k: [s for r in rows for s in r[k]] if k == "instruction" else torch.cat([r[k] for r in rows])
-            for k in rows[0]}
+    return concat_batches([policy.observation_batch(o) for o in observations])
 
 
 @torch.no_grad()

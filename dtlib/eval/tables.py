@@ -33,6 +33,13 @@ def _label(policy: str, inference: str) -> str:
     return policy if inference == "scripted" else f"{policy} ({inference})"
 
 
+def _with_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """A copy of `df` with a ``row`` column: its policy and inference as the tables name them."""
+    out = df.copy()
+    out["row"] = [_label(p, i) for p, i in zip(out.policy, out.inference, strict=True)]
+    return out
+
+
 def _sort_key(label: str) -> tuple[int, str]:
     name = label.split(" (")[0]
     return (ROW_ORDER.index(name) if name in ROW_ORDER else len(ROW_ORDER), label)
@@ -69,8 +76,7 @@ def paired_table(results: pd.DataFrame, engine: str, pairs: Sequence[tuple[str, 
     need = {"engine", "policy", "inference", "task", "seed", "success"}
     if not isinstance(results, pd.DataFrame) or not need <= set(results.columns):
         raise ValueError(f"results must be the rows of a results CSV (columns {sorted(need)})")
-    sub = results[results.engine == engine].copy()
-    sub["row"] = [_label(p, i) for p, i in zip(sub.policy, sub.inference, strict=True)]
+    sub = _with_rows(results[results.engine == engine])
     out = []
     for a, b in pairs:
         for name in (a, b):
@@ -95,10 +101,9 @@ def plot_success_bars(summary: pd.DataFrame, engine: str):
     import matplotlib.pyplot as plt
 
     _check_summary(summary)
-    sub = summary[summary.engine == engine].copy()
+    sub = _with_rows(summary[summary.engine == engine])
     if sub.empty:
         raise ValueError(f"summary holds no trial on engine {engine!r}")
-    sub["row"] = [_label(p, i) for p, i in zip(sub.policy, sub.inference, strict=True)]
     rows = sorted(set(sub.row), key=_sort_key)
     tasks = [t for t in TASKS if t in set(sub.task)] + ["all"]
     width = 0.8 / len(rows)
@@ -120,10 +125,9 @@ def plot_failures(summary: pd.DataFrame, engine: str):
     import matplotlib.pyplot as plt
 
     _check_summary(summary)
-    sub = summary[(summary.engine == engine) & (summary.task == "all")].copy()
+    sub = _with_rows(summary[(summary.engine == engine) & (summary.task == "all")])
     if sub.empty:
         raise ValueError(f"summary holds no trial on engine {engine!r}")
-    sub["row"] = [_label(p, i) for p, i in zip(sub.policy, sub.inference, strict=True)]
     sub = sub.set_index("row").loc[sorted(sub.row, key=_sort_key)]
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(sub) + 1.2))
     left = np.zeros(len(sub))

@@ -111,3 +111,38 @@ def keyframe_strip(frames: Mapping[str, np.ndarray], k: int = 6, title: str = ""
     axes[0, 0].set_title(title or "TPV | wrist | tactile left | tactile right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def example_videos(policy, results, task: str, preset, folder: str | os.PathLike, *, engine: str = "mujoco",
+                   inference: str = "chunk", prefix: str = "07_video", outcomes: tuple[bool, ...] = (True, False),
+                   fps: int = 20, every: int = 2) -> list[dict]:
+    """For each wanted outcome (success, failure) of `policy` on `task` in a results table (`results`: rows of a
+    `python -m dtlib evaluate` CSV), rerun the first such seed with `dtlib.eval.closed_loop.run_trial(...,
+    record=True)` and write ``<prefix>_<policy>_<task>_<outcome>.mp4`` and a keyframe strip ``.png`` into `folder`.
+    Files are named by the rerun's own outcome (a batched row may replay differently one episode at a time).
+    Returns one row per wanted outcome: policy, task, wanted, seed (None when the table has no such trial),
+    outcome, file."""
+    import matplotlib.pyplot as plt
+
+    from dtlib.eval.closed_loop import run_trial
+
+    folder = Path(folder)
+    mine = results[(results.policy == policy.name) & (results.inference == inference) & (results.engine == engine)
+                   & (results.task == task)]
+    rows = []
+    for want in outcomes:
+        seeds = mine[mine.success == want].seed.tolist()
+        if not seeds:
+            rows.append({"policy": policy.name, "task": task, "wanted": want, "seed": None,
+                         "outcome": "none in the CSV"})
+            continue
+        trial, frames = run_trial(policy, task, int(seeds[0]), preset, engine=engine, record=True)
+        outcome = "success" if trial.success else trial.failure
+        name = f"{prefix}_{policy.name}_{task}_{'success' if trial.success else 'failure'}"
+        write_video(folder / f"{name}.mp4", frames, fps=fps, every=every)
+        fig = keyframe_strip(frames, 5, f"{policy.name} on {task}, seed {trial.seed}: {outcome}")
+        fig.savefig(folder / f"{name}.png", dpi=100)
+        plt.close(fig)
+        rows.append({"policy": policy.name, "task": task, "wanted": want, "seed": trial.seed, "outcome": outcome,
+                     "file": f"{folder.name}/{name}.mp4"})
+    return rows

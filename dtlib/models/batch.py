@@ -118,3 +118,12 @@ def proprio(batch: Mapping) -> torch.Tensor:
     q = torch.as_tensor(batch["obs/joint_pos"]).float()
     g = torch.as_tensor(batch["obs/gripper"]).float().reshape(-1, 1)
     return torch.cat([q, g], dim=1)
+
+
+def concat_batches(rows: list[Mapping]) -> dict:
+    """Batches of the same keys joined along the batch dimension (tensors concatenated, ``instruction`` lists
+    chained): B one-observation batches → one batch of B."""
+    if not rows:
+        raise ValueError("observations must hold at least one observation")
+    return {k: [s for r in rows for s in r[k]] if k == "instruction" else torch.cat([r[k] for r in rows])
+            for k in rows[0]}

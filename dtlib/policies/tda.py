@@ -54,7 +54,7 @@ import torch
 from dtlib.core.config import ModelConfig, TrainConfig, get_preset
 from dtlib.core.io import atomic_folder
 from dtlib.models import losses
-from dtlib.models.batch import CAMERAS
+from dtlib.models.batch import CAMERAS, concat_batches
 from dtlib.models.ensembling import TemporalEnsembler
 from dtlib.models.tda import ThinkDreamAct
 from dtlib.models.vit import ViT, from_config
@@ -371,18 +371,22 @@ class TDAPolicy(Policy):
         """The action chunk (H, 7) in dataset units for one observation (eval mode, no gradient, latent 0)."""
         return self.predict_chunks([obs])[0]
 
-    def predict_chunks(self, observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
-        """The action chunks (B, H, 7) in dataset units of B observations in one model pass (batched evaluation);
-        each row is `predict_chunk` of its observation up to float rounding."""
-        if not observations:
-            raise ValueError("observations must hold at least one observation")
-        rows = [self.observation_batch(o) for o in observations]
-        batch = {k: [s for r in rows for s in r[k]] if k == "instruction" else torch.cat([r[k] for r in rows])
-                 for k in rows[0]}
+    def observations_batch(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """B observer dicts → one batch, each row exactly as `observation_batch` builds it."""
+        return concat_batches([self.observation_batch(o) for o in observations])
+
+    def chunks_of_batch(self, batch: Mapping[str, Any]) -> np.ndarray:
+        """The action chunks (B, H, 7) in dataset units of a batch: eval mode, no gradient, CVAE latent 0,
+        Think–Dream–Act for the variants that dream, one pass with H_null otherwise."""
         self.model.eval()
         with torch.no_grad():
             chunks = self.model.act(batch, dream=self.dreams)
         return np.asarray(self.normalizer.action(chunks.double().cpu().numpy()), np.float64)
+
+    def predict_chunks(self, observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """The action chunks (B, H, 7) in dataset units of B observations in one model pass (batched evaluation);
+        each row is `predict_chunk` of its observation up to float rounding."""
+        return self.chunks_of_batch(self.observations_batch(observations))
 
     def needs_chunk(self) -> bool:
         """Whether this control step's action needs a model query: every step when ensembling, else when the
