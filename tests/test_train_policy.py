@@ -313,7 +313,7 @@ def test_another_recipe_is_refused_naming_the_fields(env, act_run):
 
 def test_bad_input_is_named(env, tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match=r"variant must be one of \('act', 'act_tactile', 'hsa_only', 'dream_only', "
-                                         r"'full'\), got 'dream'"):
+                                         r"'full', 'diffusion', 'flow'\), got 'dream'"):
         run(env, "dream", "x")
     with pytest.raises(ValueError, match="python -m dtlib pretrain-world-model --preset smoke"):
         run(env, "hsa_only", "x", world_model=tmp_path / "no_world_model")
@@ -371,3 +371,36 @@ def test_two_processes_follow_the_one_process_run(env, act_run):
         for k in ("loss", "l1", "kl", "grad_norm"):
             if a[k]:
                 np.testing.assert_allclose(float(b[k]), float(a[k]), rtol=1e-4, err_msg=f"{k} at step {a['step']}")
+
+
+def test_rgb_features_are_standardised_by_the_training_episodes(env, runs):
+    from dtlib.models.encoders import feature_stats
+
+    fresh = make_policy("act", "smoke")
+    enc = fresh.model.policy.rgb["tpv_rgb"]
+    assert torch.equal(enc.feat_mean, torch.zeros_like(enc.feat_mean)) and torch.equal(enc.feat_std,
+                                                                                     torch.ones_like(enc.feat_std))
+    policy = load_policy(runs["act"]["policy"])
+    train = EpisodeDataset(env["data"], SMOKE, split="train")
+    for cam in ("tpv_rgb", "wrist_rgb"):
+        with torch.no_grad():  # the frozen trunk's features of every training frame (what the cache stores, in fp16)
+            frames = []
+            for f in train.files:
+                with open_episode(f) as ep:
+                    images = ep.read(f"obs/{cam}")
+                frames.append(policy.model.policy.rgb[cam].features(images).numpy().astype(np.float16)
+                              .astype(np.float64))
+        mean, std = feature_stats(frames)
+        x = np.concatenate(frames)
+        np.testing.assert_allclose(mean, x.mean(0), rtol=1e-4, atol=1e-5)
+        floor = 0.1 * x.reshape(-1, x.shape[-1]).std(0)
+        np.testing.assert_allclose(std, np.maximum(x.std(0), floor[None]), rtol=1e-3, atol=1e-5)
+        got = policy.model.policy.rgb[cam]
+        np.testing.assert_allclose(got.feat_mean.numpy(), mean, rtol=1e-3, atol=1e-4)
+        np.testing.assert_allclose(got.feat_std.numpy(), std, rtol=1e-3, atol=1e-4)
+        f = torch.as_tensor(frames[0][:2], dtype=torch.float32)
+        torch.testing.assert_close(got.tokens(f), got.proj((f - torch.as_tensor(mean)) / torch.as_tensor(std)))
+    with pytest.raises(ValueError, match="feature std must be > 0"):
+        enc.set_feature_stats(np.zeros(tuple(enc.feat_mean.shape)), np.zeros(tuple(enc.feat_std.shape)))
+    with pytest.raises(ValueError, match="feature mean must be finite with shape"):
+        enc.set_feature_stats(np.zeros((1, 1)), np.ones((1, 1)))

@@ -251,6 +251,14 @@ class EpisodeDataset(Dataset):
     def __len__(self) -> int:
         return len(self._index)
 
+    def previous(self, indices: np.ndarray, k: int = 1) -> np.ndarray:
+        """The sample indices of step max(t − k, 0) of the same episode for samples `indices` (an observation
+        history: Diffusion Policy's t−1; an episode's first step is its own past, as at deployment)."""
+        idx = np.asarray(indices, np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+            raise ValueError(f"indices must lie in [0, {len(self)}), got {idx.min()}..{idx.max()}")
+        return idx - np.minimum(self._index[idx, 1], int(k))
+
     @property
     def num_episodes(self) -> int:
         return len(self.files)

@@ -188,12 +188,14 @@ def batched_actions(policies: Sequence[Policy], observations: Sequence[dict[str,
     lead = policies[0] if policies else None
     if lead is not None and all(hasattr(p, "needs_chunk") and p.model is lead.model for p in policies):
         query = [i for i, p in enumerate(policies) if p.needs_chunk()]
-        chunks = dict(zip(query, lead.predict_chunks([observations[i] for i in query]), strict=True)) if query else {}
+        forks, seen = [policies[i] for i in query], [observations[i] for i in query]
+        chunks = dict(zip(query, lead.predict_chunks_for(forks, seen), strict=True)) if query else {}
         for i, p in enumerate(policies):
             try:
                 out[i] = p.act_on_chunk(chunks.get(i))
             except ValueError as err:
                 out[i] = err
+            p.observe(observations[i])
         return out
     for i, (p, obs) in enumerate(zip(policies, observations, strict=True)):
         try:

@@ -204,7 +204,7 @@ def tactile_latents(policy: Any, frames: np.ndarray | torch.Tensor) -> torch.Ten
     """W_φ latents z_τ (B, S·D) of tactile frames (B, S, h, w, 3) uint8: mean patch token per sensor, concatenated
     (what L_W compares and F_η reads)."""
     x = torch.as_tensor(np.ascontiguousarray(frames) if isinstance(frames, np.ndarray) else frames)
-    device = policy.model.policy.queries.device
+    device = next(policy.model.parameters()).device
     return policy.model.policy.future_latent({"future/tactile_rgb": x.to(device)}).float()
 
 

@@ -61,15 +61,14 @@ def _encoder_layer(cfg) -> nn.TransformerEncoderLayer:
                                       batch_first=True, norm_first=True)
 
 
-class ACTPolicy(nn.Module):
-    """ACT over cached or raw observations; see the module docstring for the token layout."""
+class ObservationInputs(nn.Module):
+    """The observation side every learned policy shares (§3, App. B): the frozen RGB trunks with their trainable
+    standardisation + 1×1 projections, the tactile encoder (frozen W_φ + adapters + pooling), the frozen language
+    encoder and the batch checks. ACT builds on it; the external baselines (`dtlib.models.diffusion`,
+    `dtlib.models.flow`) use the same inputs, so a comparison isolates the action head."""
 
     def __init__(self, cfg, vit: ViT | None = None):
         super().__init__()
-        if not 1 <= cfg.hsa_layer <= cfg.enc_layers:
-            raise ValueError(f"hsa_layer must be in 1..enc_layers={cfg.enc_layers}, got {cfg.hsa_layer}")
-        if cfg.hidden_dim % 4:
-            raise ValueError(f"hidden_dim must be a multiple of 4 (2-D sin-cos positions), got {cfg.hidden_dim}")
         if not isinstance(cfg.tactile, bool):
             raise ValueError(f"tactile must be True or False (feed the tactile streams), got {cfg.tactile!r}")
         self.cfg = cfg
@@ -79,40 +78,7 @@ class ACTPolicy(nn.Module):
         self.tactile = TactileEncoder(cfg, SENSORS, vit)
         self.lang_dim = lang_dim(cfg)
         self.grid_hw = self.rgb["tpv_rgb"].grid_hw
-        gh, gw = self.grid_hw
-        self.tactile_proj = nn.Linear(cfg.tactile_dim, d)
-        self.lang_proj = nn.Linear(self.lang_dim, d)
-        self.proprio = ProprioEncoder(cfg.proprio_dim, d)
-        self.latent_proj = nn.Linear(cfg.latent_dim, d)
-        self.z_dim = SENSORS * cfg.tactile_dim
-        self.dream_proj = nn.Linear(self.z_dim, d)
-        self.null_dream = nn.Parameter(torch.zeros(self.z_dim), requires_grad=bool(cfg.learned_null))
-        # learned positions: latent, proprio, language, tactile L, tactile R; then the dream token
-        self.extra_pos = nn.Parameter(torch.randn(3 + SENSORS, d) * 0.02)
-        self.dream_pos = nn.Parameter(torch.randn(1, d) * 0.02)
-        rgb_pos = sincos_2d(d, (gh, 2 * gw)).reshape(gh, 2 * gw, d)  # cameras side by side (ACT)
-        self.register_buffer("rgb_pos", torch.cat([rgb_pos[:, :gw].reshape(-1, d), rgb_pos[:, gw:].reshape(-1, d)]),
-                             persistent=False)
-        # CVAE encoder over [CLS, proprio, action chunk]
-        self.cvae_cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
-        self.cvae_action = nn.Linear(cfg.action_dim, d)
-        self.cvae_proprio = nn.Linear(cfg.proprio_dim, d)
-        self.register_buffer("cvae_pos", sincos_1d(d, torch.arange(cfg.chunk + 2)), persistent=False)
-        self.cvae = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.cvae_layers))
-        self.cvae_head = nn.Linear(d, 2 * cfg.latent_dim)
-        # transformer encoder and action expert
-        self.encoder = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.enc_layers))
-        self.encoder_norm = nn.LayerNorm(d)
-        self.queries = nn.Parameter(torch.randn(cfg.chunk, d) * 0.02)
-        self.decoder = nn.ModuleList(
-            nn.TransformerDecoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, activation="gelu",
-                                       batch_first=True, norm_first=True) for _ in range(cfg.dec_layers))
-        self.decoder_norm = nn.LayerNorm(d)
-        self.action_head = nn.Linear(d, cfg.action_dim)
         self._language: LanguageEncoder | None = None
-        if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
-            self.tactile.heads.requires_grad_(False)
-            self.tactile_proj.requires_grad_(False)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -169,6 +135,51 @@ class ACTPolicy(nn.Module):
             else:
                 tok = self.tactile.patch_tokens(batch["future/tactile_rgb"], "future/tactile_rgb")
             return tok.mean(2).flatten(1)
+
+
+class ACTPolicy(ObservationInputs):
+    """ACT over cached or raw observations; see the module docstring for the token layout."""
+
+    def __init__(self, cfg, vit: ViT | None = None):
+        if not 1 <= cfg.hsa_layer <= cfg.enc_layers:
+            raise ValueError(f"hsa_layer must be in 1..enc_layers={cfg.enc_layers}, got {cfg.hsa_layer}")
+        if cfg.hidden_dim % 4:
+            raise ValueError(f"hidden_dim must be a multiple of 4 (2-D sin-cos positions), got {cfg.hidden_dim}")
+        super().__init__(cfg, vit)
+        d = cfg.hidden_dim
+        gh, gw = self.grid_hw
+        self.tactile_proj = nn.Linear(cfg.tactile_dim, d)
+        self.lang_proj = nn.Linear(self.lang_dim, d)
+        self.proprio = ProprioEncoder(cfg.proprio_dim, d)
+        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        self.z_dim = SENSORS * cfg.tactile_dim
+        self.dream_proj = nn.Linear(self.z_dim, d)
+        self.null_dream = nn.Parameter(torch.zeros(self.z_dim), requires_grad=bool(cfg.learned_null))
+        # learned positions: latent, proprio, language, tactile L, tactile R; then the dream token
+        self.extra_pos = nn.Parameter(torch.randn(3 + SENSORS, d) * 0.02)
+        self.dream_pos = nn.Parameter(torch.randn(1, d) * 0.02)
+        rgb_pos = sincos_2d(d, (gh, 2 * gw)).reshape(gh, 2 * gw, d)  # cameras side by side (ACT)
+        self.register_buffer("rgb_pos", torch.cat([rgb_pos[:, :gw].reshape(-1, d), rgb_pos[:, gw:].reshape(-1, d)]),
+                             persistent=False)
+        # CVAE encoder over [CLS, proprio, action chunk]
+        self.cvae_cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.cvae_action = nn.Linear(cfg.action_dim, d)
+        self.cvae_proprio = nn.Linear(cfg.proprio_dim, d)
+        self.register_buffer("cvae_pos", sincos_1d(d, torch.arange(cfg.chunk + 2)), persistent=False)
+        self.cvae = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.cvae_layers))
+        self.cvae_head = nn.Linear(d, 2 * cfg.latent_dim)
+        # transformer encoder and action expert
+        self.encoder = nn.ModuleList(_encoder_layer(cfg) for _ in range(cfg.enc_layers))
+        self.encoder_norm = nn.LayerNorm(d)
+        self.queries = nn.Parameter(torch.randn(cfg.chunk, d) * 0.02)
+        self.decoder = nn.ModuleList(
+            nn.TransformerDecoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, activation="gelu",
+                                       batch_first=True, norm_first=True) for _ in range(cfg.dec_layers))
+        self.decoder_norm = nn.LayerNorm(d)
+        self.action_head = nn.Linear(d, cfg.action_dim)
+        if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
+            self.tactile.heads.requires_grad_(False)
+            self.tactile_proj.requires_grad_(False)
 
     # ------------------------------------------------------------------ passes
     def cvae_encode(self, proprio: torch.Tensor, actions: torch.Tensor, is_pad: torch.Tensor):

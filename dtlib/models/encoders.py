@@ -29,6 +29,7 @@ import contextlib
 import hashlib
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -118,7 +119,22 @@ class RGBEncoder(nn.Module):
             self.trunk.eval()  # frozen BatchNorm statistics from construction on, not only after .train()/.eval()
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        # per-(token, channel) standardisation of the frozen features, from the training set (`set_feature_stats`);
+        # identity until set. Saved with the weights, so deployment normalises exactly as training did.
+        self.register_buffer("feat_mean", torch.zeros(self.num_tokens, self.channels))
+        self.register_buffer("feat_std", torch.ones(self.num_tokens, self.channels))
         self.proj = nn.Linear(self.channels, hidden_dim)  # the 1×1 convolution, applied per token
+
+    def set_feature_stats(self, mean: torch.Tensor | np.ndarray, std: torch.Tensor | np.ndarray) -> None:
+        """Standardise features (B, G, C) as ``(f − mean) / std`` before the projection (`feature_stats`)."""
+        for name, value in (("mean", mean), ("std", std)):
+            v = torch.as_tensor(np.asarray(value, np.float32))
+            if tuple(v.shape) != (self.num_tokens, self.channels) or not torch.isfinite(v).all():
+                raise ValueError(f"feature {name} must be finite with shape {(self.num_tokens, self.channels)}, "
+                                 f"got {tuple(v.shape)}")
+            if name == "std" and not (v > 0).all():
+                raise ValueError("feature std must be > 0 everywhere")
+            getattr(self, f"feat_{name}").copy_(v)
 
     def train(self, mode: bool = True) -> RGBEncoder:
         super().train(mode)
@@ -142,11 +158,37 @@ class RGBEncoder(nn.Module):
         return f.flatten(2).transpose(1, 2)
 
     def tokens(self, features: torch.Tensor) -> torch.Tensor:
-        """Project trunk features (B, G, C) → tokens (B, G, d)."""
-        return self.proj(features)
+        """Standardise and project trunk features (B, G, C) → tokens (B, G, d)."""
+        return self.proj((features - self.feat_mean) / self.feat_std)
 
     def forward(self, images: torch.Tensor | np.ndarray) -> torch.Tensor:
         return self.tokens(self.features(images))
+
+
+def feature_stats(frames: Sequence[np.ndarray], floor: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (G, C) over every frame of `frames` (arrays (T, G, C) of one camera's cached trunk features),
+    the std floored at `floor` × that channel's std over all tokens and frames.
+
+    Why: a frozen trunk's features are dominated by the static layout of the scene. In the cpu dataset the
+    frame-to-frame spread of a (token, channel) is ~0.03 against a spread of ~0.16 across tokens, so the
+    projected tokens carry the part that says where the fixture is at a tenth of their scale, and the policy
+    learnt the approach slowly (docs/TRAINING.md). Standardising per (token, channel), as one would before a
+    linear probe, puts that part at unit scale; the floor keeps features that barely vary from being amplified.
+    """
+    if not frames:
+        raise ValueError("feature_stats needs at least one (T, G, C) array")
+    n, s1, s2 = 0, 0.0, 0.0
+    for f in frames:
+        x = np.asarray(f, np.float64)
+        if x.ndim != 3:
+            raise ValueError(f"feature arrays must be (T, G, C), got shape {x.shape}")
+        n, s1, s2 = n + len(x), s1 + x.sum(0), s2 + (x * x).sum(0)
+    mean = s1 / n
+    var = np.maximum(s2 / n - mean**2, 0.0)
+    channel_std = np.sqrt(np.maximum((s2.sum(0) / (n * mean.shape[0])) - (s1.sum(0) / (n * mean.shape[0])) ** 2, 0))
+    std = np.maximum(np.sqrt(var), floor * channel_std[None, :])
+    std = np.where(std > 0, std, 1.0)
+    return mean.astype(np.float32), std.astype(np.float32)
 
 
 def box_token_masks(boxes: torch.Tensor | np.ndarray, grid_hw: tuple[int, int], image_hw: tuple[int, int],

@@ -23,6 +23,8 @@ POLICIES: dict[str, tuple[str, str]] = {
     "hsa_only": ("dtlib.policies.tda", "HsaOnlyPolicy"),
     "dream_only": ("dtlib.policies.tda", "DreamOnlyPolicy"),
     "full": ("dtlib.policies.tda", "FullPolicy"),
+    "diffusion": ("dtlib.policies.diffusion", "DiffusionPolicy"),
+    "flow": ("dtlib.policies.flow", "FlowPolicy"),
 }
 CONFIG = "policy.json"
 

@@ -51,7 +51,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import torch
 
-from dtlib.core.config import ModelConfig, TrainConfig, get_preset
+from dtlib.core.config import BaselineConfig, ModelConfig, TrainConfig, get_preset
 from dtlib.core.io import atomic_folder
 from dtlib.models import losses
 from dtlib.models.batch import CAMERAS, concat_batches
@@ -63,6 +63,9 @@ from dtlib.policies.processor import Normalizer
 from dtlib.policies.registry import read_policy_json, write_policy_json
 
 VARIANTS = ("act", "act_tactile", "hsa_only", "dream_only", "full")
+BASELINES = ("diffusion", "flow")  # the external baselines' action heads (dtlib.policies.baseline), trained alike
+TRAINABLE = (*VARIANTS, *BASELINES)  # what `dtlib.train.policy` trains
+NO_TOUCH = ("act", *BASELINES)  # built with ModelConfig.tactile = False
 HSA_VARIANTS = ("hsa_only", "full")  # Stage 1 (and 2) add λ_HSA L_HSA
 DREAM_VARIANTS = ("dream_only", "full")  # have a Stage 2
 STAGE1_TWINS = {  # variants whose Stage 1 is the same run
@@ -82,16 +85,25 @@ def stages(variant: str) -> tuple[int, ...]:
 
 def check_variant(variant: str) -> str:
     """`variant`, or a ValueError listing the valid ones."""
-    if variant not in VARIANTS:
-        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    if variant not in TRAINABLE:
+        raise ValueError(f"variant must be one of {TRAINABLE}, got {variant!r}")
     return variant
+
+
+def variant_class(variant: str) -> type[TDAPolicy]:
+    """The policy class of a trainable `variant` (the baselines' modules are imported on first use)."""
+    if check_variant(variant) in VARIANT_CLASSES:
+        return VARIANT_CLASSES[variant]
+    from dtlib.policies.registry import policy_class
+
+    return policy_class(variant)
 
 
 @dataclass(frozen=True)
 class TDAPolicyConfig(PolicyConfig):
     """One of the study's five policies and how it acts (App. B "Inference"; LeRobot's ACT options)."""
 
-    variant: Literal["act", "act_tactile", "hsa_only", "dream_only", "full"] = "full"  # which study row (table above)
+    variant: Literal["act", "act_tactile", "hsa_only", "dream_only", "full", "diffusion", "flow"] = "full"  # study row
     inference: Literal["chunk", "ensemble"] = "ensemble"  # execute a chunk's actions, or temporal ensembling (App. B)
     n_action_steps: int = 0  # actions executed per chunk in "chunk" mode (0: the whole chunk); 0 or 1 for "ensemble"
     temporal_k: float | None = None  # ensembling decay λ of w ∝ exp(−λ·age); None: the preset's ModelConfig.temporal_k
@@ -162,7 +174,8 @@ class TDAPolicy(Policy):
 
     def __init__(self, config: TDAPolicyConfig, *, model_cfg: ModelConfig | None = None,
                  train_cfg: TrainConfig | None = None, box_image_hw: tuple[int, int] | None = None,
-                 world_model: ViT | None = None, normalizer: Normalizer | None = None, stage: int = 1):
+                 world_model: ViT | None = None, normalizer: Normalizer | None = None, stage: int = 1,
+                 baseline_cfg: BaselineConfig | None = None):
         if not isinstance(config, TDAPolicyConfig):
             raise ValueError(f"config must be a TDAPolicyConfig, got {type(config).__name__}")
         if self.name and config.variant != self.name:
@@ -171,19 +184,24 @@ class TDAPolicy(Policy):
         self.config = config
         self.variant = config.variant
         self.name = config.variant  # the registry name (instances of the base class too)
-        self.model_cfg = replace(model_cfg or preset.model, tactile=config.variant != "act")
+        self.model_cfg = replace(model_cfg or preset.model, tactile=config.variant not in NO_TOUCH)
+        self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))
         if config.n_action_steps > self.model_cfg.chunk:
             raise ValueError(f"n_action_steps must be ≤ the chunk length {self.model_cfg.chunk}, "
                              f"got {config.n_action_steps}")
-        self.model = ThinkDreamAct(self.model_cfg, world_model)
+        self.model = self.build_model(world_model)
         self.normalizer = normalizer
         self.provenance: dict[str, Any] = {}  # data digest, world-model digest, steps … (written into policy.json)
         self.set_stage(stage)
         k = self.model_cfg.temporal_k if config.temporal_k is None else config.temporal_k
         self.ensembler = TemporalEnsembler(k, self.model_cfg.chunk, ACTION_DIM, config.ensemble_order)
         self.queue: collections.deque[np.ndarray] = collections.deque()
+
+    def build_model(self, world_model: ViT | None) -> torch.nn.Module:
+        """The trainable model (`self.model`): Think–Dream–Act here; the baselines build their own heads."""
+        return ThinkDreamAct(self.model_cfg, world_model)
 
     # ------------------------------------------------------------------ what the variant does
     @property
@@ -212,6 +230,8 @@ class TDAPolicy(Policy):
         if stage not in stages(self.variant):
             raise ValueError(f"stage must be one of {stages(self.variant)} for variant {self.variant!r}, got {stage!r}")
         self.stage = stage
+        if stage == 1 and not hasattr(self.model, "forecaster"):  # a baseline: no F_η, no H_null
+            return
         self.model.forecaster.requires_grad_(stage == 2)
         self.model.policy.null_dream.requires_grad_(bool(self.model_cfg.learned_null) and stage == 1)
 
@@ -221,9 +241,9 @@ class TDAPolicy(Policy):
         variant = overrides.pop("variant", cls.name or "full")
         if cls.name and variant != cls.name:
             raise ValueError(f"variant must be {cls.name!r} for {cls.__name__}, got {variant!r}")
-        klass = VARIANT_CLASSES[check_variant(variant)]
+        klass = variant_class(variant)
         kw = {k: overrides.pop(k) for k in ("model_cfg", "train_cfg", "box_image_hw", "world_model", "normalizer",
-                                            "stage") if k in overrides}
+                                            "stage", "baseline_cfg") if k in overrides}
         return klass(TDAPolicyConfig(preset=preset, variant=variant, **overrides), **kw)
 
     def frozen_prefixes(self) -> tuple[str, ...]:
@@ -241,6 +261,7 @@ class TDAPolicy(Policy):
     def policy_json(self) -> dict[str, Any]:
         return {"stage": self.stage, "preset": self.config.preset, "data_digest": self.provenance.get("data_digest"),
                 "model": asdict(self.model_cfg), "train": asdict(self.train_cfg),
+                "baselines": asdict(self.baseline_cfg),
                 "box_image_hw": list(self.box_image_hw), "provenance": self.provenance}
 
     def write_into(self, folder: str | Path) -> Path:
@@ -280,8 +301,8 @@ class TDAPolicy(Policy):
         data = read_policy_json(folder)
         where = f"{folder / 'policy.json'}"
         variant = data["policy"]
-        if variant not in VARIANTS:
-            raise ValueError(f"{folder} holds policy {variant!r}, not one of the Think–Dream–Act variants {VARIANTS}")
+        if variant not in TRAINABLE:
+            raise ValueError(f"{folder} holds policy {variant!r}, not one of the trainable policies {TRAINABLE}")
         if as_variant is not None and (as_variant not in STAGE1_TWINS[variant] or int(data.get("stage", 0)) != 1):
             raise ValueError(f"{folder} holds variant {variant!r} (stage {data.get('stage')}); only a Stage-1 "
                              f"checkpoint of one of {STAGE1_TWINS.get(as_variant, ())} loads as {as_variant!r}")
@@ -299,10 +320,11 @@ class TDAPolicy(Policy):
         config = replace(TDAPolicyConfig.from_json(data["config"], where=where), variant=target, **overrides)
         model_cfg = _config_from(ModelConfig, data["model"], where)
         train_cfg = _config_from(TrainConfig, data["train"], where)
+        baseline_cfg = _config_from(BaselineConfig, data["baselines"], where) if "baselines" in data else None
         vit = world_model_vit(folder / WORLD_MODEL, model_cfg) if model_cfg.tactile else None
-        policy = VARIANT_CLASSES[target](config, model_cfg=model_cfg, train_cfg=train_cfg, world_model=vit,
-                                         box_image_hw=tuple(data["box_image_hw"]), normalizer=Normalizer.load(folder),
-                                         stage=int(data["stage"]))
+        policy = variant_class(target)(config, model_cfg=model_cfg, train_cfg=train_cfg, world_model=vit,
+                                       box_image_hw=tuple(data["box_image_hw"]), normalizer=Normalizer.load(folder),
+                                       stage=int(data["stage"]), baseline_cfg=baseline_cfg)
         if not (folder / WEIGHTS).is_file():
             raise ValueError(f"policy folder {folder} has no {WEIGHTS}")
         state = load_file(str(folder / WEIGHTS))
@@ -358,7 +380,7 @@ class TDAPolicy(Policy):
         if missing:
             raise ValueError(f"obs is missing {missing} (the observer returns images only with rendering on)")
         norm = self.normalizer.observation(obs)
-        device = self.model.policy.queries.device
+        device = next(self.model.parameters()).device
         batch: dict[str, Any] = {k: torch.from_numpy(np.ascontiguousarray(obs[k]))[None].to(device) for k in keys}
         for key, shape in (("obs/joint_pos", (1, -1)), ("obs/gripper", (1,))):
             batch[key] = torch.as_tensor(np.asarray(norm[key], np.float32)).reshape(shape).to(device)
@@ -403,8 +425,18 @@ class TDAPolicy(Policy):
             raise ValueError(f"policy {self.name!r}: act_on_chunk(None) with an empty queue (call needs_chunk first)")
         return check_action(self.queue.popleft(), self.name)
 
+    def predict_chunks_for(self, forks: Sequence[TDAPolicy], observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """The chunks (B, H, 7) of `forks` (forks of this policy) for their `observations`, in one pass; a policy whose
+        query reads more than the observation (the baselines' t−1 and noise) takes it from each fork."""
+        return self.predict_chunks(observations)
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        """Called with every control step's observation after its action (a model with memory keeps it)."""
+
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
-        return self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None)
+        action = self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None)
+        self.observe(obs)
+        return action
 
     def fork(self) -> TDAPolicy:
         """The same policy (shared model, normaliser and config) with its own chunk queue and ensembler."""

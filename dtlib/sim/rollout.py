@@ -29,6 +29,7 @@ import numpy as np
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
+from dtlib.sim.dart import DartNoise
 from dtlib.sim.expert import Expert, action_from, solve_ik
 from dtlib.sim.observer import Observer
 from dtlib.sim.tasks import check_task, in_hand_offset, inv, sample_episode, step_ok, success_window
@@ -82,7 +83,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         "task": task, "engine": engine, "seed": int(seed), "success": False,
         "instruction": spec.variant.instruction, "preset": preset.name, "variant": spec.variant.name,
         "control_hz": float(preset.sim.control_hz), "physics_dt": float(backend.physics_dt),
-        "failure_reason": "", "steps": 0,
+        "failure_reason": "", "steps": 0, "dart_sigma_mm": float(preset.sim.dart_sigma_mm),
     }
     t0 = time.perf_counter()
     try:
@@ -95,6 +96,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     observer.reset(spec, seed)
     expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware)
     plan = expert.plan()
+    dart = DartNoise(seed, preset.sim.dart_sigma_mm, preset.sim.dart_tau_s, preset.sim.control_hz)
     h, w = preset.sim.tactile_hw
     shapes = {  # preallocated for max_steps, trimmed at the end (no per-step allocation)
         "obs/joint_pos": (6,), "obs/ee_pose": (7,), "obs/gripper": (), "obs/sensor_pose": (2, 4, 4),
@@ -131,9 +133,10 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         support = backend.support_force() if spec.variant.task == "tool_stabilization" else 0.0
         oks.append(step_ok(spec, T_held, T_fix, support))
         phases.append(expert.phase)
-        q_target, ok, (pe, re) = solve_ik(backend, T_cmd, q)
+        T_exec = dart.executed(T_cmd, expert.phase)  # the recorded action stays the expert's clean one
+        q_target, ok, (pe, re) = solve_ik(backend, T_exec, q)
         if not ok:  # rare: retry longer with less damping before declaring the step unreachable
-            q_target, ok, (pe, re) = solve_ik(backend, T_cmd, q, iters=300, damping=0.005)
+            q_target, ok, (pe, re) = solve_ik(backend, T_exec, q, iters=300, damping=0.005)
         if not ok:
             failure = f"ik: {pe * 1000:.1f} mm / {np.degrees(re):.1f} deg at step {t} ({expert.phase})"
             break

@@ -73,15 +73,19 @@ from torch.utils.data import default_collate
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
-from dtlib.models.encoders import torch_threads
+from dtlib.models.batch import CAMERAS
+from dtlib.models.diffusion import PREV
+from dtlib.models.encoders import feature_stats, torch_threads
 from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
 from dtlib.models.world_model import ENCODER
 from dtlib.policies.processor import Normalizer
 from dtlib.policies.registry import read_policy_json
 from dtlib.policies.tda import (
+    BASELINES,
+    NO_TOUCH,
     STAGE1_TWINS,
     TERMS,
-    VARIANT_CLASSES,
+    TRAINABLE,
     VARIANTS,
     WEIGHTS,
     TDAPolicy,
@@ -89,6 +93,7 @@ from dtlib.policies.tda import (
     check_variant,
     file_digest,
     stages,
+    variant_class,
     world_model_vit,
 )
 from dtlib.train.checkpoint import as_stored, changed_fields
@@ -191,9 +196,11 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
     (Stage 2), the policy, model, training and trainer configs. Computed before any model is built."""
     config = TDAPolicyConfig(preset=preset.name, variant=variant)
     return as_stored(_flat({"variant": variant, "stage": stage, "steps": steps, "preset": preset.name,
-                            "data_digest": digest, "world_model_digest": world_digest if variant != "act" else None,
+                            "data_digest": digest,
+                            "world_model_digest": world_digest if variant not in NO_TOUCH else None,
                             "init_digest": init_digest, "policy": config.to_json(),
-                            "model": asdict(replace(preset.model, tactile=variant != "act")),
+                            "model": asdict(replace(preset.model, tactile=variant not in NO_TOUCH)),
+                            **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
                             "train": asdict(preset.train), "trainer": asdict(options),
                             "box_image_hw": list(preset.sim.image_hw),
                             **({"stage2_finetune": STAGE2_FINETUNE, "stage2_dream_proj": "zero"} if stage == 2
@@ -244,10 +251,28 @@ def _to(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def make_batch(dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray, dream_horizon: int) -> dict:
-    """Samples `indices` of `dataset`, collated, with the cached frozen tokens in place of the images."""
-    batch = default_collate([dataset[int(i)] for i in indices])
-    return cache.attach(batch, dataset.files, dream_horizon)
+def set_rgb_feature_stats(policy: TDAPolicy, cache: TokenCache, files: Sequence[Path]) -> None:
+    """Each camera's feature standardisation (`dtlib.models.encoders.feature_stats`) from the cached features of
+    the training episodes `files`: a pass over the cache, no image is read."""
+    for cam in CAMERAS:
+        mean, std = feature_stats([cache.episode(f, cam) for f in files])
+        policy.model.policy.rgb[cam].set_feature_stats(mean, std)
+
+
+def _history(policy: TDAPolicy) -> int:
+    return int(getattr(policy, "history_steps", 0))
+
+
+def make_batch(dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray, dream_horizon: int,
+               history: int = 0) -> dict:
+    """Samples `indices` of `dataset`, collated, with the cached frozen tokens in place of the images; with
+    `history` = 1 also step t−1's observation under ``prev/`` (Diffusion Policy's two observation steps)."""
+    batch = cache.attach(default_collate([dataset[int(i)] for i in indices]), dataset.files, dream_horizon)
+    if history:
+        prev = cache.attach(default_collate([dataset[int(i)] for i in dataset.previous(indices, history)]),
+                            dataset.files)
+        batch.update({f"{PREV}{k}": v for k, v in prev.items() if k.startswith(("obs/", "tokens/"))})
+    return batch
 
 
 # ---------------------------------------------------------------------------------------------- optimiser
@@ -329,7 +354,7 @@ def _validate(policy: TDAPolicy, dataset: EpisodeDataset, cache: TokenCache, ind
         with torch.no_grad():
             for i in range(0, len(indices), batch_size):
                 chunk = indices[i:i + batch_size]
-                batch = _to(make_batch(dataset, cache, chunk, policy.model_cfg.dream_horizon), device)
+                batch = _to(make_batch(dataset, cache, chunk, policy.model_cfg.dream_horizon, _history(policy)), device)
                 for k, v in policy.compute_loss(batch).items():
                     sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
     finally:
@@ -341,8 +366,9 @@ def _stage1_policy(variant: str, preset: Preset, world_path: Path | None) -> TDA
     """A fresh Stage-1 policy, seeded by `TrainConfig.seed`, with W_φ from `world_path` (when given)."""
     vit = world_model_vit(world_path, preset.model) if world_path is not None else None
     torch.manual_seed(preset.train.seed)
-    return VARIANT_CLASSES[variant].build(preset.name, model_cfg=preset.model, train_cfg=preset.train,
-                                         box_image_hw=preset.sim.image_hw, world_model=vit)
+    return variant_class(variant).build(preset.name, model_cfg=preset.model, train_cfg=preset.train,
+                                        box_image_hw=preset.sim.image_hw, world_model=vit,
+                                        baseline_cfg=preset.baselines)
 
 
 def stage2_start(init: str | os.PathLike, variant: str) -> TDAPolicy:
@@ -423,6 +449,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
         folder = build_token_cache(files, encoders, cache_root, progress=progress)
     dist.barrier()
     cache = TokenCache(folder if dist.rank == 0 else cache_dir_for(files, encoders, cache_root))
+    if stage == 1 and policy.model_cfg.rgb_feature_norm:  # Stage 2 keeps the Stage-1 statistics (in the weights)
+        set_rgb_feature_stats(policy, cache, train_ds.files)
     rng = np.random.default_rng([tc.seed, 1, 1])  # the same held-out samples in both stages: comparable losses
     n_val = min(len(val_ds), options.val_batches * tc.batch_size)
     val_idx = np.sort(rng.choice(len(val_ds), n_val, replace=False)) if n_val else np.zeros(0, np.int64)
@@ -470,7 +498,7 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
                 g["lr"] = warmup_cosine(step, g["peak_lr"], warmup, steps)
             idx = sampler.next()
             mine = idx[dist.rank * b_local:(dist.rank + 1) * b_local]
-            batch = make_batch(train_ds, cache, mine, policy.model_cfg.dream_horizon)
+            batch = make_batch(train_ds, cache, mine, policy.model_cfg.dream_horizon, _history(policy))
             batch["cvae_noise"] = cvae_noise(tc.seed, stage, step, tc.batch_size,
                                              policy.model_cfg.latent_dim)[dist.rank * b_local:(dist.rank + 1) * b_local]
             batch = _to(batch, dist.device)
@@ -568,7 +596,7 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
     try:
         world_path = world_model_file(world_model, preset, data)
     except ValueError:
-        if variant != "act":
+        if variant not in NO_TOUCH:
             raise
         world_path = None  # act never reads touch: W_φ only lets it share the other variants' token cache
     digest = data_digest(files)
@@ -603,7 +631,7 @@ def initial_policy(variant: str, preset: Preset | str, world_model: str | os.Pat
     try:
         world_path = world_model_file(world_model, preset, f"data/{preset.name}/hybrid.txt")
     except ValueError:
-        if variant != "act":
+        if variant not in NO_TOUCH:
             raise
         world_path = None
     return _stage1_policy(variant, preset, world_path)
@@ -636,10 +664,10 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
     from dtlib.train.world_model import pretrain_from_dataset
 
     if isinstance(variants, str) or not variants:
-        raise ValueError(f"variants must be a non-empty list of {VARIANTS}, got {variants!r}")
+        raise ValueError(f"variants must be a non-empty list of {TRAINABLE}, got {variants!r}")
     for v in variants:
-        if v not in VARIANTS:
-            raise ValueError(f"variants must be drawn from {VARIANTS}, got {v!r}")
+        if v not in TRAINABLE:
+            raise ValueError(f"variants must be drawn from {TRAINABLE}, got {v!r}")
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(preset, Preset):
         raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
@@ -649,7 +677,7 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
         pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
     runs = policy_runs(preset)
     needed = set(variants) | {STAGE2_INIT[v] for v in variants if v in STAGE2_INIT}
-    for v in (v for v in VARIANTS if v in needed):
+    for v in (v for v in TRAINABLE if v in needed):
         init = runs / STAGE2_INIT[v] if v in STAGE2_INIT else None
         train_policy(v, preset, data, runs / v, init=init, world_model=world, progress=progress, threads=threads)
     return {v: runs / v for v in variants}
