@@ -56,7 +56,7 @@ from dtlib.eval import offline, tables
 from dtlib.eval.stats import binomial_floor
 from dtlib.figures import rollouts
 from dtlib.policies import load_policy
-from dtlib.policies.tda import VARIANTS
+from dtlib.policies.tda import TRAINABLE
 from dtlib.sim.tasks import TASKS
 from dtlib.train.policy import ensure_policies
 
@@ -67,25 +67,31 @@ RESULTS = data_dir(PRESET) / "eval" / "results.csv"  # every trial, appended ato
 smoke = PRESET == "smoke"
 tasks = list(TASKS[:2]) if smoke else list(TASKS)
 trials = {"mujoco": 1 if smoke else TRIALS_MUJOCO, "pybullet": 1 if smoke else TRIALS_PYBULLET}
-runs = ensure_policies(PRESET)
-checkpoints = {v: offline.final_checkpoint(runs[v]) for v in VARIANTS}
+runs = ensure_policies(PRESET, TRAINABLE)
+checkpoints = {v: offline.final_checkpoint(runs[v]) for v in TRAINABLE}
 print({e: f"{n} trials per task" for e, n in trials.items()}, "tasks:", tasks)
 
 # %% [markdown]
 # ## Rolling out every row
 #
-# The expert is the upper bound: it reads the true poses. The five variants of notebook 06 run with chunk
-# execution (the inference mode the tables use, see the next section). Each call appends to the results CSV, and a
-# rerun skips the trials already there.
+# The expert is the upper bound: it reads the true poses. The five variants of notebook 06 and the two external
+# baselines run with chunk execution (the inference mode the tables use, see the next section):
 #
-# Not here yet: the oracle row ("ACT given the privileged in-hand offset") and the two external baselines
-# (Diffusion Policy, π0-style) belong to the baselines issue.
+# * `diffusion` — Diffusion Policy (Chi et al. 2023): a 1-D temporal U-Net with FiLM conditioning on two
+#   observation steps, ε-prediction with `diffusers`' DDPM schedule, DDIM sampling (`dtlib.policies.diffusion`);
+# * `flow` — **π0-style (flow head, no VLM)**: π0's conditional flow matching on our tokens, with the frozen MiniLM
+#   in place of the PaliGemma VLM that cannot be loaded offline (`dtlib.policies.flow`).
+#
+# Both read the same frozen, cached RGB features, data, normalisation and training budget as ACT, so a difference
+# is the action head's. Each call appends to the results CSV, and a rerun skips the trials already there.
+#
+# Not here yet: the oracle row ("ACT given the privileged in-hand offset").
 
 # %%
 for engine in ("mujoco", "pybullet"):
     E.evaluate("expert", engine, tasks, trials=trials[engine], seed=0, out=RESULTS, preset=PRESET, progress=False,
                workers=1 if smoke else WORKERS)
-    for v in VARIANTS:
+    for v in TRAINABLE:
         E.evaluate(checkpoints[v], engine, tasks, trials=trials[engine], seed=0, out=RESULTS, preset=PRESET,
                    inference="chunk", envs=ENVS, workers=1 if smoke else WORKERS, progress=not smoke)
 ens = 1 if smoke else TRIALS_ENSEMBLE

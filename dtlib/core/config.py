@@ -82,6 +82,7 @@ class ModelConfig:
     dream_horizon: int = 5  # N: how many control steps ahead the world model dreams
     learned_null: bool = False  # H_null: zeros (False) or a learned token (True)
     tactile: bool = True  # feed the two tactile token streams (False: the vision-only ACT baseline, no touch)
+    oracle_in_hand: bool = False  # add the privileged in-hand offset to the proprio token (the "oracle" row)
 
 
 @dataclass(frozen=True)

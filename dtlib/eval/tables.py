@@ -25,7 +25,8 @@ from dtlib.eval.closed_loop import FAILURES
 from dtlib.eval.stats import mcnemar_exact
 from dtlib.sim.tasks import TASKS
 
-ROW_ORDER = ("expert", "oracle", "act", "act_tactile", "diffusion_policy", "pi0", "hsa_only", "dream_only", "full")
+ROW_ORDER = ("expert", "oracle", "act", "act_tactile", "diffusion", "flow", "hsa_only", "dream_only", "full")
+# "diffusion": Diffusion Policy; "flow": π0-style (flow head, no VLM) (dtlib.policies.diffusion, dtlib.policies.flow)
 AVERAGE = "average"
 
 

@@ -177,6 +177,8 @@ class ACTPolicy(ObservationInputs):
                                        batch_first=True, norm_first=True) for _ in range(cfg.dec_layers))
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, cfg.action_dim)
+        # the oracle row: the privileged in-hand offset (along, across, tilt) joins the proprio token
+        self.in_hand = nn.Linear(3, d) if getattr(cfg, "oracle_in_hand", False) else None
         if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
             self.tactile.heads.requires_grad_(False)
             self.tactile_proj.requires_grad_(False)
@@ -209,7 +211,10 @@ class ACTPolicy(ObservationInputs):
         else:
             latent = torch.zeros(b, cfg.latent_dim, device=prop.device)
         rgb = torch.cat([self.rgb[cam].tokens(f) for cam, f in zip(B_.CAMERAS, rgb_feat, strict=True)], 1)
-        head = torch.stack([self.latent_proj(latent), self.proprio(prop),
+        prop_token = self.proprio(prop)
+        if self.in_hand is not None:
+            prop_token = prop_token + self.in_hand(B_.in_hand(batch).to(prop.device))
+        head = torch.stack([self.latent_proj(latent), prop_token,
                             self.lang_proj(self.lang_embedding(batch).to(prop.device))], dim=1)
         parts = [head + self.extra_pos[:3], rgb + self.rgb_pos]
         if cfg.tactile:

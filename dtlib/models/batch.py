@@ -120,6 +120,20 @@ def proprio(batch: Mapping) -> torch.Tensor:
     return torch.cat([q, g], dim=1)
 
 
+IN_HAND_KEY = "privileged/in_hand_offset"  # (B, 3): along m, across m, tilt rad (the oracle row only)
+IN_HAND_SCALE = (200.0, 200.0, 20.0)  # → about unit size: 5 mm along / across, 0.05 rad tilt
+
+
+def in_hand(batch: Mapping) -> torch.Tensor:
+    """The privileged in-hand offset (B, 3) scaled by `IN_HAND_SCALE`; ValueError naming the key when absent."""
+    if IN_HAND_KEY not in batch:
+        raise ValueError(f"batch has no {IN_HAND_KEY!r}: the oracle reads the privileged in-hand offset")
+    x = torch.as_tensor(batch[IN_HAND_KEY]).float()
+    if x.dim() != 2 or x.shape[1] != 3 or not torch.isfinite(x).all():
+        raise ValueError(f"batch[{IN_HAND_KEY!r}] must be finite with shape (B, 3), got {tuple(x.shape)}")
+    return x * torch.tensor(IN_HAND_SCALE)
+
+
 def concat_batches(rows: list[Mapping]) -> dict:
     """Batches of the same keys joined along the batch dimension (tensors concatenated, ``instruction`` lists
     chained): B one-observation batches → one batch of B."""

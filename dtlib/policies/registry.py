@@ -25,6 +25,7 @@ POLICIES: dict[str, tuple[str, str]] = {
     "full": ("dtlib.policies.tda", "FullPolicy"),
     "diffusion": ("dtlib.policies.diffusion", "DiffusionPolicy"),
     "flow": ("dtlib.policies.flow", "FlowPolicy"),
+    "oracle": ("dtlib.policies.oracle", "OraclePolicy"),
 }
 CONFIG = "policy.json"
 

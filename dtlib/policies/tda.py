@@ -64,8 +64,9 @@ from dtlib.policies.registry import read_policy_json, write_policy_json
 
 VARIANTS = ("act", "act_tactile", "hsa_only", "dream_only", "full")
 BASELINES = ("diffusion", "flow")  # the external baselines' action heads (dtlib.policies.baseline), trained alike
-TRAINABLE = (*VARIANTS, *BASELINES)  # what `dtlib.train.policy` trains
-NO_TOUCH = ("act", *BASELINES)  # built with ModelConfig.tactile = False
+ORACLES = ("oracle",)  # ACT + the privileged in-hand offset: what perfect touch could give (dtlib.policies.oracle)
+TRAINABLE = (*VARIANTS, *BASELINES, *ORACLES)  # what `dtlib.train.policy` trains
+NO_TOUCH = ("act", *BASELINES, *ORACLES)  # built with ModelConfig.tactile = False
 HSA_VARIANTS = ("hsa_only", "full")  # Stage 1 (and 2) add λ_HSA L_HSA
 DREAM_VARIANTS = ("dream_only", "full")  # have a Stage 2
 STAGE1_TWINS = {  # variants whose Stage 1 is the same run
@@ -103,7 +104,8 @@ def variant_class(variant: str) -> type[TDAPolicy]:
 class TDAPolicyConfig(PolicyConfig):
     """One of the study's five policies and how it acts (App. B "Inference"; LeRobot's ACT options)."""
 
-    variant: Literal["act", "act_tactile", "hsa_only", "dream_only", "full", "diffusion", "flow"] = "full"  # study row
+    variant: Literal["act", "act_tactile", "hsa_only", "dream_only", "full", "diffusion", "flow",
+                     "oracle"] = "full"  # which study row (table above; the baselines; the oracle)
     inference: Literal["chunk", "ensemble"] = "ensemble"  # execute a chunk's actions, or temporal ensembling (App. B)
     n_action_steps: int = 0  # actions executed per chunk in "chunk" mode (0: the whole chunk); 0 or 1 for "ensemble"
     temporal_k: float | None = None  # ensembling decay λ of w ∝ exp(−λ·age); None: the preset's ModelConfig.temporal_k
@@ -184,7 +186,8 @@ class TDAPolicy(Policy):
         self.config = config
         self.variant = config.variant
         self.name = config.variant  # the registry name (instances of the base class too)
-        self.model_cfg = replace(model_cfg or preset.model, tactile=config.variant not in NO_TOUCH)
+        self.model_cfg = replace(model_cfg or preset.model, tactile=config.variant not in NO_TOUCH,
+                                 oracle_in_hand=config.variant in ORACLES)
         self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))

@@ -73,7 +73,7 @@ from torch.utils.data import default_collate
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
-from dtlib.models.batch import CAMERAS
+from dtlib.models.batch import CAMERAS, IN_HAND_KEY
 from dtlib.models.diffusion import PREV
 from dtlib.models.encoders import feature_stats, torch_threads
 from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
@@ -83,6 +83,7 @@ from dtlib.policies.registry import read_policy_json
 from dtlib.policies.tda import (
     BASELINES,
     NO_TOUCH,
+    ORACLES,
     STAGE1_TWINS,
     TERMS,
     TRAINABLE,
@@ -199,7 +200,8 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                             "data_digest": digest,
                             "world_model_digest": world_digest if variant not in NO_TOUCH else None,
                             "init_digest": init_digest, "policy": config.to_json(),
-                            "model": asdict(replace(preset.model, tactile=variant not in NO_TOUCH)),
+                            "model": asdict(replace(preset.model, tactile=variant not in NO_TOUCH,
+                                                    oracle_in_hand=variant in ORACLES)),
                             **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
                             "train": asdict(preset.train), "trainer": asdict(options),
                             "box_image_hw": list(preset.sim.image_hw),
@@ -438,10 +440,11 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
 
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
+    extra = (IN_HAND_KEY,) if variant in ORACLES else ()  # the oracle reads the privileged in-hand offset
     train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats,
-                              images=False)  # the token cache stands in for every frame
+                              images=False, extra_keys=extra)  # the token cache stands in for every frame
     val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats,
-                            images=False)
+                            images=False, extra_keys=extra)
     if policy.normalizer is None:
         policy.normalizer = Normalizer(train_ds.stats)
     encoders = policy.model.policy

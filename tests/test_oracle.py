@@ -1,0 +1,63 @@
+"""The oracle row (dtlib.policies.oracle): ACT given the privileged in-hand offset."""
+
+import numpy as np
+import pytest
+import torch
+
+from dtlib.core.config import get_preset
+from dtlib.data.generate import ensure_dataset
+from dtlib.eval.closed_loop import run_trial, run_trials
+from dtlib.models.batch import IN_HAND_KEY
+from dtlib.policies import load_policy, make_policy
+from dtlib.sim.observer import EpisodeContext, Observer
+from dtlib.sim.rollout import get_backend, run_expert_episode
+from dtlib.sim.tasks import sample_episode
+from dtlib.train.policy import TrainerOptions, train_policy
+
+SMOKE = get_preset("smoke")
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def oracle(tmp_path_factory):
+    root = tmp_path_factory.mktemp("oracle")
+    data = ensure_dataset(SMOKE, progress=False)
+    result = train_policy("oracle", SMOKE, data, root / "oracle", cache_root=root / "cache", progress=False,
+                          options=TrainerOptions(val_every=3, val_batches=2), threads=1)
+    return load_policy(result["policy"], name="oracle", preset="smoke", inference="chunk")
+
+
+def test_the_oracle_reads_the_offset_the_dataset_records(oracle):
+    arrays, meta = run_expert_episode("usb_insert", 21, SMOKE)
+    assert meta["success"]
+    backend = get_backend("mujoco", SMOKE)
+    spec = sample_episode("usb_insert", 21)
+    backend.reset(spec)
+    observer = Observer(backend, SMOKE)
+    observer.reset(spec, 21)
+    obs, _ = observer.observe()
+    oracle.reset(EpisodeContext(spec=spec, backend=backend, preset=SMOKE, seed=21))
+    np.testing.assert_allclose(oracle.in_hand_now(), arrays["privileged/in_hand_offset"][0], atol=1e-6)
+    batch = oracle.observation_batch(obs)
+    np.testing.assert_allclose(batch[IN_HAND_KEY][0].numpy(), arrays["privileged/in_hand_offset"][0], atol=1e-6)
+    # the offset changes the chunk: it is an input, not a passenger
+    with torch.no_grad():
+        a = oracle.chunks_of_batch(batch)
+        batch[IN_HAND_KEY] = batch[IN_HAND_KEY] + torch.tensor([[0.004, -0.004, 0.05]])
+        b = oracle.chunks_of_batch(batch)
+    assert not np.allclose(a, b)
+    assert oracle.model_cfg.oracle_in_hand and not oracle.touch
+
+
+def test_the_oracle_rolls_out_and_refuses_to_act_blind(oracle):
+    trial, _ = run_trial(oracle, "peg_in_hole", 11, "smoke", "mujoco")
+    assert trial.policy == "oracle" and trial.steps > 0
+    trials = run_trials(oracle, [("peg_in_hole", 11), ("gear_assembly", 12)], "smoke", "pybullet", envs=2)
+    assert all(t.steps > 0 for t in trials)
+    blind = make_policy("oracle", "smoke")
+    with pytest.raises(ValueError, match="the oracle is privileged"):
+        blind.in_hand_now()
+    with pytest.raises(ValueError, match="the oracle reads the privileged in-hand offset"):
+        from dtlib.models.batch import in_hand
+
+        in_hand({})
