@@ -23,6 +23,8 @@ COMMAND_MODULES = [
     "dtlib.eval.perception_probe",
     "dtlib.eval.expert_study",
     "dtlib.eval.evaluate",
+    "dtlib.eval.ablations",
+    "dtlib.eval.readme",
 ]
 
 

@@ -9,9 +9,12 @@ from it without outputs. The first code cell is tagged `parameters` and holds `P
 from __future__ import annotations
 
 import argparse
+import csv
+import hashlib
+import json
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -90,12 +93,14 @@ def _environment(env: Mapping[str, str]) -> Iterator[None]:
 
 
 def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None,
-                 env: Mapping[str, str] | None = None, parameters: Mapping[str, object] | None = None) -> Path:
+                 env: Mapping[str, str] | None = None, parameters: Mapping[str, object] | None = None,
+                 log_output: bool = False) -> Path:
     """Execute one notebook top to bottom with papermill on `preset`; return the executed copy.
 
     `env`: environment variables set for the notebook's kernel only (e.g. ``{"DTLIB_DATA": folder}``, a data root
     of its own); the caller's environment is restored when the run ends. `parameters`: other names of the
-    notebook's `parameters` cell to set (e.g. notebook 07's trial counts).
+    notebook's `parameters` cell to set (e.g. notebook 07's trial counts). `log_output`: stream every cell's output
+    to the ``papermill`` logger and show a progress bar of the cells while it runs.
     """
     import papermill
 
@@ -115,7 +120,7 @@ def run_notebook(py_path: Path, preset: str, out_dir: Path | None = None,
     with _environment(env):
         papermill.execute_notebook(
             str(ipynb), str(out), parameters={**dict(parameters or {}), "PRESET": preset}, kernel_name="python3",
-            cwd=str(py_path.parent), progress_bar=False,
+            cwd=str(py_path.parent), progress_bar=bool(log_output), log_output=bool(log_output),
         )
     return out
 
@@ -126,15 +131,80 @@ def _cmd_sync(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_reproduce(args: argparse.Namespace) -> int:
-    notebooks = [p for p in list_notebooks() if not args.only or p.name[:2] in args.only]
+def stage_key(py_path: Path, preset: str) -> str:
+    """The content key of one `reproduce` stage: SHA-256 over the notebook's source, the preset and every dtlib
+    source file. Unchanged inputs: the stage is skipped (the data it built is content-keyed by the library)."""
+    h = hashlib.sha256(f"{preset}\n".encode())
+    h.update(Path(py_path).read_bytes())
+    for f in sorted((ROOT / "dtlib").rglob("*.py")):
+        h.update(str(f.relative_to(ROOT)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+REPRODUCE_LOG_COLUMNS = ("notebook", "preset", "key", "status", "started", "wall_s")
+
+
+def _append_log(path: Path, row: dict) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="") as fh:
+        w = csv.DictWriter(fh, REPRODUCE_LOG_COLUMNS)
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def reproduce(preset: str, only: Sequence[str] = (), force: bool = False, log_output: bool = True) -> list[dict]:
+    """Run the numbered notebooks in order on `preset`, skipping those whose `stage_key` matches their last
+    successful run (`force`: run all). Each stage streams its cells' output and a progress bar of its cells
+    (papermill's ``log_output`` / ``progress_bar``), and appends a row (notebook, key, status, wall seconds) to
+    ``figures/<preset>/reproduce.csv`` (``figures/reproduce.csv`` for cpu). Returns the rows of this call."""
+    from dtlib.core.io import write_json_atomic
+    from dtlib.core.paths import figures_dir
+
+    notebooks = [p for p in list_notebooks() if not only or p.name[:2] in only]
     if not notebooks:
-        raise SystemExit(f"--only {args.only} matches no notebook in {NOTEBOOKS}")
+        raise ValueError(f"only {list(only)} matches no notebook in {NOTEBOOKS}")
+    state_path = BUILD / f"reproduce-{preset}.json"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    log = figures_dir(preset) / "reproduce.csv"
+    rows = []
     for py in notebooks:
-        t0 = time.time()
-        print(f"running {py.name} on preset {args.preset} ...", flush=True)
-        run_notebook(py, args.preset)
-        print(f"  done in {time.time() - t0:.1f} s", flush=True)
+        key = stage_key(py, preset)
+        row = {"notebook": py.name, "preset": preset, "key": key, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        executed = BUILD / f"executed-{preset}" / py.with_suffix(".ipynb").name
+        if not force and state.get(py.name) == key and executed.is_file():
+            print(f"skipping {py.name}: unchanged since its last run (key {key})", flush=True)
+            row.update(status="skipped", wall_s=0.0)
+        else:
+            print(f"running {py.name} on preset {preset} ...", flush=True)
+            t0 = time.time()
+            try:
+                run_notebook(py, preset, log_output=log_output)
+            except BaseException:
+                row.update(status="failed", wall_s=round(time.time() - t0, 1))
+                _append_log(log, row)
+                raise
+            row.update(status="ran", wall_s=round(time.time() - t0, 1))
+            state[py.name] = key
+            write_json_atomic(state_path, state)
+            print(f"  done in {row['wall_s']:.1f} s", flush=True)
+        _append_log(log, row)
+        rows.append(row)
+    return rows
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    import logging
+
+    if not args.quiet:  # papermill logs each cell's output at INFO: show it, so long stages can be followed
+        logging.basicConfig(level=logging.WARNING, format="%(message)s")
+        logging.getLogger("papermill").setLevel(logging.INFO)
+    try:
+        rows = reproduce(args.preset, args.only, force=args.force, log_output=not args.quiet)
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
+    ran = [r for r in rows if r["status"] == "ran"]
+    print(f"{len(ran)} notebooks ran, {len(rows) - len(ran)} skipped, {sum(r['wall_s'] for r in rows) / 60:.1f} min")
     return 0
 
 
@@ -144,4 +214,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="run every notebook top to bottom on a preset")
     p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
     p.add_argument("--only", nargs="*", default=[], help="notebook numbers, e.g. 01 02")
+    p.add_argument("--force", action="store_true", help="run every stage even when its inputs are unchanged")
+    p.add_argument("--quiet", action="store_true", help="do not stream the notebooks' output")
     p.set_defaults(func=_cmd_reproduce)

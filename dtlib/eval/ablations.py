@@ -1,0 +1,266 @@
+"""Ablation grids (§4.3; issue 17): train each cell with the trainer's recipe, evaluate it closed loop, tabulate.
+
+A cell is one policy variant with some config fields changed (`Cell.model` / `Cell.train`: fields of
+`ModelConfig` / `TrainConfig`) and optionally a subset of the demonstrations (`Cell.data_fraction`, or
+`Cell.episodes_per_task` for the paper's "only 50 demonstrations" point). `run_grid` trains every cell
+(`dtlib.train.policy.train_policy`, into ``ROOT/<cell>/run``) and evaluates it (`dtlib.eval.evaluate.evaluate`, into
+``ROOT/<cell>/results.csv``) on the evaluation seeds every row of notebook 07 uses; both resume, so a rerun skips
+what is done and finishes what a kill interrupted. ``ROOT/<cell>/cell.json`` records the cell, its train and
+evaluation seconds (written atomically after each part). `grid_table` gives one row per (cell, task) and a pooled
+``average`` with the Wilson 95 % interval.
+
+Data subsets are nested: the episodes of each task are shuffled once with `DATA_SEED` and a fraction f keeps the
+first ⌈f·n⌉ of that order, so every fraction holds the smaller ones (`data_subset`).
+
+The grids (`GRIDS`):
+
+* `design`: full as configured; λ_HSA 0.1 (the draft text) vs 1.0 (the table); token rule overlap vs centre;
+  learned vs zero H_null; dream horizon N = 1 / 3 / 5; κ = 0.2 vs 0.07.
+* `data`: full and act_tactile on 20 / 40 / 60 / 80 / 100 % of the demonstrations, and full on 50 per task.
+
+The world-model target (tactile / RGB / both) and world-model size grids of the issue are not here: the first needs
+an RGB-latent dream target in Think–Dream–Act, the second three pretrained tactile ViTs (docs/TRAINING.md).
+
+    python -m dtlib ablations --grid design --preset cpu --trials 30 [--tasks peg_in_hole,usb_insert]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dtlib.core.config import PRESET_NAMES, ModelConfig, Preset, TrainConfig, get_preset
+from dtlib.core.io import write_json_atomic, write_text_atomic
+from dtlib.eval.stats import wilson
+
+DATA_SEED = 0  # the shuffle of each task's episodes that the nested data subsets take prefixes of
+CELL_JSON = "cell.json"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One ablation cell (module docstring)."""
+
+    name: str  # the cell's label and folder name
+    variant: str = "full"  # the trainable variant (dtlib.policies.tda.TRAINABLE)
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields changed from the preset's
+    train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields changed from the preset's
+    data_fraction: float = 1.0  # share of each task's demonstrations (nested subsets)
+    episodes_per_task: int = 0  # > 0: exactly this many demonstrations per task instead of a fraction
+
+    def __post_init__(self) -> None:
+        from dtlib.policies.tda import check_variant
+
+        check_variant(self.variant)
+        if not self.name or "/" in self.name:
+            raise ValueError(f"cell name must be a non-empty folder name, got {self.name!r}")
+        for cls, values, what in ((ModelConfig, self.model, "model"), (TrainConfig, self.train, "train")):
+            bad = sorted(set(values) - {f.name for f in fields(cls)})
+            if bad:
+                raise ValueError(f"cell {self.name!r}: {what} has no fields {bad} ({cls.__name__})")
+        if not 0.0 < self.data_fraction <= 1.0:
+            raise ValueError(f"cell {self.name!r}: data_fraction must lie in (0, 1], got {self.data_fraction}")
+        if self.episodes_per_task < 0:
+            raise ValueError(f"cell {self.name!r}: episodes_per_task must be ≥ 0, got {self.episodes_per_task}")
+
+    def preset(self, base: Preset) -> Preset:
+        """`base` with this cell's model and training fields."""
+        return replace(base, model=replace(base.model, **self.model), train=replace(base.train, **self.train))
+
+
+GRIDS: dict[str, tuple[Cell, ...]] = {
+    "design": (
+        Cell("full"),
+        Cell("lambda_hsa=0.1", train={"lambda_hsa": 0.1}),
+        Cell("token_rule=overlap", model={"hsa_rule": "overlap"}),
+        Cell("null=learned", model={"learned_null": True}),
+        Cell("N=1", model={"dream_horizon": 1}),
+        Cell("N=3", model={"dream_horizon": 3}),
+        Cell("kappa=0.2", model={"temperature": 0.2}),
+    ),
+    "data": tuple(Cell(f"{v}@{p}%", v, data_fraction=p / 100) for v in ("full", "act_tactile")
+                  for p in (20, 40, 60, 80, 100)) + (Cell("full@50demos", "full", episodes_per_task=50),),
+}
+
+
+def data_subset(files: Sequence[str | os.PathLike], fraction: float = 1.0, per_task: int = 0,
+                seed: int = DATA_SEED) -> list[Path]:
+    """The nested subset of episode `files` (module docstring): per (engine, task) folder, the first ⌈f·n⌉ (or
+    `per_task`, split between the engines in proportion) of one seeded shuffle; the order of `files` is kept."""
+    files = [Path(f) for f in files]
+    groups: dict[tuple[str, str], list[Path]] = {}
+    for f in files:
+        groups.setdefault((f.parent.parent.name, f.parent.name), []).append(f)
+    by_task: dict[str, int] = {}
+    for (_, task), fs in groups.items():
+        by_task[task] = by_task.get(task, 0) + len(fs)
+    keep: set[Path] = set()
+    for (engine, task), fs in sorted(groups.items()):
+        order = np.random.default_rng([seed, *map(ord, f"{engine}/{task}")]).permutation(len(fs))
+        ranked = [sorted(fs)[i] for i in order]
+        n = per_task * len(fs) / by_task[task] if per_task else fraction * len(fs)
+        keep.update(ranked[:max(1, min(len(fs), math.ceil(n - 1e-9)))])
+    return [f for f in files if f in keep]
+
+
+def _write_manifest(path: Path, files: Sequence[Path]) -> Path:
+    write_text_atomic(path, "# ablation data subset (dtlib.eval.ablations.data_subset)\n"
+                      + "".join(f"{Path(f).resolve()}\n" for f in files))
+    return path
+
+
+def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: str | os.PathLike, *,
+             tasks: Sequence[str] | str = "all", trials: int = 30, engine: str = "mujoco", world_model=None,
+             envs: int = 4, workers: int = 1, progress: bool = False, threads: int | None = None) -> dict[str, Any]:
+    """Train (or resume / skip) and evaluate (or resume / skip) one cell; returns its ``cell.json`` record."""
+    from dtlib.data.clips import episode_files
+    from dtlib.eval.evaluate import evaluate
+    from dtlib.eval.offline import final_checkpoint
+    from dtlib.train.policy import train_policy
+
+    base = get_preset(preset) if isinstance(preset, str) else preset
+    folder = Path(root) / cell.name
+    folder.mkdir(parents=True, exist_ok=True)
+    record_path = folder / CELL_JSON
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    record.update(cell=asdict(cell), preset=base.name, engine=engine, trials=int(trials))
+    files = episode_files(Path(data))
+    subset = data_subset(files, cell.data_fraction, cell.episodes_per_task)
+    manifest = _write_manifest(folder / "data.txt", subset) if len(subset) < len(files) else Path(data)
+    record["episodes"] = len(subset)
+    t0 = time.perf_counter()
+    run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
+                       progress=progress, threads=threads)
+    if "train_s" not in record or record.get("train_steps") != _steps(run):
+        record["train_s"] = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
+                                      if k.startswith("stage") and s["history"]), 1)
+        record["train_steps"] = _steps(run)
+    record["train_call_s"] = round(time.perf_counter() - t0, 1)
+    write_json_atomic(record_path, record)
+    t1 = time.perf_counter()
+    rows = evaluate(final_checkpoint(folder / "run"), engine, tasks, trials=trials, seed=0, out=folder / "results.csv",
+                    preset=base, inference="chunk", envs=envs, workers=workers, progress=progress)
+    record["eval_s"] = round(float(rows["wall_s"].sum()) if len(rows) else 0.0, 1)
+    record["eval_call_s"] = round(time.perf_counter() - t1, 1)
+    write_json_atomic(record_path, record)
+    return record
+
+
+def _steps(run: dict) -> int:
+    return int(sum(s["steps"] for k, s in run.items() if k.startswith("stage")))
+
+
+def run_grid(grid: str | Sequence[Cell], preset: Preset | str, data: str | os.PathLike, root: str | os.PathLike,
+             **kw: Any) -> pd.DataFrame:
+    """`run_cell` for every cell of `grid` (a `GRIDS` name or cells), then `grid_table` of them."""
+    cells = _cells(grid)
+    for cell in cells:
+        run_cell(cell, preset, data, root, **kw)
+    return grid_table(root, [c.name for c in cells])
+
+
+def _cells(grid: str | Sequence[Cell]) -> tuple[Cell, ...]:
+    if isinstance(grid, str):
+        if grid not in GRIDS:
+            raise ValueError(f"grid must be one of {tuple(GRIDS)}, got {grid!r}")
+        return GRIDS[grid]
+    cells = tuple(grid)
+    if not cells or not all(isinstance(c, Cell) for c in cells):
+        raise ValueError("grid must be a GRIDS name or a non-empty sequence of Cell")
+    names = [c.name for c in cells]
+    if len(set(names)) != len(names):
+        raise ValueError(f"cell names must be unique, got {names}")
+    return cells
+
+
+def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None) -> pd.DataFrame:
+    """One row per (cell, task) and per cell ``average`` (pooled): successes, trials, rate, Wilson 95 % low / high,
+    the cell's variant, data share, train and evaluation seconds. Cells without results are left out."""
+    from dtlib.eval.evaluate import read_results
+
+    root = Path(root)
+    names = list(names) if names is not None else sorted(p.name for p in root.iterdir() if (p / CELL_JSON).is_file())
+    rows = []
+    for name in names:
+        folder = root / name
+        if not (folder / "results.csv").is_file() or not (folder / CELL_JSON).is_file():
+            continue
+        record = json.loads((folder / CELL_JSON).read_text())
+        trials = pd.DataFrame(read_results(folder / "results.csv"))
+        groups = [(t, g) for t, g in trials.groupby("task", sort=False)] + [("average", trials)]
+        for task, g in groups:
+            k, n = int(g["success"].sum()), len(g)
+            lo, hi = wilson(k, n)
+            rows.append({"cell": name, "variant": record["cell"]["variant"], "task": task, "successes": k,
+                         "trials": n, "rate": k / n, "lo": lo, "hi": hi, "episodes": record.get("episodes"),
+                         "data_fraction": record["cell"]["data_fraction"],
+                         "episodes_per_task": record["cell"]["episodes_per_task"],
+                         "train_s": record.get("train_s"), "eval_s": record.get("eval_s")})
+    return pd.DataFrame(rows)
+
+
+def paired_to(root: str | os.PathLike, reference: str, names: Sequence[str], alpha: float = 0.05) -> pd.DataFrame:
+    """Each cell of `names` against the `reference` cell on the same seeds (exact McNemar, pooled over tasks):
+    ``verdict`` is "A beats B", "B beats A" or "no measurable difference" at `alpha`."""
+    from dtlib.eval.evaluate import read_results
+    from dtlib.eval.stats import mcnemar_exact
+
+    root = Path(root)
+
+    def outcomes(name: str) -> dict[tuple[str, int], bool]:
+        return {(r["task"], int(r["seed"])): bool(r["success"]) for r in read_results(root / name / "results.csv")}
+
+    ref = outcomes(reference)
+    rows = []
+    for name in names:
+        if name == reference or not (root / name / "results.csv").is_file():
+            continue
+        got = outcomes(name)
+        seeds = sorted(set(ref) & set(got))
+        if not seeds:
+            continue
+        test = mcnemar_exact([got[k] for k in seeds], [ref[k] for k in seeds])
+        verdict = "no measurable difference"
+        if test.pvalue < alpha:
+            verdict = f"{name} beats {reference}" if test.a_only > test.b_only else f"{reference} beats {name}"
+        rows.append({"cell": name, "reference": reference, "paired_seeds": len(seeds), "cell_only": test.a_only,
+                     "reference_only": test.b_only, "p": test.pvalue, "verdict": verdict})
+    return pd.DataFrame(rows, columns=["cell", "reference", "paired_seeds", "cell_only", "reference_only", "p",
+                                       "verdict"])
+
+
+def _cmd_ablations(args: argparse.Namespace) -> int:
+    from dtlib.core.paths import data_dir
+
+    preset = get_preset(args.preset)
+    root = Path(args.out) if args.out else data_dir(preset.name) / "ablations" / args.grid
+    data = args.data or data_dir(preset.name) / "hybrid.txt"
+    table = run_grid(args.grid, preset, data, root, tasks=args.tasks, trials=args.trials, envs=args.envs,
+                     workers=args.workers, progress=True, threads=args.threads)
+    print(table[table.task == "average"].to_string(index=False))
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("ablations", help="train and evaluate an ablation grid (resumable)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--grid", default="design", help=f"one of {tuple(GRIDS)}")
+    p.add_argument("--preset", default="cpu", choices=list(PRESET_NAMES))
+    p.add_argument("--data", default=None, help="episode folder or manifest (default data/<preset>/hybrid.txt)")
+    p.add_argument("--out", default=None, help="grid folder (default data/<preset>/ablations/<grid>)")
+    p.add_argument("--tasks", default="all", help="task names, comma-separated, or 'all'")
+    p.add_argument("--trials", type=int, default=30, help="MuJoCo trials per task per cell")
+    p.add_argument("--envs", type=int, default=4, help="episodes side by side per evaluation process")
+    p.add_argument("--workers", type=int, default=1, help="evaluation processes")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads while training")
+    p.set_defaults(func=_cmd_ablations)

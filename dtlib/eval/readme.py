@@ -1,0 +1,159 @@
+"""The README's results tables, generated from the notebooks' CSVs so that the prose cannot drift (issue 18, item 2).
+
+A generated block sits between two markers in ``README.md``::
+
+    <!-- csv:NAME -->
+    | … the table `BLOCKS[NAME]` renders from figures/<file>.csv … |
+    <!-- /csv:NAME -->
+
+`render(text, figures)` rewrites every such block from the CSVs in `figures` (the cpu preset's ``figures/``);
+`stale(text, figures)` names the blocks whose text differs from what the CSVs give, which a test asserts is none.
+``python -m dtlib readme [--check]`` rewrites the README in place (or only reports). A block whose CSV is missing
+is left as it is and reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+
+MARK = re.compile(r"(<!-- csv:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /csv:(?P=name) -->)", re.S)
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """A GitHub table of `df` (its index dropped), cells as given (format them before)."""
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(x: float, digits: int) -> str:
+    return f"{x:.{digits}f}"
+
+
+def _success(path: Path) -> str:
+    df = pd.read_csv(path)
+    return markdown(df.rename(columns={"policy": "row"}))
+
+
+def _action_errors(path: Path) -> str:
+    df = pd.read_csv(path)
+    df = df[df.task == "all"] if "all" in set(df.task) else df
+    out = pd.DataFrame({"model": df.model, "position mm / step": df.pos_mm.map(lambda v: _fmt(v, 3)),
+                        "rotation ° / step": df.rot_deg.map(lambda v: _fmt(v, 3)),
+                        "gripper mm": df.grip_mm.map(lambda v: _fmt(v, 2)), "episodes": df.n_episodes,
+                        "samples": df.n_samples})
+    return markdown(out)
+
+
+def _dream_errors(path: Path) -> str:
+    df = pd.read_csv(path)
+    df = df[df.task == "all"] if "all" in set(df.task) else df
+    out = pd.DataFrame({"model": df.model, "dream L2": df.dream_l2.map(lambda v: _fmt(v, 3)),
+                        "copy L2": df.copy_l2.map(lambda v: _fmt(v, 3)),
+                        "dream MSE": df.dream_mse.map(lambda v: _fmt(v, 4)),
+                        "copy MSE": df.copy_mse.map(lambda v: _fmt(v, 4)),
+                        "dream closer": df.dream_better_fraction.map(lambda v: f"{100 * v:.0f} %"),
+                        "samples": df.n_samples})
+    return markdown(out)
+
+
+def _paired(path: Path) -> str:
+    df = pd.read_csv(path)
+    out = pd.DataFrame({"engine": df.engine, "A": df.a, "B": df.b, "paired seeds": df.n_paired,
+                        "A only / B only": [f"{a} / {b}" for a, b in zip(df.a_only, df.b_only, strict=True)],
+                        "p (exact McNemar)": df.p_value.map(lambda v: f"{v:.2g}"), "verdict": df.verdict})
+    return markdown(out)
+
+
+def _touch_probe(path: Path) -> str:
+    df = pd.read_csv(path)
+    df = df[df.target.isin(["along_mm", "across_mm"])]
+    piv = df.pivot_table(index=["task", "target"], columns="source", values="rmse", aggfunc="first")
+    cols = [c for c in ("tactile", "wrist", "tpv") if c in piv.columns]
+    out = piv[cols].map(lambda v: _fmt(v, 2)).reset_index()
+    out.columns = ["task", "target", *[f"{c} RMSE mm" for c in cols]]
+    return markdown(out)
+
+
+def _ablations(path: Path) -> str:
+    df = pd.read_csv(path)
+    df = df[df.task == "average"]
+    out = pd.DataFrame({"cell": df.cell, "variant": df.variant,
+                        "success": [f"{100 * r:.0f} % [{100 * lo:.0f}–{100 * hi:.0f}] {n}"
+                                    for r, lo, hi, n in zip(df.rate, df.lo, df.hi, df.trials, strict=True)],
+                        "train s": df.train_s, "eval s": df.eval_s})
+    return markdown(out)
+
+
+# name → (CSV file in the figures folder, renderer)
+BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
+    "touch_probe": ("02_touch_probe.csv", _touch_probe),
+    "action_errors": ("06_action_errors.csv", _action_errors),
+    "dream_errors": ("06_dream_errors.csv", _dream_errors),
+    "table_mujoco": ("07_table_mujoco.csv", _success),
+    "table_pybullet": ("07_table_pybullet.csv", _success),
+    "paired": ("07_paired.csv", _paired),
+    "ablations_design": ("08_design.csv", _ablations),
+}
+
+
+def block(name: str, figures: str | Path) -> str | None:
+    """The generated text of block `name` from `figures` (None when its CSV is missing)."""
+    if name not in BLOCKS:
+        raise ValueError(f"README block must be one of {tuple(BLOCKS)}, got {name!r}")
+    file, fn = BLOCKS[name]
+    path = Path(figures) / file
+    return fn(path) if path.is_file() else None
+
+
+def render(text: str, figures: str | Path) -> tuple[str, list[str]]:
+    """`text` with every marked block regenerated; also the names left as they were (their CSV is missing)."""
+    missing: list[str] = []
+
+    def sub(m: re.Match) -> str:
+        new = block(m["name"], figures)
+        if new is None:
+            missing.append(m["name"])
+            return m[0]
+        return m[1] + new + m[4]
+    return MARK.sub(sub, text), missing
+
+
+def stale(text: str, figures: str | Path) -> list[str]:
+    """The marked blocks of `text` whose content differs from what the CSVs give."""
+    return [m["name"] for m in MARK.finditer(text) if (new := block(m["name"], figures)) is not None
+            and m["body"] != new]
+
+
+def _cmd_readme(args: argparse.Namespace) -> int:
+    from dtlib.core.io import write_text_atomic
+    from dtlib.core.paths import figures_dir
+
+    readme = Path(args.readme)
+    text = readme.read_text()
+    figures = Path(args.figures) if args.figures else figures_dir("cpu")
+    names = [m["name"] for m in MARK.finditer(text)]
+    if args.check:
+        bad = stale(text, figures)
+        print(f"{len(names)} generated blocks; out of date: {bad or 'none'}")
+        return 1 if bad else 0
+    new, missing = render(text, figures)
+    if new != text:
+        write_text_atomic(readme, new)
+    print(f"rewrote {len(names) - len(missing)} blocks of {readme}" + (f"; no CSV for {missing}" if missing else ""))
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("readme", help="rewrite the README's results tables from figures/*.csv",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--readme", default="README.md")
+    p.add_argument("--figures", default=None, help="folder of the CSVs (default: the cpu preset's figures/)")
+    p.add_argument("--check", action="store_true", help="only report the blocks that are out of date (exit 1)")
+    p.set_defaults(func=_cmd_readme)

@@ -1,0 +1,43 @@
+"""Figures of the ablation grids (§4.3; `dtlib.eval.ablations`): bars for design choices, lines for data size."""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+
+def _average(table: pd.DataFrame) -> pd.DataFrame:
+    if table.empty or "task" not in table:
+        raise ValueError("table must be a non-empty dtlib.eval.ablations.grid_table")
+    return table[table.task == "average"]
+
+
+def plot_cells(table: pd.DataFrame, title: str = "design choices"):
+    """Pooled success of each cell with its Wilson 95 % interval (bars), the trial count under each label."""
+    avg = _average(table)
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(avg) + 1), 3.2))
+    x = np.arange(len(avg))
+    err = np.stack([avg.rate - avg.lo, avg.hi - avg.rate]) * 100
+    ax.bar(x, avg.rate * 100, yerr=err, capsize=3, color=[f"C{i % 10}" for i in range(len(avg))])
+    ax.set_xticks(x, [f"{c}\nn={n}" for c, n in zip(avg.cell, avg.trials, strict=True)], rotation=30, ha="right",
+                  fontsize=8)
+    ax.set(ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_data_curve(table: pd.DataFrame, title: str = "success vs demonstrations"):
+    """Pooled success vs the share of demonstrations per variant, with the Wilson band."""
+    avg = _average(table)
+    avg = avg[avg.episodes_per_task == 0]
+    fig, ax = plt.subplots(figsize=(4.8, 3.2))
+    for i, (variant, g) in enumerate(avg.groupby("variant", sort=False)):
+        g = g.sort_values("data_fraction")
+        x = g.data_fraction * 100
+        ax.plot(x, g.rate * 100, "o-", color=f"C{i}", label=variant)
+        ax.fill_between(x, g.lo * 100, g.hi * 100, color=f"C{i}", alpha=0.2)
+    ax.set(xlabel="% of the demonstrations per task", ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,105 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 08 · Ablations (§4.3)
+#
+# The paper's ablation section claims that the tactile world-model target helps most, that a larger world model
+# helps, and that success rises with data and levels off. It also leaves design choices open (DESIGN.md: λ_HSA is
+# 0.1 in the draft text and 1.0 in the table; the box → token rule; H_null; the dream horizon N; the temperature κ).
+#
+# Every cell below is trained with notebook 06's recipe (`python -m dtlib train`) and evaluated closed loop in
+# MuJoCo with notebook 07's protocol (`python -m dtlib evaluate`: evaluation seeds disjoint from training, chunk
+# execution), by one resumable call (`dtlib.eval.ablations.run_grid`, `python -m dtlib ablations`). A cell is
+# skipped when it is done and finished when a kill interrupted it. Every rate carries its trial count and Wilson
+# 95 % interval; a cell "beats" full only where the exact McNemar test on the paired seeds says so, otherwise the
+# table says **no measurable difference**.
+#
+# Not here: the world-model *target* grid (tactile vs RGB vs both) needs an RGB-latent dream target in
+# Think–Dream–Act, and the world-model *size* grid three pretrained tactile ViTs; neither exists yet.
+
+# %% tags=["parameters"]
+PRESET = "cpu"
+TRIALS = 30  # MuJoCo trials per task per cell (the issue's minimum)
+TASKS = "peg_in_hole,usb_insert"  # the paper's size ablation used two tasks; "all" for the four
+GRIDS = "design,data"  # which grids of dtlib.eval.ablations.GRIDS to run
+ENVS = 4  # episodes side by side per evaluation process
+
+# %%
+import matplotlib.pyplot as plt
+import pandas as pd
+import torch
+from IPython.display import display
+
+from dtlib.core.paths import data_dir, figures_dir
+from dtlib.data.hybrid import ensure_hybrid
+from dtlib.eval import ablations as A
+from dtlib.figures import ablations as F
+
+torch.set_num_threads(1)
+FIG = figures_dir(PRESET)
+smoke = PRESET == "smoke"
+grids = [g for g in GRIDS.split(",") if g]
+data = ensure_hybrid(PRESET).with_suffix(".txt")
+cells = {g: (A.GRIDS[g][:2] if smoke else A.GRIDS[g]) for g in grids}  # smoke: two cells a grid, a few steps
+tasks, trials = ("peg_in_hole", 1) if smoke else (TASKS, TRIALS)
+print({g: [c.name for c in cs] for g, cs in cells.items()}, "tasks:", tasks, "trials:", trials)
+
+# %% [markdown]
+# ## Design choices
+#
+# `full` as configured against one change at a time: λ_HSA = 0.1 (the draft text) instead of 1.0 (the table), the
+# overlap token rule instead of the centre rule, a learned H_null instead of zeros, a dream horizon N of 1 or 3
+# instead of 5, and κ = 0.2 instead of 0.07.
+
+# %%
+tables = {}
+for g, cs in cells.items():
+    root = data_dir(PRESET) / "ablations" / g
+    tables[g] = A.run_grid(cs, PRESET, data, root, tasks=tasks, trials=trials, envs=ENVS)
+    tables[g].to_csv(FIG / f"08_{g}.csv", index=False)
+if "design" in tables:
+    design = tables["design"]
+    paired = A.paired_to(data_dir(PRESET) / "ablations" / "design", "full", list(design.cell.unique()))
+    paired.to_csv(FIG / "08_design_paired.csv", index=False)
+    F.plot_cells(design, "design choices (pooled over the tasks)").savefig(FIG / "08_design.png", dpi=120)
+    plt.show()
+    display(design[design.task == "average"])
+    display(paired)
+
+# %% [markdown]
+# ## Data size
+#
+# Nested subsets by episode (`dtlib.eval.ablations.data_subset`, one fixed shuffle per task: each fraction holds
+# the smaller ones), for `full` and `act_tactile`, so the curve shows whether touch's advantage grows or shrinks
+# with data; plus the paper's "only 50 demonstrations" point for `full`.
+
+# %%
+if "data" in tables:
+    curve = tables["data"]
+    F.plot_data_curve(curve).savefig(FIG / "08_data.png", dpi=120)
+    plt.show()
+    display(curve[curve.task == "average"])
+
+# %% [markdown]
+# ## Cost of the grid
+#
+# Train and evaluation seconds of every cell (`cell.json`), the figures the issue asks each cell to record.
+
+# %%
+times = pd.concat([t[t.task == "average"][["cell", "variant", "episodes", "train_s", "eval_s"]].assign(grid=g)
+                   for g, t in tables.items()], ignore_index=True)
+times.to_csv(FIG / "08_times.csv", index=False)
+print(f"{len(times)} cells, {times.train_s.sum() / 60:.1f} min training, {times.eval_s.sum() / 60:.1f} min "
+      "evaluation (episode wall time summed over the processes)")
+times

@@ -1,0 +1,94 @@
+"""Ablation grids (dtlib.eval.ablations): nested data subsets, cell validation, a two-cell smoke grid that
+resumes after a kill."""
+
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dtlib.core.config import get_preset
+from dtlib.data.generate import ensure_dataset
+from dtlib.eval import ablations as A
+from dtlib.eval import evaluate as E
+
+SMOKE = get_preset("smoke")
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def fake_files(n_per=(10, 7), engines=("mujoco", "pybullet"), tasks=("peg_in_hole", "usb_insert")):
+    return [Path(f"/d/{e}/{t}/{t}_s0_{i:05d}.h5") for e, n in zip(engines, n_per, strict=True) for t in tasks
+            for i in range(n)]
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=st.floats(0.05, 1.0), b=st.floats(0.05, 1.0))
+def test_data_subsets_are_nested_and_sized_per_task(a, b):
+    files = fake_files()
+    lo, hi = sorted((a, b))
+    small, big = A.data_subset(files, lo), A.data_subset(files, hi)
+    assert set(small) <= set(big)
+    for engine, n in (("mujoco", 10), ("pybullet", 7)):
+        for task in ("peg_in_hole", "usb_insert"):
+            got = [f for f in big if f.parent.parent.name == engine and f.parent.name == task]
+            assert len(got) == max(1, min(n, math.ceil(hi * n - 1e-9)))
+    assert A.data_subset(files, 1.0) == files
+    assert A.data_subset(list(reversed(files)), lo) == list(reversed(small))  # input order kept, same choice
+
+
+def test_a_fixed_count_per_task_splits_between_the_engines():
+    files = fake_files((8, 2))
+    got = A.data_subset(files, per_task=5)
+    per = pd.Series([(f.parent.parent.name, f.parent.name) for f in got]).value_counts()
+    assert per[("mujoco", "peg_in_hole")] == 4 and per[("pybullet", "peg_in_hole")] == 1
+
+
+def test_bad_cells_are_named():
+    with pytest.raises(ValueError, match="variant must be one of"):
+        A.Cell("x", "dreamer")
+    with pytest.raises(ValueError, match=r"model has no fields \['hsa_rules'\]"):
+        A.Cell("x", model={"hsa_rules": "overlap"})
+    with pytest.raises(ValueError, match="data_fraction must lie in"):
+        A.Cell("x", data_fraction=0.0)
+    with pytest.raises(ValueError, match="grid must be one of"):
+        A.run_grid("sizes", SMOKE, "data", "out")
+    with pytest.raises(ValueError, match="cell names must be unique"):
+        A.run_grid([A.Cell("a"), A.Cell("a")], SMOKE, "data", "out")
+    assert A.GRIDS["design"][1].preset(SMOKE).train.lambda_hsa == 0.1
+    assert A.GRIDS["design"][1].preset(SMOKE).model == SMOKE.model
+
+
+def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
+    data = ensure_dataset(SMOKE, progress=False)
+    from dtlib.train.world_model import pretrain_from_dataset
+
+    pretrain_from_dataset(SMOKE, data, tmp_path / "wm", progress=False)
+    cells = [A.Cell("act@50%", "act", data_fraction=0.5), A.Cell("act_tactile", "act_tactile", train={"lr": 1e-3})]
+    kw = {"tasks": "peg_in_hole", "trials": 2, "envs": 1, "world_model": tmp_path / "wm", "threads": 1}
+    real = E.evaluate
+    calls = {"n": 0}
+
+    def killed(*args, **kwargs):  # the second cell's evaluation dies after its first trial
+        calls["n"] += 1
+        if calls["n"] == 2:
+            kwargs["on_trial"] = lambda row, n: (_ for _ in ()).throw(KeyboardInterrupt())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(E, "evaluate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        A.run_grid(cells, SMOKE, data, tmp_path / "grid", **kw)
+    monkeypatch.setattr(E, "evaluate", real)
+    log = (tmp_path / "grid" / "act_tactile" / "run" / "stage1" / "log.csv").read_text()
+    assert len(E.read_results(tmp_path / "grid" / "act_tactile" / "results.csv")) == 1
+    table = A.run_grid(cells, SMOKE, data, tmp_path / "grid", **kw)
+    assert (tmp_path / "grid" / "act_tactile" / "run" / "stage1" / "log.csv").read_text() == log  # not retrained
+    rows = E.read_results(tmp_path / "grid" / "act_tactile" / "results.csv")
+    assert len(rows) == 2 and len({r["seed"] for r in rows}) == 2  # finished, nothing counted twice
+    avg = table[table.task == "average"].set_index("cell")
+    assert list(avg.trials) == [2, 2] and set(avg.variant) == {"act", "act_tactile"}
+    assert (avg.lo <= avg.rate).all() and (avg.rate <= avg.hi).all() and (avg.train_s > 0).all()
+    n_all = len(A.data_subset(list((Path(data)).rglob("*.h5"))))
+    assert avg.loc["act@50%", "episodes"] < n_all
+    assert (tmp_path / "grid" / "act@50%" / "data.txt").is_file()
