@@ -33,6 +33,7 @@ from torch import nn
 
 from dtlib.models import batch as B_
 from dtlib.models.act import ObservationInputs
+from dtlib.models.losses import chunk_mse
 
 PREV = "prev/"  # batch prefix of the previous observation (n_obs_steps = 2)
 
@@ -218,9 +219,7 @@ class DiffusionModel(nn.Module):
             steps = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (b,), generator=generator)
         steps = steps.to(actions.device).long()
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
-        err = (self.policy.unet(noisy, steps, cond) - noise) ** 2
-        valid = (~pad).float()[..., None].expand_as(err)
-        return (err * valid).sum() / valid.sum().clamp_min(1.0)
+        return chunk_mse(self.policy.unet(noisy, steps, cond), noise, pad)
 
     @torch.no_grad()
     def act(self, batch: Mapping, dream: bool = False, noise: torch.Tensor | None = None,

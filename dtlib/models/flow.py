@@ -30,6 +30,7 @@ from dtlib.models import batch as B_
 from dtlib.models.act import ObservationInputs, _encoder_layer
 from dtlib.models.diffusion import initial_noise, step_embedding
 from dtlib.models.encoders import ProprioEncoder
+from dtlib.models.losses import chunk_mse
 from dtlib.models.vit import sincos_1d, sincos_2d
 
 TAU_MIN = 0.001  # τ is drawn in (TAU_MIN, 1] (π0: Beta(1.5, 1)·0.999 + 0.001)
@@ -120,9 +121,7 @@ class FlowModel(nn.Module):
         if tau is None:
             tau = self.sample_tau(actions.shape[0], generator)
         x, u = flow_target(actions, noise, tau.to(actions))
-        err = (self.policy.velocity_of(prefix, x, tau.to(actions)) - u) ** 2
-        valid = (~pad).float()[..., None].expand_as(err)
-        return (err * valid).sum() / valid.sum().clamp_min(1.0)
+        return chunk_mse(self.policy.velocity_of(prefix, x, tau.to(actions)), u, pad)
 
     @torch.no_grad()
     def act(self, batch: Mapping, dream: bool = False, noise: torch.Tensor | None = None,

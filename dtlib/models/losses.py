@@ -127,6 +127,14 @@ def action_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | N
     return (step * keep).sum() / keep.sum().clamp_min(1.0)
 
 
+def chunk_mse(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the valid (unpadded) steps of action chunks (B, H, A): the objective of the
+    generative baselines' heads (ε for Diffusion Policy, the velocity for flow matching)."""
+    err = (pred - target) ** 2
+    valid = (~is_pad.bool()).float()[..., None].expand_as(err)
+    return (err * valid).sum() / valid.sum().clamp_min(1.0)
+
+
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(μ, σ²) ‖ N(0, I)), summed over latent dims, mean over the batch (ACT's `kl_divergence`)."""
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
