@@ -45,12 +45,14 @@ from dtlib.core.paths import data_dir, figures_dir
 from dtlib.data.hybrid import ensure_hybrid
 from dtlib.eval import ablations as A
 from dtlib.figures import ablations as F
+from dtlib.train.policy import ensure_world_model
 
 torch.set_num_threads(1)
 FIG = figures_dir(PRESET)
 smoke = PRESET == "smoke"
 grids = [g for g in GRIDS.split(",") if g]
 data = ensure_hybrid(PRESET).with_suffix(".txt")
+world = ensure_world_model(PRESET, data)  # notebook 05's W_φ (pretrained here when this notebook runs alone)
 cells = {g: (A.GRIDS[g][:2] if smoke else A.GRIDS[g]) for g in grids}  # smoke: two cells a grid, a few steps
 tasks, trials = ("peg_in_hole", 1) if smoke else (TASKS, TRIALS)
 print({g: [c.name for c in cs] for g, cs in cells.items()}, "tasks:", tasks, "trials:", trials)
@@ -66,7 +68,7 @@ print({g: [c.name for c in cs] for g, cs in cells.items()}, "tasks:", tasks, "tr
 tables = {}
 for g, cs in cells.items():
     root = data_dir(PRESET) / "ablations" / g
-    tables[g] = A.run_grid(cs, PRESET, data, root, tasks=tasks, trials=trials, envs=ENVS)
+    tables[g] = A.run_grid(cs, PRESET, data, root, tasks=tasks, trials=trials, envs=ENVS, world_model=world)
     tables[g].to_csv(FIG / f"08_{g}.csv", index=False)
 if "design" in tables:
     design = tables["design"]

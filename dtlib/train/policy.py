@@ -190,6 +190,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def _model_recipe(preset: Preset, variant: str) -> dict:
+    """The model config a variant trains with. `oracle_in_hand` is recorded for the oracle only, so that the runs of
+    every other variant recorded before the field existed still resume (it is False for them)."""
+    model = asdict(replace(preset.model, tactile=variant not in NO_TOUCH, oracle_in_hand=variant in ORACLES))
+    if variant not in ORACLES:
+        del model["oracle_in_hand"]
+    return model
+
+
 def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,
            world_digest: str | None, init_digest: str | None = None) -> dict:
     """Everything a resumed run must share with the run that wrote its checkpoint (flat, JSON-compatible):
@@ -200,8 +209,7 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                             "data_digest": digest,
                             "world_model_digest": world_digest if variant not in NO_TOUCH else None,
                             "init_digest": init_digest, "policy": config.to_json(),
-                            "model": asdict(replace(preset.model, tactile=variant not in NO_TOUCH,
-                                                    oracle_in_hand=variant in ORACLES)),
+                            "model": _model_recipe(preset, variant),
                             **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
                             "train": asdict(preset.train), "trainer": asdict(options),
                             "box_image_hw": list(preset.sim.image_hw),
@@ -651,6 +659,19 @@ def policy_runs(preset: Preset | str) -> Path:
 STAGE2_INIT = {"dream_only": "act_tactile", "full": "hsa_only"}  # whose Stage-1 run each Stage 2 starts from
 
 
+def ensure_world_model(preset: Preset | str, data: str | os.PathLike, *, progress: bool = False) -> Path:
+    """``data/<preset>/world_model_tactile``, pretrained on `data` (`pretrain_from_dataset`) when it has no
+    ``encoder.pt``: the frozen W_φ the variants with touch read."""
+    from dtlib.core.paths import data_dir
+    from dtlib.train.world_model import pretrain_from_dataset
+
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    world = data_dir(preset.name) / "world_model_tactile"
+    if not (world / ENCODER).is_file():
+        pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
+    return world
+
+
 def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *, progress: bool = False,
                     threads: int | None = None) -> dict[str, Path]:
     """The run folder of each of `variants`, training whatever is missing exactly as the CLI would:
@@ -662,9 +683,7 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
     ``encoder.pt``). Finished runs are skipped and interrupted ones resumed (`train_policy`); the Stage-1 twin of a
     requested dream_only / full is trained too. Returns ``{variant: run folder}`` in the order of `variants`.
     """
-    from dtlib.core.paths import data_dir
     from dtlib.data.hybrid import ensure_hybrid
-    from dtlib.train.world_model import pretrain_from_dataset
 
     if isinstance(variants, str) or not variants:
         raise ValueError(f"variants must be a non-empty list of {TRAINABLE}, got {variants!r}")
@@ -675,9 +694,7 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
     if not isinstance(preset, Preset):
         raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
     data = ensure_hybrid(preset).with_suffix(".txt")
-    world = data_dir(preset.name) / "world_model_tactile"
-    if not (world / ENCODER).is_file():
-        pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
+    world = ensure_world_model(preset, data, progress=progress)
     runs = policy_runs(preset)
     needed = set(variants) | {STAGE2_INIT[v] for v in variants if v in STAGE2_INIT}
     for v in (v for v in TRAINABLE if v in needed):
