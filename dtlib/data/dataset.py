@@ -213,7 +213,7 @@ class EpisodeDataset(Dataset):
         self.images = images
         self.task_names = task_names()
         all_files = resolve_files(source)
-        small, attrs, dims = [], [], None
+        small, extra, attrs, dims = [], [], [], None
         for path in all_files:
             with open_episode(path) as ep:  # validates attributes and layout; names the file
                 if dims is None:
@@ -223,6 +223,7 @@ class EpisodeDataset(Dataset):
                 if ep.attrs["task"] not in self.task_names:
                     raise ValueError(f"episode file {path} has unknown task {ep.attrs['task']!r}")
                 small.append({k: ep.read(k) for k in SMALL_KEYS})
+                extra.append({k: np.asarray(ep.read(k)) for k in self.extra_keys})  # small fields: read once
                 attrs.append(dict(ep.attrs))
         parts = split_indices([a["task"] for a in attrs], [a["seed"] for a in attrs], val_fraction)
         if stats is None:
@@ -236,6 +237,7 @@ class EpisodeDataset(Dataset):
         self.attrs = [attrs[i] for i in keep]
         self.normalize = normalize
         self._small = [self._prepare(small[i]) for i in keep]
+        self._extra = [extra[i] for i in keep]
         self._index = np.array([(e, t) for e, s in enumerate(self._small) for t in range(len(s["action"]))],
                                dtype=np.int64).reshape(-1, 2)
         self._handles: dict[int, Any] = {}
@@ -290,7 +292,7 @@ class EpisodeDataset(Dataset):
         e, t = (int(v) for v in self._index[i])
         small = self._small[e]
         T = len(small["action"])
-        ep = self._file(e) if self.images or self.extra_keys else None
+        ep = self._file(e) if self.images else None
         sample: dict[str, Any] = ({key: torch.from_numpy(ep.read(key, t, check=False)) for key in IMAGE_KEYS}
                                   if self.images else {})
         for key in (*PROPRIO_KEYS, *BOX_KEYS):
@@ -307,7 +309,7 @@ class EpisodeDataset(Dataset):
             sample["future/tactile_rgb"] = torch.from_numpy(ep.read("obs/tactile_rgb", min(tf, T - 1), check=False))
         sample["future/is_pad"] = torch.tensor(tf > T - 1)
         for key in self.extra_keys:
-            sample[key] = torch.from_numpy(np.asarray(ep.read(key, t)))
+            sample[key] = torch.from_numpy(np.array(self._extra[e][key][t]))
         a = self.attrs[e]
         sample["instruction"] = a["instruction"]
         sample["task"] = a["task"]
