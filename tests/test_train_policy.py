@@ -313,7 +313,7 @@ def test_another_recipe_is_refused_naming_the_fields(env, act_run):
 
 def test_bad_input_is_named(env, tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match=r"variant must be one of \('act', 'act_tactile', 'hsa_only', 'dream_only', "
-                                         r"'full', 'diffusion', 'flow'\), got 'dream'"):
+                                         r"'full', 'diffusion', 'flow', 'oracle'\), got 'dream'"):
         run(env, "dream", "x")
     with pytest.raises(ValueError, match="python -m dtlib pretrain-world-model --preset smoke"):
         run(env, "hsa_only", "x", world_model=tmp_path / "no_world_model")
