@@ -42,13 +42,17 @@ def fake_batch(cfg, b=3, seed=0, pad_last=2):
     return batch
 
 
-# ----- references ---------------------------------------------------------------------------------------
-def test_dp_loss_is_the_ddpm_objective_on_diffusers_noising():
-    policy = make_policy("diffusion", "smoke")
-    model = policy.model
+def model_batch_noise(name, seed):
+    """A fresh smoke model of baseline `name`, a fake batch, its actions and a seeded noise draw of their shape."""
     batch = fake_batch(SMOKE.model)
     a = batch["action"]
-    noise = torch.randn(a.shape, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(a.shape, generator=torch.Generator().manual_seed(seed))
+    return make_policy(name, "smoke").model, batch, a, noise
+
+
+# ----- references ---------------------------------------------------------------------------------------
+def test_dp_loss_is_the_ddpm_objective_on_diffusers_noising():
+    model, batch, a, noise = model_batch_noise("diffusion", 1)
     k = torch.tensor([0, 37, 99])
     # the forward process in closed form, from the scheduler's own ᾱ (squaredcos_cap_v2, 100 steps)
     ddpm, _ = schedulers(SMOKE.baselines)
@@ -65,11 +69,7 @@ def test_dp_loss_is_the_ddpm_objective_on_diffusers_noising():
 
 
 def test_flow_loss_at_a_fixed_time_is_the_velocity_regression():
-    policy = make_policy("flow", "smoke")
-    model = policy.model
-    batch = fake_batch(SMOKE.model)
-    a = batch["action"]
-    eps = torch.randn(a.shape, generator=torch.Generator().manual_seed(2))
+    model, batch, a, eps = model_batch_noise("flow", 2)
     tau = torch.tensor([0.9, 0.4, TAU_MIN])
     with torch.no_grad():
         x = tau[:, None, None] * eps + (1 - tau[:, None, None]) * a

@@ -141,10 +141,8 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     t0 = time.perf_counter()
     run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
                        progress=progress, threads=threads)
-    if "train_s" not in record or record.get("train_steps") != _steps(run):
-        record["train_s"] = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
-                                      if k.startswith("stage") and s["history"]), 1)
-        record["train_steps"] = _steps(run)
+    record["train_s"] = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
+                                  if k.startswith("stage") and s["history"]), 1)  # the stages' logged wall time
     record["train_call_s"] = round(time.perf_counter() - t0, 1)
     write_json_atomic(record_path, record)
     t1 = time.perf_counter()
@@ -154,10 +152,6 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     record["eval_call_s"] = round(time.perf_counter() - t1, 1)
     write_json_atomic(record_path, record)
     return record
-
-
-def _steps(run: dict) -> int:
-    return int(sum(s["steps"] for k, s in run.items() if k.startswith("stage")))
 
 
 def run_grid(grid: str | Sequence[Cell], preset: Preset | str, data: str | os.PathLike, root: str | os.PathLike,

@@ -38,6 +38,11 @@ from dtlib.models.losses import chunk_mse
 PREV = "prev/"  # batch prefix of the previous observation (n_obs_steps = 2)
 
 
+def as_previous(batch: Mapping) -> dict:
+    """The observation keys (``obs/…``, ``tokens/…``) of `batch` renamed ``prev/…``: step t−1 of another batch."""
+    return {f"{PREV}{k}": v for k, v in batch.items() if k.startswith(("obs/", "tokens/"))}
+
+
 def schedulers(bc, train_steps: int | None = None):
     """(DDPMScheduler for training, DDIMScheduler for inference) of `BaselineConfig` `bc`, both from `diffusers`."""
     from diffusers import DDIMScheduler, DDPMScheduler

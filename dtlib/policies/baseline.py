@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from dtlib.models.batch import batch_size_of, concat_batches
-from dtlib.models.diffusion import PREV
+from dtlib.models.diffusion import PREV, as_previous
 from dtlib.policies.tda import TDAPolicy
 
 NOISE_SALT = 0x5EED  # mixed into the episode seed for the sampling generator
@@ -76,7 +76,7 @@ class GenerativeHeadPolicy(TDAPolicy):
         batch = super().observation_batch(obs)
         if self.history_steps and self._prev is not None:
             prev = super().observation_batch(self._prev)
-            batch.update({f"{PREV}{k}": v for k, v in prev.items() if k.startswith(("obs/", "tokens/"))})
+            batch.update(as_previous(prev))
         return batch
 
     def _with_history(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -85,7 +85,7 @@ class GenerativeHeadPolicy(TDAPolicy):
         if self.history_steps and any(any(k.startswith(PREV) for k in r) for r in rows):
             for r in rows:
                 if not any(k.startswith(PREV) for k in r):
-                    r.update({f"{PREV}{k}": v for k, v in list(r.items()) if k.startswith(("obs/", "tokens/"))})
+                    r.update(as_previous(r))
         return concat_batches(rows)
 
     def observations_batch(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -110,7 +110,7 @@ class GenerativeHeadPolicy(TDAPolicy):
         """One pass for several forks, each row with its own fork's previous observation and noise: row i equals what
         fork i would have computed alone."""
         rows = [f.observation_batch(o) for f, o in zip(forks, observations, strict=True)]
-        return self._sample(self._with_history(rows), self._noise(forks))
+        return self._sample(self._with_history(rows), self._noise(forks))  # each fork's own noise draw
 
     def fork(self) -> GenerativeHeadPolicy:
         twin = super().fork()

@@ -10,7 +10,7 @@ files (``privileged/in_hand_offset``); at deployment the policy reads it from th
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -48,13 +48,6 @@ class OraclePolicy(TDAPolicy):
         offset = obs[IN_HAND_KEY] if IN_HAND_KEY in obs else self.in_hand_now()
         batch[IN_HAND_KEY] = torch.as_tensor(np.asarray(offset, np.float32)).reshape(1, 3)
         return batch
-
-    def predict_chunks_for(self, forks: Sequence[TDAPolicy], observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
-        """One pass for several forks, each row with its own episode's in-hand offset."""
-        from dtlib.models.batch import concat_batches
-
-        rows = [f.observation_batch(o) for f, o in zip(forks, observations, strict=True)]
-        return self.chunks_of_batch(concat_batches(rows))
 
     def fork(self) -> OraclePolicy:
         twin = super().fork()

@@ -429,9 +429,15 @@ class TDAPolicy(Policy):
         return check_action(self.queue.popleft(), self.name)
 
     def predict_chunks_for(self, forks: Sequence[TDAPolicy], observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
-        """The chunks (B, H, 7) of `forks` (forks of this policy) for their `observations`, in one pass; a policy whose
-        query reads more than the observation (the baselines' t−1 and noise) takes it from each fork."""
-        return self.predict_chunks(observations)
+        """The chunks (B, H, 7) of `forks` (forks of this policy) for their `observations`, in one pass. Each row is
+        built by its own fork (`observation_batch`), so what a fork keeps per episode (the oracle's privileged
+        context, the baselines' t−1) enters its row."""
+        return self.chunks_of_batch(self.forks_batch(forks, observations))
+
+    @staticmethod
+    def forks_batch(forks: Sequence[TDAPolicy], observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """One batch of each fork's `observation_batch` of its observation."""
+        return concat_batches([f.observation_batch(o) for f, o in zip(forks, observations, strict=True)])
 
     def observe(self, obs: Mapping[str, Any]) -> None:
         """Called with every control step's observation after its action (a model with memory keeps it)."""

@@ -74,7 +74,7 @@ from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.models.batch import CAMERAS, IN_HAND_KEY
-from dtlib.models.diffusion import PREV
+from dtlib.models.diffusion import as_previous
 from dtlib.models.encoders import feature_stats, torch_threads
 from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
 from dtlib.models.world_model import ENCODER
@@ -281,7 +281,7 @@ def make_batch(dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray, 
     if history:
         prev = cache.attach(default_collate([dataset[int(i)] for i in dataset.previous(indices, history)]),
                             dataset.files)
-        batch.update({f"{PREV}{k}": v for k, v in prev.items() if k.startswith(("obs/", "tokens/"))})
+        batch.update(as_previous(prev))
     return batch
 
 
