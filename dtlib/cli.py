@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "dtlib.models.token_cache",
     "dtlib.data.hybrid",
     "dtlib.train.policy",
+    "dtlib.train.rgb_pretrain",
     "dtlib.eval.perception_probe",
     "dtlib.eval.expert_study",
     "dtlib.eval.evaluate",

@@ -109,7 +109,12 @@ class RGBEncoder(nn.Module):
             if not path.is_file():
                 raise ValueError(f"rgb_weights must be a local ResNet-18 state-dict file, got {weights!r}")
             state = torch.load(path, map_location="cpu", weights_only=True)
-            net.load_state_dict(state, strict=False)
+            missing, _ = net.load_state_dict(state, strict=False)  # the stages after `layers` and fc may be absent
+            kept = ("conv1.", "bn1.", *(f"layer{i}." for i in range(1, layers + 1)))
+            absent = [k for k in missing if k.startswith(kept)]
+            if absent:
+                raise ValueError(f"rgb_weights {weights!r} lacks {len(absent)} weights of the kept ResNet-18 stages "
+                                 f"(torchvision key names expected), e.g. {absent[:3]}")
         stages = [net.layer1, net.layer2, net.layer3, net.layer4][:layers]
         self.trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, *stages)
         self.trunk.to(memory_format=torch.channels_last)  # oneDNN convolutions (≈1.5× faster on CPU)
