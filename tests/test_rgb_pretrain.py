@@ -76,3 +76,32 @@ def test_smoke_pretraining_scores_held_out_episodes_and_is_idempotent(tmp_path):
     with pytest.raises(ValueError, match="engines"):
         pretrain_rgb(SMOKE, data, tmp_path / "other", RGBPretrainConfig(steps=1, engines=("pybullet",)),
                      progress=False)
+
+
+def test_a_policy_on_pretrained_weights_stores_its_trunk(tmp_path):
+    """Trained with `rgb_weights`, the checkpoint holds the trunk: it loads (same features) after the file is gone,
+    and the recipe records the file's digest."""
+    from dataclasses import replace
+
+    from dtlib.policies import load_policy
+    from dtlib.train.policy import TrainerOptions, train_policy
+
+    net = TrunkRegressor(SMOKE.model, seed=3)
+    weights = tmp_path / "w" / "trunk.pt"
+    weights.parent.mkdir()
+    torch.save(trunk_state_dict(net.encoder), weights)
+    preset = replace(SMOKE, model=replace(SMOKE.model, rgb_weights=str(weights)))
+    data = ensure_dataset(SMOKE, progress=False)
+    run = train_policy("act", preset, data, tmp_path / "act", steps=1, world_model=tmp_path / "none",
+                       cache_root=tmp_path / "cache", progress=False, options=TrainerOptions(val_every=1, val_batches=1),
+                       threads=1)
+    state = torch.load(run["stage1"]["last"] / "trainer.pt", weights_only=False)
+    assert "rgb_weights_digest" in state["recipe"]
+    weights.unlink()
+    policy = load_policy(run["policy"])
+    assert policy.model_cfg.rgb_weights == str(weights)
+    images = np.random.default_rng(1).integers(0, 255, (2, 36, 64, 3), dtype=np.uint8)
+    net.eval()
+    with torch.no_grad():
+        for cam in CAMERAS:
+            torch.testing.assert_close(policy.model.policy.rgb[f"{cam}_rgb"].features(images), net.encoder.features(images))

@@ -12,7 +12,7 @@ from dtlib.eval.trace import policy_episode
 from dtlib.policies import load_policy
 from dtlib.train.policy import TrainerOptions, train_policy
 from dtlib.train.world_model import pretrain_from_dataset
-from dtlib.viewer import coloured_fraction, find_chromium, load_episode, screenshot, start_viewer
+from dtlib.viewer import TDAChunks, coloured_fraction, find_chromium, load_episode, screenshot, start_viewer
 from dtlib.viewer.cli import policy_source
 
 SMOKE = get_preset("smoke")
@@ -33,10 +33,11 @@ def full_run(tmp_path_factory):
 
 def test_the_rollout_is_an_episode_whose_actions_are_the_final_chunks(full_run):
     policy = load_policy(full_run / "stage2" / "best", inference="chunk")
-    arrays, attrs, tda = policy_episode(policy, "peg_in_hole", 7, SHORT)
+    arrays, attrs, chunks = policy_episode(policy, "peg_in_hole", 7, SHORT)
+    tda = TDAChunks(*chunks)
     episode = load_episode((arrays, attrs))  # the episode contract, as the viewer reads it
     T = episode.steps
-    assert 0 < T <= SHORT.sim.max_steps and tda is not None and tda.steps == T
+    assert 0 < T <= SHORT.sim.max_steps and tda.steps == T
     assert attrs["policy"] == "full" and isinstance(attrs["success"], bool)
     n = policy.n_action_steps
     for t in range(0, T, n):  # chunk execution: each query's first n final actions are what was executed

@@ -26,7 +26,6 @@ from dtlib.eval.closed_loop import _checked, _Episode
 from dtlib.policies.base import Policy
 from dtlib.sim.rollout import get_backend
 from dtlib.sim.tasks import in_hand_offset, inv
-from dtlib.viewer.chunks import TDAChunks
 
 OBS_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/tactile_depth", "obs/tactile_shear",
             "obs/joint_pos", "obs/ee_pose", "obs/gripper", "obs/sensor_pose", "obs/box_wrist", "obs/box_tpv")
@@ -55,9 +54,10 @@ def tda_chunks(policy: Any, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray
 
 
 def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco"
-                   ) -> tuple[dict[str, np.ndarray], dict[str, Any], TDAChunks | None]:
+                   ) -> tuple[dict[str, np.ndarray], dict[str, Any], tuple[np.ndarray, np.ndarray] | None]:
     """Roll `policy` out for one seed; returns (arrays, attrs) in the episode contract and, for a `TDAPolicy`, the
-    draft and final chunk of every step (else None). attrs carry the trial's success and failure cause."""
+    draft and final chunks of every step, each (T, H, 7) (else None; `dtlib.viewer.TDAChunks` takes them). attrs
+    carry the trial's success and failure cause."""
     from dtlib.policies.tda import TDAPolicy
 
     preset = _checked(policy, task, preset)
@@ -96,5 +96,4 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
              "instruction": ep.spec.variant.instruction, "preset": preset.name, "variant": ep.spec.variant.name,
              "control_hz": float(preset.sim.control_hz), "physics_dt": float(ep.backend.physics_dt),
              "policy": policy.name, "failure": trial.failure}
-    tda = TDAChunks(np.stack(drafts), np.stack(finals)) if traced else None
-    return arrays, attrs, tda
+    return arrays, attrs, ((np.stack(drafts), np.stack(finals)) if traced else None)

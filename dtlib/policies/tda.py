@@ -252,8 +252,9 @@ class TDAPolicy(Policy):
     def frozen_prefixes(self) -> tuple[str, ...]:
         """State-dict prefixes not stored in `model.safetensors` (frozen, rebuilt or stored apart)."""
         out = ["policy.tactile.vit."]
-        if self.model_cfg.rgb_frozen:
-            out += [f"policy.rgb.{cam}.trunk." for cam in CAMERAS]
+        if self.model_cfg.rgb_frozen and not self.model_cfg.rgb_weights:  # seeded: rebuilt from the config
+            out += [f"policy.rgb.{cam}.trunk." for cam in CAMERAS]  # (a weights file's trunk is stored, so a
+            # checkpoint does not depend on that file being where it was at training time)
         return tuple(out)
 
     def weights(self) -> dict[str, torch.Tensor]:
@@ -325,9 +326,12 @@ class TDAPolicy(Policy):
         train_cfg = _config_from(TrainConfig, data["train"], where)
         baseline_cfg = _config_from(BaselineConfig, data["baselines"], where) if "baselines" in data else None
         vit = world_model_vit(folder / WORLD_MODEL, model_cfg) if model_cfg.tactile else None
-        policy = variant_class(target)(config, model_cfg=model_cfg, train_cfg=train_cfg, world_model=vit,
-                                       box_image_hw=tuple(data["box_image_hw"]), normalizer=Normalizer.load(folder),
-                                       stage=int(data["stage"]), baseline_cfg=baseline_cfg)
+        # a trunk from a weights file is in model.safetensors: build it seeded, then load the stored weights
+        policy = variant_class(target)(config, model_cfg=replace(model_cfg, rgb_weights=""), train_cfg=train_cfg,
+                                       world_model=vit, box_image_hw=tuple(data["box_image_hw"]),
+                                       normalizer=Normalizer.load(folder), stage=int(data["stage"]),
+                                       baseline_cfg=baseline_cfg)
+        policy.model_cfg = replace(policy.model_cfg, rgb_weights=model_cfg.rgb_weights)
         if not (folder / WEIGHTS).is_file():
             raise ValueError(f"policy folder {folder} has no {WEIGHTS}")
         state = load_file(str(folder / WEIGHTS))

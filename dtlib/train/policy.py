@@ -209,6 +209,8 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                             "data_digest": digest,
                             "world_model_digest": world_digest if variant not in NO_TOUCH else None,
                             "init_digest": init_digest, "policy": config.to_json(),
+                            **({"rgb_weights_digest": file_digest(preset.model.rgb_weights)} if preset.model.rgb_weights
+                               else {}),
                             "model": _model_recipe(preset, variant),
                             **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
                             "train": asdict(preset.train), "trainer": asdict(options),

@@ -34,10 +34,12 @@ def policy_source(run: str, task: str | None, seed: int | None, engine: str):
         raise ValueError("--policy needs --task T (and optionally --seed S)")
     policy = load_policy(final_checkpoint(run), inference="chunk")
     seed = eval_seeds(0, task, 1)[0] if seed is None else seed
-    arrays, attrs, tda = policy_episode(policy, task, seed, policy.config.preset, engine)
+    from dtlib.viewer.chunks import TDAChunks
+
+    arrays, attrs, chunks = policy_episode(policy, task, seed, policy.config.preset, engine)
     print(f"dtlib view: {attrs['policy']} on {task} seed {seed} ({engine}): "
           f"{'success' if attrs['success'] else 'failed: ' + attrs['failure']}", flush=True)
-    return (arrays, attrs), tda
+    return (arrays, attrs), (TDAChunks(*chunks) if chunks is not None else None)
 
 
 def _run(args: argparse.Namespace) -> int:
