@@ -331,3 +331,24 @@ def test_files_of_the_first_layout_still_read(tmp_path):
     ep = E.read_episode(path)
     for key in ("obs/tactile_depth", "obs/tactile_shear", "obs/tactile_rgb"):
         np.testing.assert_array_equal(ep[key], arrays[key])
+
+
+def test_float16_storage_has_numpys_bits_for_any_float32():
+    """The writer's fast float32 → float16 conversion (OpenCV) gives exactly `astype(float16)`'s bits: random bit
+    patterns (every exponent, subnormals, overflow to inf), signed zeros, rounding ties, and shapes whose last
+    axis OpenCV could take for channels."""
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 2**32, 2**20, dtype=np.uint64).astype(np.uint32).view(np.float32)
+    bits = bits[np.isfinite(bits)]
+    ties = (np.arange(2**16, dtype=np.uint32) << 13 | 0x1000).view(np.float32)  # halfway between float16 values
+    special = np.array([0.0, -0.0, 65504, 65519.99, 65520, -65520, 6.1e-5, 6e-8, 2.98e-8, 1e-45, -1e-45, 1e30],
+                       np.float32)
+    values = np.concatenate([bits, ties[np.isfinite(ties)], special])
+    with np.errstate(over="ignore"):
+        for x in (values[: len(values) // 4 * 4].reshape(-1, 2, 2), values[:6000].reshape(10, 2, 3, 100),
+                  values[:4000].reshape(1000, 2, 2), values[:30].reshape(5, 3, 2)):
+            got = E.to_storage(x, "float16")
+            assert got.dtype == np.float16 and got.shape == x.shape
+            assert np.array_equal(got.view(np.uint16), x.astype(np.float16).view(np.uint16))
+        x = values[:24].reshape(4, 6)[:, ::2]  # not contiguous: numpy's own conversion
+        assert np.array_equal(E.to_storage(x, "float16").view(np.uint16), x.astype(np.float16).view(np.uint16))

@@ -188,3 +188,59 @@ def test_remove_spikes_keeps_smooth_imprints():
     out = remove_spikes(np.stack([spiky, smooth]))
     assert out[0, 30, 70] == 0.0 and out[0, 30, 40] == pytest.approx(1.0 - 1.0 / 200)  # deepest neighbour
     np.testing.assert_array_equal(out[1], smooth)
+
+
+def _remove_spikes_reference(maps: np.ndarray, threshold: float) -> np.ndarray:
+    """The 8-neighbour maximum from shifted copies of the edge-padded maps (the first implementation)."""
+    p = np.pad(maps, [(0, 0)] * (maps.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+    h, w = maps.shape[-2:]
+    neigh = np.max(np.stack([p[..., 1 + di:1 + di + h, 1 + dj:1 + dj + w]
+                             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
+    return np.where(maps > neigh + threshold, neigh, maps).astype(maps.dtype, copy=False)
+
+
+def test_remove_spikes_equals_the_shifted_copies_reference():
+    """The dilation gives the same bits as the maximum over shifted copies, spikes on the border included."""
+    from dtlib.sim.mujoco_twin import SPIKE_MM, remove_spikes
+
+    rng = np.random.default_rng(0)
+    for shape in ((2, 13, 17), (2, 60, 80), (3, 2, 9, 11), (8, 8)):
+        for _ in range(20):
+            sparse = (rng.random(shape) < 0.2) * rng.choice([0.1, 0.25, 0.5, 1.0, 2.0], shape)
+            for maps in (sparse.astype(np.float32), (rng.random(shape) * 2).astype(np.float32)):
+                want = _remove_spikes_reference(maps, SPIKE_MM)
+                got = remove_spikes(maps)
+                assert got.dtype == want.dtype and np.array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_shear_field_equals_the_full_grid_evaluation():
+    """The shear field evaluated over the contact's bounding box only equals its evaluation over the whole grid
+    (zero outside the contact), bit for bit."""
+    preset = get_preset("smoke")
+    be = get_backend("mujoco", preset)
+    be.reset(sample_episode("peg_in_hole", 0))
+    h, w = preset.sim.tactile_hw
+    rng = np.random.default_rng(1)
+    ind = np.zeros((2, h, w), np.float32)
+    ind[0, 10:30, 20:50] = rng.random((20, 30)) * (rng.random((20, 30)) < 0.7)
+    ind[1, 0:5, 70:80] = 0.5  # a contact on the border
+    be.shear_field(ind)  # the first contact: each finger's reference pose
+    c, s_ = math.cos(0.05), math.sin(0.05)
+    slip = np.array([[c, -s_, 0, 0.0004], [s_, c, 0, -0.0007], [0, 0, 1, 0.0001], [0, 0, 0, 1]])
+    be._shear_ref = [ref @ slip for ref in be._shear_ref]  # as if the object had slipped and turned since
+    for maps in (ind, ind * np.array([1.0, 0.0], np.float32)[:, None, None]):  # then finger 1 lets go
+        refs = list(be._shear_ref)
+        got = be.shear_field(maps)
+        held, sensors = be.object_pose(be.spec.variant.held.name), be.sensor_poses()
+        gx, gy = be._grid[..., 0], be._grid[..., 1]
+        for k in range(2):
+            contact = maps[k] > 0
+            if not contact.any():
+                assert not got[k].any() and be._shear_ref[k] is None
+                continue
+            M = refs[k] @ np.linalg.inv(np.linalg.inv(sensors[k]) @ held)
+            A, b = (np.eye(2) - M[:2, :2]) * 1000.0, -M[:2, 3] * 1000.0
+            for ch in range(2):
+                want = np.where(contact, np.round(A[ch, 0] * gx + A[ch, 1] * gy + b[ch], 3), 0.0).astype(np.float32)
+                assert np.array_equal(got[k, ..., ch].view(np.uint32), want.view(np.uint32))
+            assert np.abs(got[k]).max() > 0.1  # a real field (mm), not just the zeros of the reference pose

@@ -16,7 +16,8 @@ Calibration facts from the paper, and how this module resolves its contradiction
   ``diag(1, −1, −1)`` (`TPV_T_BASE_CAM`).
 
 Sensor boxes (App. C.2): project sample points of the gel surface, take min/max, add a margin,
-clip to the image; `None` when no point lies in front of the camera or the box misses the image.
+clip to the image; `None` when no point lies in front of the camera or the box misses the image
+(`sensor_box`; `sensor_boxes` does several sensors in several cameras with the same arithmetic).
 The visibility weight α(t) ∈ [0, 1] is the fraction of sample points that land inside the image in
 front of the camera. Token selection (App. C.3) has two rules, both kept: "center" (patch centres
 inside the box) and "overlap" (the floor-index interval of patches the box touches). A box smaller
@@ -27,6 +28,7 @@ never selects zero tokens.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -140,7 +142,10 @@ class Camera:
 
         Points at depth ≤ 0 (behind the camera) get NaN pixel coordinates.
         """
-        Xc = self.to_camera(X_base)
+        return self._image(self.to_camera(X_base))
+
+    def _image(self, Xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`project` of points already in the camera frame."""
         depth = Xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = Xc[..., 0] / depth, Xc[..., 1] / depth
@@ -226,13 +231,37 @@ def sensor_box(
     `sensor_points` are ``(P, 3)`` points in the sensor frame (default: a 5×5 grid over the gel field);
     `margin` pixels are added on every side before clipping (App. C.2 suggests 5–15 px at 640×480).
     """
-    T = check_rigid(T_base_sensor, "T_base_sensor")
+    return sensor_boxes([camera], [T_base_sensor], sensor_points, margin)[0][0]
+
+
+def sensor_boxes(
+    cameras: Sequence[Camera],
+    T_base_sensors: Sequence[np.ndarray],
+    sensor_points: np.ndarray | None = None,
+    margin: float = 8.0,
+) -> list[list[Box | None]]:
+    """`sensor_box` of every sensor in every camera, ``[camera][sensor]``: the same arithmetic, with each pose
+    and the points validated once and each camera's base-to-camera transform computed once (the observer
+    asks for 2 sensors × 2 cameras at every control step)."""
+    Ts = [check_rigid(T, "T_base_sensor") for T in T_base_sensors]
     pts = _GEL_POINTS if sensor_points is None else np.asarray(sensor_points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
         raise ValueError(f"sensor_points must be a finite (P, 3) array, got shape {pts.shape}")
     if not np.isfinite(margin) or margin < 0:
         raise ValueError(f"margin must be a finite number of pixels ≥ 0, got {margin}")
-    uv, depth = camera.project(pts @ T[:3, :3].T + T[:3, 3])
+    X_base = [pts @ T[:3, :3].T + T[:3, 3] for T in Ts]
+    for X in X_base:
+        if not np.isfinite(X).all():
+            raise ValueError("X_base must be finite")
+    out = []
+    for camera in cameras:
+        T_cb = camera.T_cam_base
+        out.append([_box(camera, *camera._image(X @ T_cb[:3, :3].T + T_cb[:3, 3]), margin) for X in X_base])
+    return out
+
+
+def _box(camera: Camera, uv: np.ndarray, depth: np.ndarray, margin: float) -> Box | None:
+    """`sensor_box` from the projected points."""
     front = depth > 0
     if not front.any():
         return None

@@ -22,7 +22,8 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
   preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). The tactile
   RGB is stored losslessly as frame 0 followed by ``(x[t] − x[0]) mod 256`` (dataset attribute
   ``encoding = "delta_frame0_mod256"``): the gel's static background and markers become zeros, which
-  took it from 84 to 32 kB a step. Every dataset carries a Fletcher-32 checksum, so a flipped byte
+  took it from 84 to 32 kB a step. The float16 conversion goes through OpenCV (`to_storage`, numpy's bits,
+  a sixth of its time). Every dataset carries a Fletcher-32 checksum, so a flipped byte
   is reported on read instead of returned. Timestamps are off, so the same arrays give the same
   bytes.
 - `read_episode(path, keys=None) -> Episode` reads and validates (names the file and the field when
@@ -184,19 +185,20 @@ def check_values(key: str, array: np.ndarray, where: str = "") -> None:
     """Finite floats and the schema's value ranges, else ValueError naming `key` (and `where`)."""
     spec = SCHEMA[key]
     prefix = f"{where}: " if where else ""
-    if array.dtype.kind == "f":
+    # the extremes, once: a NaN or an infinity shows in them (no temporary of the array's size)
+    lo, hi = (array.min(), array.max()) if array.size else (0, 0)
+    if array.dtype.kind == "f" and not (np.isfinite(lo) and np.isfinite(hi)):
         bad = ~np.isfinite(array)
-        if bad.any():
-            idx = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(f"{prefix}{key} holds {int(bad.sum())} non-finite values "
-                             f"(first at index {idx}: {array[idx]})")
-    if spec.storage is not None and array.size and np.abs(array).max() > np.finfo(spec.storage).max:
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{prefix}{key} holds {int(bad.sum())} non-finite values "
+                         f"(first at index {idx}: {array[idx]})")
+    if spec.storage is not None and array.size and max(-lo, hi) > np.finfo(spec.storage).max:
         raise ValueError(f"{prefix}{key} must stay within ±{np.finfo(spec.storage).max} "
                          f"(stored as {spec.storage}), got max |x| = {np.abs(array).max()}")
-    if spec.min_value is not None and array.size and array.min() < spec.min_value:
-        raise ValueError(f"{prefix}{key} must be ≥ {spec.min_value}, got min {array.min()}")
-    if spec.max_value is not None and array.size and array.max() > spec.max_value:
-        raise ValueError(f"{prefix}{key} must be ≤ {spec.max_value}, got max {array.max()}")
+    if spec.min_value is not None and array.size and lo < spec.min_value:
+        raise ValueError(f"{prefix}{key} must be ≥ {spec.min_value}, got min {lo}")
+    if spec.max_value is not None and array.size and hi > spec.max_value:
+        raise ValueError(f"{prefix}{key} must be ≤ {spec.max_value}, got max {hi}")
     if spec.last_min is not None or spec.last_max is not None:
         last = array[..., -1]
         lo, hi = spec.last_min, spec.last_max
@@ -305,13 +307,27 @@ def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[s
                 kwargs.update(compression=COMPRESSION, compression_opts=COMPRESSION_LEVEL,
                               shuffle=value.dtype.kind == "f")
             if spec.storage is not None:
-                value = value.astype(spec.storage)
+                value = to_storage(value, spec.storage)
             if spec.delta:
                 value = encode_delta(value)
             dset = f.create_dataset(key, data=value, **kwargs)
             if spec.delta:
                 dset.attrs["encoding"] = DELTA_ENCODING
     return path
+
+
+def to_storage(x: np.ndarray, storage: str) -> np.ndarray:
+    """`x.astype(storage)`, with float32 → float16 through OpenCV's vectorised conversion: the same bits as
+    numpy's (round to nearest even, overflow to ±inf, subnormals kept; tests/test_episode.py compares the two
+    over random bit patterns) in a sixth of the time (measured: 0.4 → 0.07 ms of a cpu-preset step's writing)."""
+    if np.dtype(storage) == np.float16 and x.dtype == np.float32 and x.ndim >= 2 and x.size and x.flags.c_contiguous:
+        import cv2
+
+        # one channel, (rows, columns): OpenCV would read a last axis of ≤ 4 as channels and the scalar 1.0
+        # as (1, 0, 0, 0), one factor per channel
+        out = cv2.multiply(x.reshape(x.shape[0], -1), 1.0, dtype=cv2.CV_16F)  # × 1.0 keeps −0.0 (+ 0.0 would not)
+        return out.view(np.float16).reshape(x.shape)
+    return x.astype(storage)
 
 
 def encode_delta(x: np.ndarray) -> np.ndarray:

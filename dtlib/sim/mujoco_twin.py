@@ -23,13 +23,15 @@ Shear (mm, sensor x, y): the gel sticks to the object where they touch, so the g
 contact pixel has moved with the object's material point since contact began:
 ``shear(p) = p − T_s_o(t₀) · T_s_o(t)⁻¹ · p`` (tangential part), zero outside the contact.
 The reference ``t₀`` is the start of the episode (after the grasp settled) or the first step of a
-new contact. Values are rounded to 1 µm (far below the gel's resolution), which makes them compress.
+new contact. Values are rounded to 1 µm (far below the gel's resolution), which makes them compress;
+they are evaluated over the contact's bounding box only (the same values as over the whole grid).
 """
 
 from __future__ import annotations
 
 import os
 
+import cv2
 import numpy as np
 
 from dtlib.core import egl
@@ -328,10 +330,10 @@ class MujocoBackend:
         held = self.object_pose(self.spec.variant.held.name)
         sensors = self.sensor_poses()
         out = np.zeros(indentation.shape + (2,), dtype=np.float32)
-        gx, gy = self._grid[..., 0], self._grid[..., 1]
         for k in range(2):
             contact = indentation[k] > 0
-            if not contact.any():
+            x0, y0, bw, bh = cv2.boundingRect(contact.view(np.uint8))  # the field is zero outside the contact
+            if bw == 0:
                 self._shear_ref[k] = None
                 continue
             T_s_o = np.linalg.inv(sensors[k]) @ held
@@ -340,9 +342,11 @@ class MujocoBackend:
             M = self._shear_ref[k] @ np.linalg.inv(T_s_o)
             A = (np.eye(2) - M[:2, :2]) * 1000.0
             b = -M[:2, 3] * 1000.0
+            rows, cols = slice(y0, y0 + bh), slice(x0, x0 + bw)
+            gx, gy, inside = self._grid[rows, cols, 0], self._grid[rows, cols, 1], contact[rows, cols]
             for c in range(2):
                 field = A[c, 0] * gx + A[c, 1] * gy + b[c]
-                out[k, ..., c] = np.where(contact, np.round(field, 3), 0.0)
+                out[k, rows, cols, c] = np.where(inside, np.round(field, 3), 0.0)
         self._init_shear = False
         return out
 
@@ -357,6 +361,7 @@ class MujocoBackend:
 
 
 SPIKE_MM = 0.3  # a pixel deeper than all 8 neighbours by more than this is a rasterization spike
+_RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)  # the 8 neighbours, not the pixel itself
 
 
 def remove_spikes(maps: np.ndarray, threshold: float = SPIKE_MM) -> np.ndarray:
@@ -366,10 +371,15 @@ def remove_spikes(maps: np.ndarray, threshold: float = SPIKE_MM) -> np.ndarray:
     depth (overlapping box corners, edge-on faces). Real imprints are smooth at 0.15 mm pixels, so a
     pixel deeper than all of its 8 neighbours by more than `threshold` mm is clamped to their maximum.
     """
-    p = np.pad(maps, [(0, 0)] * (maps.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+    maps = np.asarray(maps)
     h, w = maps.shape[-2:]
-    neigh = np.max(np.stack([p[..., 1 + di:1 + di + h, 1 + dj:1 + dj + w]
-                             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
+    if maps.dtype == np.float32 and maps.size:  # the 8-neighbour maximum as a morphological dilation (exact)
+        flat = np.ascontiguousarray(maps).reshape(-1, h, w)
+        neigh = np.stack([cv2.dilate(m, _RING, borderType=cv2.BORDER_REPLICATE) for m in flat]).reshape(maps.shape)
+    else:
+        p = np.pad(maps, [(0, 0)] * (maps.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+        neigh = np.max(np.stack([p[..., 1 + di:1 + di + h, 1 + dj:1 + dj + w]
+                                 for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
     return np.where(maps > neigh + threshold, neigh, maps).astype(maps.dtype, copy=False)
 
 

@@ -17,7 +17,9 @@ Data generation (`dtlib.sim.rollout`) and closed-loop evaluation (`dtlib.eval.cl
 | `instruction` | str | the episode's language instruction |
 
 Keys are the HDF5 paths of the episode files (`dtlib.data.episode.SCHEMA`). With rendering off only the
-proprioception, sensor poses and the instruction are returned.
+proprioception, sensor poses and the instruction are returned; with ``Observer(..., tactile=False)`` everything
+but `obs/tactile_rgb` (the dataset generator renders a whole episode's images at its end with `tactile_rgb`,
+which gives the same bytes, and only for the episodes it keeps).
 
 Tactile images are rendered at each step by `dtlib.tactile.TactileRenderer` over our gel field, with
 markers. The PyBullet "real" twin carries worn, noisy sensors (`backend.tactile_noise`, one `SensorNoise`
@@ -37,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.camera import WRIST_T_EE_CAM, Camera, sensor_box, tpv_camera
+from dtlib.core.camera import WRIST_T_EE_CAM, Box, sensor_boxes, tpv_camera
 from dtlib.core.config import Preset
 from dtlib.core.kinematics import GEL_FIELD, sensor_surface_points
 from dtlib.core.se3 import pose7
@@ -86,18 +88,19 @@ class EpisodeContext:
     seed: int  # the episode seed
 
 
-def sensor_box_array(camera: Camera, T_sensor: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _box_array(box: Box | None) -> np.ndarray:
     """``u0 v0 u1 v1 visibility`` of one gel in one image (zeros when it is out of view)."""
-    box = sensor_box(camera, T_sensor, points, margin=BOX_MARGIN_640 * camera.width / 640)
     return np.zeros(5, dtype=np.float32) if box is None else box.as_array()
 
 
 class Observer:
     """Turns a twin's state into the policy's observation, one control step at a time (module docstring)."""
 
-    def __init__(self, backend: Any, preset: Preset):
+    def __init__(self, backend: Any, preset: Preset, tactile: bool = True):
+        """`tactile=False`: leave `obs/tactile_rgb` out of `observe()` (rendered later, `tactile_rgb`)."""
         self.backend = backend
         self.preset = preset
+        self.tactile = bool(tactile)
         H, W = preset.sim.image_hw
         self.tpv = tpv_camera(W, H)
         self.points = sensor_surface_points()
@@ -140,8 +143,9 @@ class Observer:
             obs["obs/tpv_rgb"], obs["obs/wrist_rgb"] = raw["tpv_rgb"], raw["wrist_rgb"]
             obs["obs/tactile_depth"] = raw["tactile_depth"].astype(np.float32)
             obs["obs/tactile_shear"] = raw["tactile_shear"].astype(np.float32)
-            obs["obs/tactile_rgb"] = self.render_tactile(obs["obs/tactile_depth"], obs["obs/tactile_shear"])
-            wrist = self.tpv.with_pose(T_flange @ WRIST_T_EE_CAM)
-            obs["obs/box_wrist"] = np.stack([sensor_box_array(wrist, sensors[k], self.points) for k in range(2)])
-            obs["obs/box_tpv"] = np.stack([sensor_box_array(self.tpv, sensors[k], self.points) for k in range(2)])
+            if self.tactile:
+                obs["obs/tactile_rgb"] = self.render_tactile(obs["obs/tactile_depth"], obs["obs/tactile_shear"])
+            wrist = self.tpv.with_pose(T_flange @ WRIST_T_EE_CAM)  # same size as the TPV: one margin
+            boxes = sensor_boxes([wrist, self.tpv], sensors, self.points, margin=BOX_MARGIN_640 * wrist.width / 640)
+            obs["obs/box_wrist"], obs["obs/box_tpv"] = (np.stack([_box_array(b) for b in row]) for row in boxes)
         return obs, raw

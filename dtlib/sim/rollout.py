@@ -13,10 +13,16 @@ solved and the physics stepped. The episode ends when the expert's plan ends or 
 (`dtlib.sim.tasks.step_ok`) must hold over its final window (`dtlib.sim.tasks.success_window`); an IK
 failure, a non-finite value or a missing modality at any step discards the episode (App. A.4).
 
-The tactile RGB is rendered at each step by `dtlib.tactile` (Taxim-style optics over our gel field); a
-broken optics module raises instead of writing placeholder images. They are a pure function of the
-float32 maps the twin measured (`dtlib.sim.observer.tactile_rgb` renders a whole sequence the same way);
-the files store the maps as float16, so stored maps re-render to the same images up to that rounding.
+The tactile RGB is rendered by `dtlib.tactile` (Taxim-style optics over our gel field) once the episode
+is known to be kept: the observer records the float32 maps the twin measured (``Observer(..., tactile=False)``)
+and `dtlib.sim.observer.tactile_rgb` renders the whole sequence at the end, with the "real" twin's drift and
+read noise continuing through it, which gives the bytes the observer renders step by step in closed-loop
+evaluation (tests/test_observer.py) and skips the images of discarded episodes. A broken optics module raises
+instead of writing placeholder images. The files store the maps as float16, so stored maps re-render to the
+same images up to that rounding.
+
+The returned arrays are views of the episode's recording buffers (preallocated for ``max_steps``, trimmed to
+the steps taken), not copies: each call records into buffers of its own.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
 from dtlib.sim.dart import DartNoise
 from dtlib.sim.expert import Expert, action_from, solve_ik
-from dtlib.sim.observer import Observer
+from dtlib.sim.observer import Observer, tactile_rgb
 from dtlib.sim.tasks import check_task, in_hand_offset, inv, sample_episode, step_ok, success_window
 
 ENGINES = ("mujoco", "pybullet")
@@ -92,7 +98,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         meta["failure_reason"] = f"reset: {err}"
         return None, meta
     H, W = preset.sim.image_hw
-    observer = Observer(backend, preset)
+    observer = Observer(backend, preset, tactile=False)  # tactile RGB: rendered at the end
     observer.reset(spec, seed)
     expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware)
     plan = expert.plan()
@@ -105,8 +111,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     }
     if render:
         shapes.update({"obs/tpv_rgb": (H, W, 3), "obs/wrist_rgb": (H, W, 3), "obs/tactile_depth": (2, h, w),
-                       "obs/tactile_shear": (2, h, w, 2), "obs/tactile_rgb": (2, h, w, 3),
-                       "obs/box_wrist": (2, 5), "obs/box_tpv": (2, 5)})
+                       "obs/tactile_shear": (2, h, w, 2), "obs/box_wrist": (2, 5), "obs/box_tpv": (2, 5)})
     n_max = preset.sim.max_steps
     rec = {k: np.zeros((n_max,) + shape, dtype=np.uint8 if k.endswith("rgb") else np.float32)
            for k, shape in shapes.items()}
@@ -155,10 +160,16 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     meta["success"] = success
     if not render:
         return None, meta
-    arrays = {k: v[:steps].copy() for k, v in rec.items()}
+    arrays = {k: v[:steps] for k, v in rec.items()}  # views: the buffers are this call's own
     meta["tactile_optics"] = "dtlib.tactile"
-    for k, a in arrays.items():
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
-            meta["success"], meta["failure_reason"] = False, f"non-finite values in {k}"
-            return (arrays if keep_failed else None), meta
+    bad = next((k for k, a in arrays.items() if a.dtype.kind == "f" and not np.isfinite(a).all()), None)
+    if bad is not None:
+        meta["success"], meta["failure_reason"] = False, f"non-finite values in {bad}"
+        if not keep_failed:
+            return None, meta
+        arrays["obs/tactile_rgb"] = np.zeros((steps, 2, h, w, 3), np.uint8)  # the optics refuse such maps
+        return arrays, meta
+    arrays["obs/tactile_rgb"] = tactile_rgb(arrays["obs/tactile_depth"], arrays["obs/tactile_shear"],
+                                            observer.noise, seed)
+    meta["wall_s"] = round(time.perf_counter() - t0, 3)
     return arrays, meta

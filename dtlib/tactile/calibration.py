@@ -82,8 +82,10 @@ def taxim_calib_root() -> Path:
     return Path(list(spec.submodule_search_locations)[0]) / "calib"
 
 
+@lru_cache(maxsize=256, typed=True)
 def kernel_size(sigma: float) -> int:
-    """Odd Gaussian kernel size whose outermost tap weighs < 1e-5 (the reference's rule)."""
+    """Odd Gaussian kernel size whose outermost tap weighs < 1e-5 (the reference's rule); cached per σ (a
+    renderer asks for the same few σ 16 times a frame)."""
     eps = 1e-5
     k = int(np.round(np.sqrt(-2 * np.log(eps * np.sqrt(2 * np.pi) * sigma)) * sigma))
     return max(1, k // 2 * 2 + 1)

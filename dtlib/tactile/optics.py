@@ -17,7 +17,8 @@ coefficient table in normalised positions, the marker texture, the no-contact fr
 `TactileRenderer`. Per frame, work is confined to the contact's bounding box grown by the blur pyramid's reach
 (outside it the image is exactly the no-contact frame); the two widest blurs run on 4×/2× downsampled crops
 (they are smooth; the exact path is `fast_blur=False`), and steps 2–5 run in one compiled loop
-(`_kernels.py`, numba) that bins the slopes exactly as the reference does.
+(`_kernels.py`, numba) that bins the slopes exactly as the reference does. In a noise-free sequence
+(`render_frames`) a frame whose maps have the same bits as the previous frame's repeats its image.
 
 Optional shadows (`shadow=True`; off by default, and off for the datasets), Taxim's calibrated shadow table
 (`shadowTable.npz`, read in `calibration.py`) as the reference package's JAX backend applies it:
@@ -84,6 +85,11 @@ class _Level:
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
     return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two float32 arrays hold the same bits (−0.0 ≠ 0.0, unlike `np.array_equal`)."""
+    return bool(np.array_equal(a.view(np.uint32), b.view(np.uint32)))
 
 
 def shadow_flag(shadow, expected: str = "True or False") -> bool:
@@ -397,6 +403,9 @@ class TactileRenderer:
                 raise ValueError(f"rng: expected a numpy Generator, an int seed or None, got {type(rng).__name__}")
         out = np.empty(ind.shape + (3,), np.uint8)
         for i in range(ind.shape[0]):
+            if noise is None and i and _same_bits(ind[i], ind[i - 1]) and (sh is None or _same_bits(sh[i], sh[i - 1])):
+                out[i] = out[i - 1]  # a pure function of the maps: a held contact repeats its image
+                continue
             out[i], drift = self._frame(ind[i], None if sh is None else sh[i], bool(markers), noise, rng, drift, shadow)
         return (out if batched else out[0]), drift
 
