@@ -340,3 +340,14 @@ def test_evaluation_seeds_are_disjoint_from_every_generator_seed(tmp_path):
 
 def _fails(task, seed, preset, engine="mujoco"):
     return None, {"success": False, "failure_reason": "always fails", "steps": 1}
+
+
+def test_failure_cause_tells_a_release_from_a_drop():
+    from dtlib.eval.closed_loop import DROP_M, NEAR_M, failure_cause
+
+    far, near, lost = 3 * NEAR_M, 0.5 * NEAR_M, 2 * DROP_M
+    args = dict(task="peg_in_hole", oks=[False], tilt_end=0.0, tilt_bound=0.01, support_end=0.0)
+    assert failure_cause(**args, in_hand_drift=lost, distance_end=far, opened=False) == "dropped"
+    assert failure_cause(**args, in_hand_drift=lost, distance_end=far, opened=True) == "released"
+    assert failure_cause(**args, in_hand_drift=lost, distance_end=near, opened=True) == "misaligned"
+    assert failure_cause(**args, in_hand_drift=0.0, distance_end=far, opened=True) == "timeout"

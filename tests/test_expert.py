@@ -125,3 +125,34 @@ def test_same_seed_gives_identical_arrays():
         assert a[k].tobytes() == b[k].tobytes(), k
     assert a["obs/tactile_depth"].max() > 0.3  # the plug is pressed into both gels
     assert (a["obs/box_wrist"][:, :, 4] > 0).all()  # both sensors are in the wrist view throughout
+
+
+def test_a_relocalising_expert_corrects_its_far_estimate_during_the_approach():
+    """With a 6 mm error far away and an exact re-localisation 30 mm above the fit, the expert ends the transport
+    off the axis by its far error and the approach's recorded actions carry it back (what a policy can imitate);
+    the episode still succeeds. The exact preset's expert gets no estimate at all."""
+    from dataclasses import replace
+
+    from dtlib.sim.expert import fixture_offset
+    from dtlib.sim.rollout import expert_estimate
+
+    smoke = get_preset("smoke")
+    assert expert_estimate(smoke, 3) == {}
+    preset = replace(smoke, sim=replace(smoke.sim, expert_far_sigma_mm=6.0, expert_near_sigma_mm=0.0,
+                                        expert_search=True))
+    seed = 5
+    far = fixture_offset(seed, 6.0)
+    est = expert_estimate(preset, seed)
+    assert np.allclose(est["fixture_offset"], far) and not est["approach_offset"].any() and est["search"]
+    arrays, meta = run_expert_episode("peg_in_hole", seed, preset)
+    assert meta["success"], meta["failure_reason"]
+    pose = arrays["privileged/object_pose"].astype(float)
+    rel = pose[:, 0, :3] - pose[:, 1, :3]  # held − fixture, m
+    arrive = int(np.flatnonzero(rel[:, 2] < 0.0305)[0])  # the transport's end: 30 mm above the fit
+    assert np.linalg.norm(rel[arrive, :2] - far) < 0.0015 < np.linalg.norm(far)
+    assert np.linalg.norm(rel[-1, :2]) < 0.001  # inserted on the true axis
+    assert meta["expert_far_sigma_mm"] == 6.0 and meta["expert_search"] is True
+    _, exact = run_expert_episode("peg_in_hole", seed, smoke, render=False)
+    assert exact["expert_far_sigma_mm"] == 0.0
+    with pytest.raises(ValueError, match="sigma_mm must be a finite number"):
+        fixture_offset(0, -1.0)

@@ -58,3 +58,55 @@ def test_approach_frames_pick_the_heights_and_the_relative_position(tmp_path):
         approach_frames([tmp_path / "e.h5"], "top")
     with pytest.raises(ValueError, match="no frame of 1 episodes"):
         approach_frames([tmp_path / "e.h5"], "tpv", height_mm=(200.0, 300.0))
+
+
+class _Centroid:
+    """A stand-in trunk whose one 'token' is the bright blob's centroid: features that locate the fit linearly."""
+
+    def features(self, images):
+        import torch
+
+        x = np.asarray(images, np.float64).mean(-1)
+        rows, cols = np.indices(x.shape[1:])
+        w = x.reshape(len(x), -1) + 1e-9
+        f = np.stack([(w * rows.ravel()).sum(1) / w.sum(1), (w * cols.ravel()).sum(1) / w.sum(1)], 1)
+        return torch.from_numpy(f[:, None, :].astype(np.float32))
+
+
+class _Blind:
+    def features(self, images):
+        import torch
+
+        return torch.zeros(len(images), 1, 2)
+
+
+def test_feature_probe_reads_what_the_features_locate(tmp_path):
+    from dtlib.eval.perception_probe import feature_probe
+
+    rng = np.random.default_rng(0)
+    files = []
+    (tmp_path / "peg_in_hole").mkdir()
+    for e in range(12):
+        arrays, attrs = fake_episode(T=20, seed=e)
+        off = rng.uniform(-0.004, 0.004, 2)
+        z = np.linspace(0.08, 0.0, 20)
+        arrays["privileged/object_pose"][:, 0, :3] = np.c_[np.full(20, 0.5 - off[0]), np.full(20, -off[1]), 0.1 + z]
+        arrays["privileged/object_pose"][:, 1, :3] = [0.5, 0.0, 0.1]
+        for cam in ("wrist", "tpv"):
+            img = np.zeros_like(arrays[f"obs/{cam}_rgb"])
+            H, W = img.shape[1:3]
+            r, c = int(H / 2 + off[1] * 500), int(W / 2 + off[0] * 800)
+            img[:, r - 1:r + 2, c - 1:c + 2] = 255
+            arrays[f"obs/{cam}_rgb"] = img
+        files.append(tmp_path / "peg_in_hole" / f"e{e}.h5")
+        write_episode(files[-1], arrays, attrs)
+    table = feature_probe(files[:9], files[9:], {"sees": {"wrist": _Centroid(), "tpv": _Centroid()},
+                                                  "blind": {"wrist": _Blind(), "tpv": _Blind()}},
+                          tasks=["peg_in_hole"], stride=1)
+    rms = table.set_index(["encoder", "camera"])["rms_mm"]
+    base = float(table["baseline_rms_mm"].iloc[0])
+    assert base > 1.0
+    assert rms["sees"].max() < 0.5 * base  # pixel rounding of the blob limits it, not the probe
+    assert rms["blind"].min() > 0.8 * base
+    with pytest.raises(ValueError, match="training and held-out episodes of 'usb_insert'"):
+        feature_probe(files[:9], files[9:], {"b": {"wrist": _Blind(), "tpv": _Blind()}}, tasks=["usb_insert"])

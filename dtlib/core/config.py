@@ -37,6 +37,9 @@ class SimConfig:
     workers: int = 2  # parallel generator processes
     dart_sigma_mm: float = 0.0  # σ (mm, base x and y) of the DART perturbation of the executed command; 0 = off
     dart_tau_s: float = 0.5  # correlation time (s) of that perturbation (an Ornstein–Uhlenbeck process)
+    expert_far_sigma_mm: float = 0.0  # σ (mm per axis) of the expert's fixture estimate until the approach; 0 = exact
+    expert_near_sigma_mm: float = 0.0  # σ (mm per axis) after it re-localises the fit 30 mm above it; 0 = exact
+    expert_search: bool = False  # the expert inserts by contact search around its estimate (`Expert(search=True)`)
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,12 @@ Every failed trial gets one cause from `FAILURES`, checked in this order:
 |---|---|
 | `non_finite_action` | the policy returned NaN/inf or a wrong shape; the trial stops at once |
 | `unreachable` | IK could not reach the commanded flange pose (2 mm / 2° after a long retry) |
-| `dropped` | the held object left the hand (> `DROP_M` from where it was grasped) |
+| `released` | the gripper ended open (wider than the grasp by `RELEASE_M`) with the object left away from the fit |
+| `dropped` | the held object left the closed hand (> `DROP_M` from where it was grasped) |
 | `tool_fell` | stabilization: the pen tilted past twice its bound at the end |
 | `jammed` | the held object pressed on the fixture with more than `JAM_FORCE_N` in the final window |
-| `misaligned` | the object ended near the fixture (within `NEAR_M`) but failed the test: off-axis or tilted |
+| `misaligned` | the object ended near the fixture (within `NEAR_M`) but failed the test: off-axis or tilted, held or
+  let go there |
 | `timeout` | none of the above: the policy ran out of steps before completing the task |
 """
 
@@ -37,8 +39,9 @@ from dtlib.sim.observer import EpisodeContext, Observer
 from dtlib.sim.rollout import get_backend
 from dtlib.sim.tasks import check_task, inv, sample_episode, step_ok, success_window, tilt_of
 
-FAILURES = ("non_finite_action", "unreachable", "dropped", "tool_fell", "jammed", "misaligned", "timeout")
+FAILURES = ("non_finite_action", "unreachable", "released", "dropped", "tool_fell", "jammed", "misaligned", "timeout")
 DROP_M = 0.02  # m the held object may move in the hand before it counts as dropped
+RELEASE_M = 0.004  # m the final opening may exceed the grasp's width before the gripper counts as opened
 JAM_FORCE_N = 30.0  # N of object–fixture normal force that counts as jamming
 NEAR_M = 0.01  # m from the fixture within which a failed insertion counts as misaligned rather than a timeout
 
@@ -61,10 +64,14 @@ class Trial:
 
 
 def failure_cause(task: str, oks: list[bool], in_hand_drift: float, tilt_end: float, tilt_bound: float,
-                  support_end: float, distance_end: float) -> str:
-    """The cause of a failed trial from its final state (the table of the module docstring)."""
+                  support_end: float, distance_end: float, opened: bool = False) -> str:
+    """The cause of a failed trial from its final state (the table of the module docstring). `opened`: the
+    gripper ended open, so an object away from the hand was let go rather than lost from a closed grasp."""
     if in_hand_drift > DROP_M:
-        return "dropped"
+        if not opened:
+            return "dropped"
+        if distance_end >= NEAR_M:
+            return "released"
     if task == "tool_stabilization" and tilt_end > 2 * tilt_bound:
         return "tool_fell"
     if support_end > JAM_FORCE_N:
@@ -146,8 +153,9 @@ class _Episode:
             drift = float(np.linalg.norm((inv(T_flange) @ T_held)[:3, 3] - self.T_grasp[:3, 3]))
             window = self.supports[-10:] or [0.0]
             distance = float(np.linalg.norm(T_held[:3, 3] - T_fix[:3, 3]))
+            opened = backend.gripper_opening() > self.spec.variant.grip_width + RELEASE_M
             failure = failure_cause(task, self.oks, drift, tilt_of(T_fix), self.spec.variant.insert_depth,
-                                    float(np.median(window)), distance)
+                                    float(np.median(window)), distance, opened)
         trial = Trial(engine=self.engine, task=task, seed=self.seed, policy=self.policy.name, success=bool(success),
                       steps=len(self.oks), failure=failure, wall_s=round(time.perf_counter() - self.t0, 3))
         return trial, ({k: np.stack(v) for k, v in self.frames.items() if v} if self.record else None)

@@ -17,9 +17,10 @@ Tool stabilisation has no fit to localise (its tolerance is a tilt under pushes)
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -174,6 +175,42 @@ def perception_probe(folder: str | Path, tasks: Sequence[str] = INSERTION_TASKS,
             rows.append({"task": task, "camera": camera, "image_hw": "x".join(map(str, cfg.image_hw or
                                                                                     frames.images.shape[1:3])),
                          **res, "clearance_mm": clearance})
+    return pd.DataFrame(rows)
+
+
+FEATURE_ALPHAS = (1e-1, 1.0, 10.0, 1e2, 1e3, 1e4, 1e5)  # ridge α grid for the flattened trunk features (~5000-d)
+
+
+def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | Path], encoders: Mapping[str, Any],
+                  tasks: Sequence[str] = INSERTION_TASKS, stride: int = 2) -> pd.DataFrame:
+    """What a frozen RGB trunk's features say about the fit at approach: a ridge (α by grouped CV over training
+    episodes) from one camera's flattened features (`RGBEncoder.features`, the token cache's input) to the fit's
+    offset from the tip (`approach_frames`), scored on the held-out episodes `test_files`.
+
+    `encoders`: name → {camera: RGBEncoder}. One row per (task, camera, encoder) with the held-out RMS (mm, over
+    x and y) and the predict-the-training-mean baseline. Unlike `fit_probe`'s CNN this trains nothing in the trunk:
+    it bounds what the policy's per-token projection can read from the cached features."""
+    from dtlib.eval.metrics import ridge_probe
+
+    rows = []
+    for task in tasks:
+        tr = [f for f in train_files if Path(f).parent.name == task]
+        te = [f for f in test_files if Path(f).parent.name == task]
+        if not tr or not te:
+            raise ValueError(f"feature_probe needs training and held-out episodes of {task!r}, got {len(tr)} and "
+                             f"{len(te)}")
+        for camera in CAMERAS:
+            a, b = approach_frames(tr, camera, stride=stride), approach_frames(te, camera, stride=stride)
+            base = float(np.sqrt(((b.target_mm - a.target_mm.mean(0)) ** 2).sum(1).mean()))
+            for name, by_camera in encoders.items():
+                enc = by_camera[camera]
+                with torch.no_grad():
+                    xa, xb = (np.concatenate([enc.features(f.images[i:i + 256]).flatten(1).numpy()
+                                              for i in range(0, len(f.images), 256)]) for f in (a, b))
+                res = ridge_probe(xa, a.target_mm, a.episode, xb, b.target_mm, alphas=FEATURE_ALPHAS)
+                rms = float(np.sqrt(((res["pred"] - b.target_mm) ** 2).sum(1).mean()))
+                rows.append({"task": task, "camera": camera, "encoder": name, "rms_mm": rms, "baseline_rms_mm": base,
+                             "alpha": res["alpha"], "n_train": len(a.target_mm), "n_test": len(b.target_mm)})
     return pd.DataFrame(rows)
 
 

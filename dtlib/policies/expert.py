@@ -22,7 +22,7 @@ import numpy as np
 from dtlib.core.io import atomic_folder
 from dtlib.policies.base import Policy, PolicyConfig
 from dtlib.policies.registry import read_policy_json, write_policy_json
-from dtlib.sim.expert import Expert, action_from
+from dtlib.sim.expert import Expert, action_from, fixture_offset
 from dtlib.sim.observer import EpisodeContext
 
 
@@ -38,12 +38,6 @@ class ExpertConfig(PolicyConfig):
         super().__post_init__()
         if not (self.fixture_sigma_mm >= 0.0 and np.isfinite(self.fixture_sigma_mm)):
             raise ValueError(f"fixture_sigma_mm must be a finite number >= 0, got {self.fixture_sigma_mm!r}")
-
-
-def fixture_offset(seed: int, sigma_mm: float) -> np.ndarray:
-    """The per-episode error (m, base x and y) of the expert's fixture estimate: N(0, σ²) per axis, drawn from
-    the episode seed alone (the same seed gives the same error in either engine)."""
-    return np.random.default_rng([int(seed), 7]).normal(0.0, sigma_mm / 1000.0, 2)
 
 
 class ExpertPolicy(Policy):

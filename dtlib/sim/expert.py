@@ -111,19 +111,37 @@ def fixture_top_margin(variant: TaskVariant) -> float:
     return max(tops)
 
 
+def fixture_offset(seed: int, sigma_mm: float, salt: int = 7) -> np.ndarray:
+    """A per-episode error (m, base x and y) of the expert's fixture estimate: N(0, σ²) per axis, drawn from the
+    episode seed and `salt` alone (the same seed gives the same error in either engine)."""
+    if not (math.isfinite(sigma_mm) and sigma_mm >= 0):
+        raise ValueError(f"sigma_mm must be a finite number >= 0, got {sigma_mm!r}")
+    return np.random.default_rng([int(seed), int(salt)]).normal(0.0, sigma_mm / 1000.0, 2)
+
+
+APPROACH_SALT = 8  # salt of the re-localised (near) estimate's error, independent of the far one (salt 7)
+
+
 class Expert:
     """Privileged scripted expert for one episode (see module docstring)."""
 
     def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
                  in_hand_aware: bool = True, fixture_offset: tuple[float, float] = (0.0, 0.0),
-                 search: bool = False):
+                 search: bool = False, approach_offset: tuple[float, float] | None = None):
         """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
         offset): what a policy without touch would do if it only knew where the object should be.
         `fixture_offset` (m, base x and y) is the error of the expert's estimate of the fixture's position
-        (0: the true pose); insertion plans and servos act on the estimate (`fixture_pose`)."""
+        (0: the true pose); insertion plans and servos act on the estimate (`fixture_pose`).
+        `approach_offset` (m): the estimate's error after re-localising the fit at the start of the approach,
+        30 mm above it (a close view of the hole next to the object: a wrist camera's error rather than a far
+        view's); None keeps `fixture_offset` throughout."""
         self.fixture_offset = np.asarray(fixture_offset, dtype=float)
         if self.fixture_offset.shape != (2,) or not np.isfinite(self.fixture_offset).all():
             raise ValueError(f"fixture_offset must be two finite numbers (m), got {fixture_offset!r}")
+        self.approach_offset = None if approach_offset is None else np.asarray(approach_offset, dtype=float)
+        if self.approach_offset is not None and (self.approach_offset.shape != (2,)
+                                                 or not np.isfinite(self.approach_offset).all()):
+            raise ValueError(f"approach_offset must be None or two finite numbers (m), got {approach_offset!r}")
         self.b, self.spec, self.v = backend, spec, spec.variant
         self.hz = control_hz
         self.in_hand_aware = in_hand_aware
@@ -213,6 +231,8 @@ class Expert:
         if via is not None:
             yield from self._segment(via, 0.5, "lift")
         yield from self._segment(goal, 1.0, "transport")
+        if self.approach_offset is not None:  # re-localise the fit from close by; the approach corrects to it
+            self.fixture_offset = self.approach_offset
         yield from self._segment(self.flange_for(self.obj_goal(0.003)), 0.5, "approach")
         # insertion: descend along the axis, servoing the object's true position onto the axis
         self.phase = "insert"

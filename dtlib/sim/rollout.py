@@ -36,7 +36,7 @@ from dtlib.core.config import Preset, get_preset
 from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
 from dtlib.sim.dart import DartNoise
-from dtlib.sim.expert import Expert, action_from, solve_ik
+from dtlib.sim.expert import APPROACH_SALT, Expert, action_from, fixture_offset, solve_ik
 from dtlib.sim.observer import Observer, tactile_rgb
 from dtlib.sim.tasks import check_task, in_hand_offset, inv, sample_episode, step_ok, success_window
 
@@ -69,6 +69,17 @@ def get_backend(engine: str, preset: Preset, slot: int = 0):
     return _BACKENDS[key]
 
 
+def expert_estimate(preset: Preset, seed: int) -> dict[str, Any]:
+    """The `Expert` arguments of the preset's fixture estimate (`SimConfig.expert_far_sigma_mm`,
+    `expert_near_sigma_mm`, `expert_search`): {} for the exact expert, else the episode's seeded errors."""
+    sim = preset.sim
+    if not (sim.expert_far_sigma_mm or sim.expert_near_sigma_mm or sim.expert_search):
+        return {}
+    return {"fixture_offset": fixture_offset(seed, sim.expert_far_sigma_mm),
+            "approach_offset": fixture_offset(seed, sim.expert_near_sigma_mm, APPROACH_SALT),
+            "search": bool(sim.expert_search)}
+
+
 def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str = "mujoco",
                        render: bool = True, in_hand_aware: bool = True,
                        keep_failed: bool = False) -> tuple[dict[str, np.ndarray] | None, dict[str, Any]]:
@@ -90,6 +101,8 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         "instruction": spec.variant.instruction, "preset": preset.name, "variant": spec.variant.name,
         "control_hz": float(preset.sim.control_hz), "physics_dt": float(backend.physics_dt),
         "failure_reason": "", "steps": 0, "dart_sigma_mm": float(preset.sim.dart_sigma_mm),
+        "expert_far_sigma_mm": float(preset.sim.expert_far_sigma_mm),
+        "expert_near_sigma_mm": float(preset.sim.expert_near_sigma_mm), "expert_search": bool(preset.sim.expert_search),
     }
     t0 = time.perf_counter()
     try:
@@ -100,7 +113,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     H, W = preset.sim.image_hw
     observer = Observer(backend, preset, tactile=False)  # tactile RGB: rendered at the end
     observer.reset(spec, seed)
-    expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware)
+    expert = Expert(backend, spec, preset.sim.control_hz, in_hand_aware=in_hand_aware, **expert_estimate(preset, seed))
     plan = expert.plan()
     dart = DartNoise(seed, preset.sim.dart_sigma_mm, preset.sim.dart_tau_s, preset.sim.control_hz)
     h, w = preset.sim.tactile_hw
