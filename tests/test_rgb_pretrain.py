@@ -93,8 +93,8 @@ def test_a_policy_on_pretrained_weights_stores_its_trunk(tmp_path):
     preset = replace(SMOKE, model=replace(SMOKE.model, rgb_weights=str(weights)))
     data = ensure_dataset(SMOKE, progress=False)
     run = train_policy("act", preset, data, tmp_path / "act", steps=1, world_model=tmp_path / "none",
-                       cache_root=tmp_path / "cache", progress=False, options=TrainerOptions(val_every=1, val_batches=1),
-                       threads=1)
+                       cache_root=tmp_path / "cache", progress=False,
+                       options=TrainerOptions(val_every=1, val_batches=1), threads=1)
     state = torch.load(run["stage1"]["last"] / "trainer.pt", weights_only=False)
     assert "rgb_weights_digest" in state["recipe"]
     weights.unlink()
@@ -104,4 +104,5 @@ def test_a_policy_on_pretrained_weights_stores_its_trunk(tmp_path):
     net.eval()
     with torch.no_grad():
         for cam in CAMERAS:
-            torch.testing.assert_close(policy.model.policy.rgb[f"{cam}_rgb"].features(images), net.encoder.features(images))
+            loaded = policy.model.policy.rgb[f"{cam}_rgb"]
+            torch.testing.assert_close(loaded.features(images), net.encoder.features(images))
