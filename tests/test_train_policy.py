@@ -404,3 +404,20 @@ def test_rgb_features_are_standardised_by_the_training_episodes(env, runs):
         enc.set_feature_stats(np.zeros(tuple(enc.feat_mean.shape)), np.zeros(tuple(enc.feat_std.shape)))
     with pytest.raises(ValueError, match="feature mean must be finite with shape"):
         enc.set_feature_stats(np.zeros((1, 1)), np.ones((1, 1)))
+
+
+def test_snapshots_are_loadable_policies_and_not_part_of_the_recipe(env):
+    """Every `snapshot_every` steps the stage writes a policy folder (what success-vs-steps evaluates); the last
+    one is the final weights; a finished run resumes unchanged under another snapshot interval."""
+    opts = replace(OPTIONS, val_every=4, snapshot_every=2)
+    run(env, "act", "act_snap", steps=4, options=opts)
+    snaps = sorted((env["root"] / "act_snap" / "stage1" / TP.SNAPSHOTS).iterdir())
+    assert [p.name for p in snaps] == ["step_000002", "step_000004"]
+    first, final = load_policy(snaps[0]), load_policy(snaps[1])
+    last = load_policy(env["root"] / "act_snap" / "stage1" / "last")
+    for k, v in last.weights().items():
+        assert torch.equal(final.weights()[k], v), k
+    assert any(not torch.equal(first.weights()[k], v) for k, v in last.weights().items())
+    run(env, "act", "act_snap", steps=4, options=replace(opts, snapshot_every=0))  # no recipe refusal
+    with pytest.raises(ValueError, match="snapshot_every must be"):
+        TrainerOptions(snapshot_every=-1)

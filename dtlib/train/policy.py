@@ -101,6 +101,7 @@ from dtlib.train.checkpoint import as_stored, changed_fields
 from dtlib.train.schedules import adamw, warmup_cosine
 
 TRAINER_STATE = "trainer.pt"
+SNAPSHOTS = "snapshots"  # <stage folder>/snapshots/step_<k>: policy folders every `TrainerOptions.snapshot_every`
 LOG = "log.csv"
 LOG_COLUMNS = ("step", "split", "lr", *TERMS, "grad_norm", "wall_s")
 ENCODER_PREFIXES = ("policy.rgb.", "policy.tactile.")  # trainable parts of E_ψ: lr_encoder
@@ -121,6 +122,7 @@ class TrainerOptions:
     val_fraction: float = 0.1  # episodes per task held out for validation (`split_indices`)
     val_every: int = 0  # steps between validations and `last` checkpoints; 0 = a tenth of the stage's steps
     val_batches: int = 8  # batches of `batch_size` held-out samples per validation (a fixed, seeded subset)
+    snapshot_every: int = 0  # steps between policy snapshots ``<stage>/snapshots/step_<k>`` (success vs steps); 0 = off
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.warmup_fraction < 1.0:
@@ -129,6 +131,8 @@ class TrainerOptions:
             raise ValueError(f"grad_clip must be a finite norm ≥ 0 (0: off), got {self.grad_clip}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if self.snapshot_every < 0:
+            raise ValueError(f"snapshot_every must be ≥ 0 (0: off), got {self.snapshot_every}")
         if self.val_every < 0 or self.val_batches < 1:
             raise ValueError(f"val_every must be ≥ 0 and val_batches ≥ 1, got {self.val_every}, {self.val_batches}")
 
@@ -213,7 +217,8 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                                else {}),
                             "model": _model_recipe(preset, variant),
                             **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
-                            "train": asdict(preset.train), "trainer": asdict(options),
+                            "train": asdict(preset.train),
+                            "trainer": {k: v for k, v in asdict(options).items() if k != "snapshot_every"},
                             "box_image_hw": list(preset.sim.image_hw),
                             **({"stage2_finetune": STAGE2_FINETUNE, "stage2_dream_proj": "zero"} if stage == 2
                                else {})}))
@@ -550,6 +555,10 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
             log.append(row)
             bar.update(1)
             bar.set_postfix({k: f"{row[k]:.3f}" for k in names})
+            if options.snapshot_every and step % options.snapshot_every == 0 and dist.rank == 0:
+                with atomic_folder(out / SNAPSHOTS / f"step_{step:06d}") as tmp:  # what closed loop can evaluate
+                    policy.provenance.update(step=step, best_val=best_val)
+                    policy.write_into(tmp)
             if step % val_every == 0 or step == steps:
                 if dist.rank == 0:
                     if len(val_idx):
