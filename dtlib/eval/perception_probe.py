@@ -187,10 +187,13 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
     episodes) from one camera's flattened features (`RGBEncoder.features`, the token cache's input) to the fit's
     offset from the tip (`approach_frames`), scored on the held-out episodes `test_files`.
 
-    `encoders`: name → {camera: RGBEncoder}. One row per (task, camera, encoder) with the held-out RMS (mm, over
-    x and y) and the predict-the-training-mean baseline. Unlike `fit_probe`'s CNN this trains nothing in the trunk:
-    it bounds what the policy's per-token projection can read from the cached features."""
+    `encoders`: name → {camera: RGBEncoder}. One row per (task, camera, encoder) with the held-out RMS and median
+    error (mm, over x and y) and the predict-the-training-mean baseline. The features are standardised per
+    (token, channel) by the training frames exactly as the policy's `RGBEncoder` does (`feature_stats`). Unlike
+    `fit_probe`'s CNN this trains nothing in the trunk: it says what a linear read-out of the cached features can
+    place."""
     from dtlib.eval.metrics import ridge_probe
+    from dtlib.models.encoders import feature_stats
 
     rows = []
     for task in tasks:
@@ -205,16 +208,48 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
             for name, by_camera in encoders.items():
                 enc = by_camera[camera]
                 with torch.no_grad():
-                    xa, xb = (np.concatenate([enc.features(f.images[i:i + 256]).flatten(1).numpy()
+                    fa, fb = (np.concatenate([enc.features(f.images[i:i + 256]).numpy()
                                               for i in range(0, len(f.images), 256)]) for f in (a, b))
+                mean, std = feature_stats([fa])  # as the policy standardises them (floored std: no blow-up of a
+                xa, xb = (((f - mean) / std).reshape(len(f), -1) for f in (fa, fb))  # feature constant in training)
                 res = ridge_probe(xa, a.target_mm, a.episode, xb, b.target_mm, alphas=FEATURE_ALPHAS)
-                rms = float(np.sqrt(((res["pred"] - b.target_mm) ** 2).sum(1).mean()))
-                rows.append({"task": task, "camera": camera, "encoder": name, "rms_mm": rms, "baseline_rms_mm": base,
+                err = np.sqrt(((res["pred"] - b.target_mm) ** 2).sum(1))
+                rows.append({"task": task, "camera": camera, "encoder": name,
+                             "rms_mm": float(np.sqrt((err ** 2).mean())), "median_mm": float(np.median(err)),
+                             "baseline_rms_mm": base,
                              "alpha": res["alpha"], "n_train": len(a.target_mm), "n_test": len(b.target_mm)})
     return pd.DataFrame(rows)
 
 
+def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "") -> pd.DataFrame:
+    """`feature_probe` on the MuJoCo episodes of `data` split as the policy trainer splits them (its validation
+    episodes held out), for the preset's seeded random trunks and, with `rgb_weights`, a trunk from that file."""
+    from dtlib.core.config import get_preset
+    from dtlib.data.clips import episode_files
+    from dtlib.data.dataset import EpisodeDataset
+    from dtlib.models.batch import CAMERAS as STREAMS
+    from dtlib.models.encoders import RGBEncoder
+    from dtlib.train.policy import TrainerOptions
+
+    cfg = get_preset(preset)
+    m, files = cfg.model, episode_files(Path(data))
+    split = {s: [f for f in EpisodeDataset(files, cfg, split=s, val_fraction=TrainerOptions().val_fraction,
+                                           images=False).files if Path(f).parent.parent.name == "mujoco"]
+             for s in ("train", "val")}
+    encoders = {"random": {s.removesuffix("_rgb"): RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=i)
+                           for i, s in enumerate(STREAMS)}}  # the policy's seeds (dtlib.models.act)
+    if rgb_weights:
+        encoders["in_domain"] = {c: RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, weights=rgb_weights) for c in CAMERAS}
+    return feature_probe(split["train"], split["val"], encoders)
+
+
 def _cmd(args: argparse.Namespace) -> int:
+    if args.features:
+        table = feature_probe_split(args.preset, args.data, args.rgb_weights)
+        print(table.to_string(index=False))
+        if args.out:
+            write_table_atomic(table, args.out)
+        return 0
     hw = tuple(int(x) for x in args.image_hw.split("x")) if args.image_hw else None
     cfg = ProbeConfig(epochs=args.epochs, image_hw=hw)
     table = perception_probe(args.data, args.task or INSERTION_TASKS, args.camera or CAMERAS, cfg, args.max_episodes)
@@ -233,4 +268,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=ProbeConfig.epochs)
     p.add_argument("--image-hw", default="", help="resize frames first, e.g. 36x64 (default: as stored)")
     p.add_argument("--out", default="", help="also write the table to this CSV")
+    p.add_argument("--features", action="store_true",
+                   help="probe the frozen trunks' features instead (ridge; --data: a manifest, split as the trainer)")
+    p.add_argument("--preset", default="cpu", help="preset of --features")
+    p.add_argument("--rgb-weights", default="", help="with --features: also a trunk from this weights file")
     p.set_defaults(func=_cmd)
