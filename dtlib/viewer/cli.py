@@ -47,7 +47,8 @@ def _run(args: argparse.Namespace) -> int:
 
     given = (args.episode, args.synthetic or None, args.policy)
     if sum(x is not None for x in given) > 1 or (args.task is None and all(x is None for x in given)):
-        raise SystemExit("give one of --episode FILE, --task T (with --seed S), --policy RUN --task T or --synthetic")
+        raise SystemExit("give exactly one of --episode FILE, --task T (with --seed S), --policy RUN --task T "
+                         "or --synthetic")
     try:
         tda = None
         if args.policy is not None:
