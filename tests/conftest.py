@@ -100,3 +100,18 @@ def one_thread():
     yield
     torch.set_num_threads(saved)
 
+
+
+@pytest.fixture(scope="session")
+def smoke_world_model(tmp_path_factory):
+    """The smoke dataset and a few-step world model pretrained on it, shared read-only by the policy tests:
+    ``(dataset folder, world-model run folder)``."""
+    from dtlib.core.config import get_preset
+    from dtlib.data.generate import ensure_dataset
+    from dtlib.train.world_model import pretrain_from_dataset
+
+    smoke = get_preset("smoke")
+    data = ensure_dataset(smoke, progress=False)
+    wm = tmp_path_factory.mktemp("smoke_wm") / "wm"
+    pretrain_from_dataset(smoke, data, wm, progress=False)
+    return data, wm

@@ -7,11 +7,9 @@ import numpy as np
 import pytest
 
 from dtlib.core.config import get_preset
-from dtlib.data.generate import ensure_dataset
 from dtlib.eval.trace import policy_episode
 from dtlib.policies import load_policy
 from dtlib.train.policy import TrainerOptions, train_policy
-from dtlib.train.world_model import pretrain_from_dataset
 from dtlib.viewer import TDAChunks, coloured_fraction, find_chromium, load_episode, screenshot, start_viewer
 from dtlib.viewer.cli import policy_source
 
@@ -21,12 +19,11 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory):
+def full_run(tmp_path_factory, smoke_world_model):
     """A few-step `full` run (Stage 1 with HSA, then Stage 2) on the smoke dataset."""
     root = tmp_path_factory.mktemp("trace")
-    data = ensure_dataset(SMOKE, progress=False)
-    pretrain_from_dataset(SMOKE, data, root / "wm", progress=False)
-    train_policy("full", SMOKE, data, root / "full", steps=3, world_model=root / "wm", cache_root=root / "cache",
+    data, wm = smoke_world_model
+    train_policy("full", SMOKE, data, root / "full", steps=3, world_model=wm, cache_root=root / "cache",
                  progress=False, options=TrainerOptions(val_every=3, val_batches=1), threads=1)
     return root / "full"
 

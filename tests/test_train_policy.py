@@ -18,7 +18,6 @@ from conftest import first_observation
 from dtlib.core.config import get_preset
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.data.episode import list_episodes, open_episode
-from dtlib.data.generate import ensure_dataset
 from dtlib.models.ensembling import offline_ensemble
 from dtlib.models.token_cache import TokenCache, cache_dir_for
 from dtlib.policies import Normalizer, load_policy, make_policy
@@ -26,7 +25,6 @@ from dtlib.policies.tda import VARIANTS, WORLD_MODEL, FullPolicy, TDAPolicy
 from dtlib.train import policy as TP
 from dtlib.train.policy import NonFiniteLossError, TrainerOptions, make_batch, train_policy
 from dtlib.train.schedules import warmup_cosine
-from dtlib.train.world_model import pretrain_from_dataset
 
 SMOKE = get_preset("smoke")
 OPTIONS = TrainerOptions(val_every=3, val_batches=2)  # one validation per 3-step stage, 8 held-out samples
@@ -37,12 +35,11 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
+def env(tmp_path_factory, smoke_world_model):
     """The smoke dataset, a few-step world model and a token-cache root."""
     root = tmp_path_factory.mktemp("policy")
-    data = ensure_dataset(SMOKE, progress=False)
-    pretrain_from_dataset(SMOKE, data, root / "wm", progress=False)
-    return {"root": root, "data": data, "wm": root / "wm", "cache": root / "cache"}
+    data, wm = smoke_world_model
+    return {"root": root, "data": data, "wm": wm, "cache": root / "cache"}
 
 
 def run(env, variant, out, **kw):

@@ -107,7 +107,7 @@ class _Episode:
 
     def observe(self) -> dict[str, Any]:
         """What the policy sees at this step (and the state the step's test reads)."""
-        obs, _ = self.observer.observe()
+        obs, self.raw = self.observer.observe()  # raw: the twin's measurements behind obs (contact force, ...)
         if self.record and self.render:
             for key in self.frames:
                 self.frames[key].append(obs[key])

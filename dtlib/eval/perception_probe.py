@@ -226,16 +226,15 @@ def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "") ->
     episodes held out), for the preset's seeded random trunks and, with `rgb_weights`, a trunk from that file."""
     from dtlib.core.config import get_preset
     from dtlib.data.clips import episode_files
-    from dtlib.data.dataset import EpisodeDataset
     from dtlib.models.batch import CAMERAS as STREAMS
     from dtlib.models.encoders import RGBEncoder
-    from dtlib.train.policy import TrainerOptions
+    from dtlib.train.policy import trainer_split
+    from dtlib.train.rgb_pretrain import engine_of
 
     cfg = get_preset(preset)
-    m, files = cfg.model, episode_files(Path(data))
-    split = {s: [f for f in EpisodeDataset(files, cfg, split=s, val_fraction=TrainerOptions().val_fraction,
-                                           images=False).files if Path(f).parent.parent.name == "mujoco"]
-             for s in ("train", "val")}
+    m = cfg.model
+    split = {s: [f for f in part if engine_of(f) == "mujoco"]
+             for s, part in trainer_split(episode_files(Path(data)), cfg).items()}
     encoders = {"random": {s.removesuffix("_rgb"): RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=i)
                            for i, s in enumerate(STREAMS)}}  # the policy's seeds (dtlib.models.act)
     if rgb_weights:

@@ -7,8 +7,9 @@ same observer, IK, physics, success test and failure taxonomy) and records what 
 (for drawing the scene), so the viewer reads it like a dataset episode (`dtlib.viewer.app.load_episode`). For
 `TDAPolicy` variants it also records, at every control step and from that step's observation, the chunk of the
 THINK pass (H_null: ``model.act(dream=False)``) and of the ACT pass after the dream (``dream=True``): draft and
-final of §3.2. Variants that do not dream record their one chunk as both. These are extra model passes for the
-viewer; the policy acts on its own queries, as in evaluation.
+final of §3.2. Variants that do not dream record their one chunk as both; the baselines (Diffusion Policy, the
+flow head) have neither pass and record none. These are extra model passes for the viewer; the policy acts on
+its own queries, as in evaluation.
 
     python -m dtlib view --policy data/cpu/policies/full --task peg_in_hole --seed 100000
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
 
 from dtlib.core.config import Preset
 from dtlib.core.se3 import pose7
@@ -31,41 +31,26 @@ OBS_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/tactile_dept
             "obs/joint_pos", "obs/ee_pose", "obs/gripper", "obs/sensor_pose", "obs/box_wrist", "obs/box_tpv")
 
 
-class _Traced(_Episode):
-    """`_Episode` that also keeps the raw contact force of each observation."""
-
-    def observe(self) -> dict[str, Any]:
-        obs, raw = self.observer.observe()
-        self._raw = raw
-        self._T_held, self._T_fix = self.backend.object_pose(self.held), self.backend.object_pose(self.fixture)
-        self._support = self.backend.support_force()
-        return obs
-
-
 def tda_chunks(policy: Any, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """(draft, final) chunks (H, 7), dataset units, of a `TDAPolicy` for one observation (module docstring)."""
     batch = policy.observation_batch(obs)
-    policy.model.eval()
-    with torch.no_grad():
-        draft = policy.model.act(batch, dream=False)
-        final = policy.model.act(batch, dream=True) if policy.dreams else draft
-    unit = lambda c: np.asarray(policy.normalizer.action(c.double().cpu().numpy()), np.float64)[0]  # noqa: E731
-    return unit(draft), unit(final)
+    draft = policy.chunks_of_batch(batch, dream=False)[0]
+    return draft, (policy.chunks_of_batch(batch)[0] if policy.dreams else draft)
 
 
 def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco"
                    ) -> tuple[dict[str, np.ndarray], dict[str, Any], tuple[np.ndarray, np.ndarray] | None]:
-    """Roll `policy` out for one seed; returns (arrays, attrs) in the episode contract and, for a `TDAPolicy`, the
-    draft and final chunks of every step, each (T, H, 7) (else None; `dtlib.viewer.TDAChunks` takes them). attrs
-    carry the trial's success and failure cause."""
-    from dtlib.policies.tda import TDAPolicy
+    """Roll `policy` out for one seed; returns (arrays, attrs) in the episode contract and, for a `TDAPolicy`
+    that is not a baseline, the draft and final chunks of every step, each (T, H, 7) (else None;
+    `dtlib.viewer.TDAChunks` takes them). attrs carry the trial's success and failure cause."""
+    from dtlib.policies.tda import BASELINES, TDAPolicy
 
     preset = _checked(policy, task, preset)
-    ep = _Traced(policy, task, seed, preset, engine, get_backend(engine, preset), record=False, render=True)
+    ep = _Episode(policy, task, seed, preset, engine, get_backend(engine, preset), record=False, render=True)
     rec: dict[str, list[np.ndarray]] = {k: [] for k in (*OBS_KEYS, "action", "privileged/object_pose",
                                                        "privileged/in_hand_offset", "privileged/contact_force")}
     drafts, finals = [], []
-    traced = isinstance(policy, TDAPolicy)
+    traced = isinstance(policy, TDAPolicy) and policy.name not in BASELINES  # the baselines do not think or dream
     while not ep.done:
         obs = ep.observe()
         if traced:
@@ -84,7 +69,7 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
             rec["privileged/object_pose"].append(np.stack([pose7(ep._T_held), pose7(ep._T_fix)]))
             T_flange = ep.backend.flange_pose()
             rec["privileged/in_hand_offset"].append(in_hand_offset(ep.spec.variant, inv(T_flange) @ ep._T_held))
-            rec["privileged/contact_force"].append(np.asarray(ep._raw["contact_force"]))
+            rec["privileged/contact_force"].append(np.asarray(ep.raw["contact_force"]))
         elif traced:
             drafts.pop()
             finals.pop()

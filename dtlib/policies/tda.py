@@ -404,12 +404,13 @@ class TDAPolicy(Policy):
         """B observer dicts → one batch, each row exactly as `observation_batch` builds it."""
         return concat_batches([self.observation_batch(o) for o in observations])
 
-    def chunks_of_batch(self, batch: Mapping[str, Any]) -> np.ndarray:
+    def chunks_of_batch(self, batch: Mapping[str, Any], dream: bool | None = None) -> np.ndarray:
         """The action chunks (B, H, 7) in dataset units of a batch: eval mode, no gradient, CVAE latent 0,
-        Think–Dream–Act for the variants that dream, one pass with H_null otherwise."""
+        Think–Dream–Act for the variants that dream, one pass with H_null otherwise (`dream=False`: the THINK
+        pass alone, the draft, whatever the variant)."""
         self.model.eval()
         with torch.no_grad():
-            chunks = self.model.act(batch, dream=self.dreams)
+            chunks = self.model.act(batch, dream=self.dreams if dream is None else dream)
         return np.asarray(self.normalizer.action(chunks.double().cpu().numpy()), np.float64)
 
     def predict_chunks(self, observations: Sequence[Mapping[str, Any]]) -> np.ndarray:

@@ -138,6 +138,14 @@ class TrainerOptions:
 
 
 # ---------------------------------------------------------------------------------------------- inputs
+def trainer_split(files: Sequence[Path], preset: Preset, val_fraction: float = TrainerOptions.val_fraction
+                  ) -> dict[str, list[Path]]:
+    """The trainer's ``train`` / ``val`` episode files of `files` (`EpisodeDataset`'s split, as `train_policy`
+    draws it), for work that must hold out exactly the policies' validation episodes."""
+    return {s: [Path(f) for f in EpisodeDataset(files, preset, split=s, val_fraction=val_fraction,
+                                                images=False).files] for s in ("train", "val")}
+
+
 def data_digest(files: Sequence[str | os.PathLike]) -> str:
     """SHA-256 over the sorted episode files (engine/task/name) and their sizes: which episodes a run saw."""
     h = hashlib.sha256()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -39,6 +38,7 @@ from dtlib.core.config import PRESET_NAMES, ModelConfig, Preset, get_preset
 from dtlib.core.io import write_json_atomic
 from dtlib.data.episode import open_episode
 from dtlib.models.encoders import RGBEncoder, torch_threads
+from dtlib.train.schedules import warmup_cosine
 
 CAMERAS = ("tpv", "wrist")
 WEIGHTS_FILE = "resnet18.pt"
@@ -53,7 +53,7 @@ class RGBPretrainConfig:
 
     steps: int = 1500  # optimiser steps
     batch_size: int = 64  # frames per step (each with both cameras)
-    lr: float = 1e-3  # AdamW peak learning rate (cosine to 10 %)
+    lr: float = 1e-3  # AdamW peak learning rate (cosine to 10 %, `warmup_cosine` without warm-up)
     weight_decay: float = 1e-4  # AdamW weight decay
     stride: int = 3  # keep every stride-th control step of an episode
     engines: tuple[str, ...] = ("mujoco",)  # engines whose training episodes supply labels (module docstring)
@@ -158,17 +158,14 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
     from tqdm.auto import tqdm
 
     from dtlib.data.clips import episode_files
-    from dtlib.data.dataset import EpisodeDataset
-    from dtlib.train.policy import TrainerOptions, data_digest
+    from dtlib.train.policy import data_digest, trainer_split
 
     preset = get_preset(preset) if isinstance(preset, str) else preset
     cfg = cfg or RGBPretrainConfig()
     out = Path(out)
     files = episode_files(Path(data))
-    opts = TrainerOptions()
-    train_files = EpisodeDataset(files, preset, split="train", val_fraction=opts.val_fraction, images=False).files
-    val_files = EpisodeDataset(files, preset, split="val", val_fraction=opts.val_fraction, images=False).files
-    train_files = [Path(f) for f in train_files if engine_of(Path(f)) in cfg.engines]
+    split = trainer_split(files, preset)
+    train_files = [f for f in split["train"] if engine_of(f) in cfg.engines]
     if not train_files:
         raise ValueError(f"no training episode of {data} comes from the engines {cfg.engines}")
     key = {"config": asdict(cfg), "data": data_digest(files), "rgb_image_hw": list(preset.model.rgb_image_hw),
@@ -188,8 +185,7 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
     with torch_threads(threads):
         net = TrunkRegressor(preset.model, seed=cfg.seed)
         opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 1.0, 0, cfg.steps))
         net.train()
         bar = tqdm(range(cfg.steps), desc="pretrain-rgb", disable=not progress)
         for step in bar:
@@ -207,7 +203,7 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
         train_s = time.perf_counter() - t0
         scores = {}
         for engine in ("mujoco", "pybullet"):
-            held = [Path(f) for f in val_files if engine_of(Path(f)) == engine]
+            held = [f for f in split["val"] if engine_of(f) == engine]
             if held:
                 scores[engine] = _score(net, load_frames(held, cfg.stride), mu, sd)
     out.mkdir(parents=True, exist_ok=True)

@@ -29,13 +29,12 @@ def policy_source(run: str, task: str | None, seed: int | None, engine: str):
     from dtlib.eval.offline import final_checkpoint
     from dtlib.eval.trace import policy_episode
     from dtlib.policies import load_policy
+    from dtlib.viewer.chunks import TDAChunks
 
     if task is None:
         raise ValueError("--policy needs --task T (and optionally --seed S)")
     policy = load_policy(final_checkpoint(run), inference="chunk")
     seed = eval_seeds(0, task, 1)[0] if seed is None else seed
-    from dtlib.viewer.chunks import TDAChunks
-
     arrays, attrs, chunks = policy_episode(policy, task, seed, policy.config.preset, engine)
     print(f"dtlib view: {attrs['policy']} on {task} seed {seed} ({engine}): "
           f"{'success' if attrs['success'] else 'failed: ' + attrs['failure']}", flush=True)
