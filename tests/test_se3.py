@@ -221,9 +221,12 @@ def test_pose_error_matches_mujoco(a, b):
     err = se3.pose_error(Ta, Tb)
     np.testing.assert_allclose(err[:3], a[1] - b[1], atol=1e-12)
     q_err = mj_mul(a[0], mj_conj(b[0]))  # R* Rᵀ: the error rotation in the base frame
-    if abs(q_err[0]) > 1e-3:  # away from a half turn, where ±axis are both right
+    near_half_turn = abs(q_err[0]) <= 1e-3  # within ~2e-3 rad of π, where ±axis are both right
+    if not near_half_turn:
         np.testing.assert_allclose(err[3:], mj_quat2vel(q_err), atol=1e-8)
-    np.testing.assert_allclose(se3.exp_rot(err[3:]) @ Tb[:3, :3], Ta[:3, :3], atol=1e-6)
+    # `rotvec`'s documented accuracy: ~1e-9 rad up to 1e-3 short of π, up to ~6e-4 rad within 1e-5 of it
+    # (hypothesis found a 1.2e-5 residual there in CI); the expert's rotations never come near a half turn
+    np.testing.assert_allclose(se3.exp_rot(err[3:]) @ Tb[:3, :3], Ta[:3, :3], atol=1e-3 if near_half_turn else 1e-6)
 
 
 @settings(max_examples=60, deadline=None)
