@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "dtlib.eval.expert_study",
     "dtlib.eval.evaluate",
     "dtlib.eval.ablations",
+    "dtlib.eval.steps",
     "dtlib.eval.readme",
 ]
 

@@ -1,4 +1,5 @@
-"""Figures of the ablation grids (§4.3; `dtlib.eval.ablations`): bars for design choices, lines for data size."""
+"""Figures of the ablation grids (§4.3; `dtlib.eval.ablations`): bars for design choices, lines for data size and
+for success against training steps (`dtlib.eval.steps`)."""
 
 from __future__ import annotations
 
@@ -39,5 +40,24 @@ def plot_data_curve(table: pd.DataFrame, title: str = "success vs demonstrations
         ax.fill_between(x, g.lo * 100, g.hi * 100, color=f"C{i}", alpha=0.2)
     ax.set(xlabel="% of the demonstrations per task", ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_success_vs_steps(tables: dict[str, pd.DataFrame], title: str = "success vs training steps"):
+    """Pooled success of each run's snapshots (`dtlib.eval.steps.success_vs_steps` tables, keyed by the run's
+    label) against the training step, with the Wilson band, and the validation loss on a second axis."""
+    if not tables:
+        raise ValueError("tables must map a run label to a non-empty dtlib.eval.steps.success_vs_steps table")
+    fig, ax = plt.subplots(figsize=(5.2, 3.2))
+    loss_ax = ax.twinx()
+    for i, (label, table) in enumerate(tables.items()):
+        g = _average(table).sort_values("step")
+        ax.plot(g.step, g.rate * 100, "o-", color=f"C{i}", label=f"{label} (n={int(g.trials.iloc[0])} per step)")
+        ax.fill_between(g.step, g.lo * 100, g.hi * 100, color=f"C{i}", alpha=0.2)
+        loss_ax.plot(g.step, g.val_loss, "--", color=f"C{i}", alpha=0.6)
+    ax.set(xlabel="training step", ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
+    loss_ax.set_ylabel("held-out loss (dashed)")
+    ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return fig
