@@ -61,8 +61,8 @@ def _val_loss(run: Path, stage: int) -> dict[int, float]:
 
 def success_vs_steps(run: str | os.PathLike, engine: str = "mujoco", tasks: Sequence[str] | str = "all",
                      trials: int = 10, out: str | os.PathLike | None = None, stage: int = 1,
-                     preset: Preset | str = "cpu", seed: int = 0, inference: str = "chunk", envs: int = 4, workers: int = 1,
-                     progress: bool = False) -> pd.DataFrame:
+                     preset: Preset | str = "cpu", seed: int = 0, inference: str = "chunk", envs: int = 4,
+                     workers: int = 1, progress: bool = False) -> pd.DataFrame:
     """Evaluate every snapshot of `run`'s `stage` (resuming what is done) and return one row per (step, task) and
     per step ``average`` (pooled): successes, trials, rate, Wilson 95 % lo / hi, and the validation loss logged at
     that step (NaN when none was). Results go to ``out/step_<n>.csv`` (default ``RUN/steps``)."""
