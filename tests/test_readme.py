@@ -30,3 +30,20 @@ def test_a_changed_csv_makes_its_block_stale_and_render_fixes_it(tmp_path):
     assert new.startswith("intro\n") and new.endswith("<!-- /csv:paired -->\nend\n")
     with pytest.raises(ValueError, match="README block must be one of"):
         R.block("nope", tmp_path)
+
+
+def test_probe_and_forecast_blocks_bold_only_what_their_rule_says(tmp_path):
+    pd.DataFrame({"target": ["slip_direction", "in_hand_offset", "slip_direction"],
+                  "probe": ["ridge", "ridge", "attentive"],
+                  "pretrained": [0.8, 0.6, 0.9], "random": [0.7, 0.61, 0.1], "gain_lo": [0.01, -0.02, 0.5],
+                  "gain_hi": [0.2, 0.01, 0.9]}).to_csv(tmp_path / "05_probe_gains.csv", index=False)
+    lines = R.block("probes", tmp_path).splitlines()
+    assert lines[2] == "| tactile: slip direction | **0.800** | 0.700 | +0.010 … +0.200 |  |"  # interval clears 0
+    assert lines[3] == "| tactile: in-hand offset (both gels touching) | 0.600 | 0.610 | -0.020 … +0.010 |  |"
+    assert len(lines) == 4  # the attentive probe's row is not the ridge table's
+    rows = [(1, 2, "pretraining", "tactile", 10.0, 12.0), (1, 2, "frozen", "tactile", 11.0, 12.0),
+            (1, 2, "pretraining", "rgb", 3.0, 2.0), (1, 2, "frozen", "rgb", 2.5, 2.0)]
+    pd.DataFrame(rows, columns=["horizon", "horizon_steps", "predictor", "modality", "pred_error", "copy_error"]
+                 ).to_csv(tmp_path / "05_forecast.csv", index=False)
+    line = R.block("forecast", tmp_path).splitlines()[2]
+    assert line == "| 1 (2) | **10.0** / 11.0 / 12.0 | 3.00 / 2.50 / 2.00 |"  # RGB: neither beats copying

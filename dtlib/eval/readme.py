@@ -91,9 +91,62 @@ def _ablations(path: Path) -> str:
     return markdown(out)
 
 
+PROBE_ROWS = (("contact_position", "tactile: contact position"), ("indentation_depth", "tactile: indentation depth"),
+              ("slip_direction", "tactile: slip direction"),
+              ("in_hand_offset", "tactile: in-hand offset (both gels touching)"),
+              ("object_position", "RGB: object position"), ("gripper_pose", "RGB: gripper pose"))
+
+
+def _probes(path: Path) -> str:
+    """Ridge probes (R²) of notebook 05: pretrained (bold where the gain interval clears 0), random init, the
+    episode-bootstrap gain interval, and the pixels baseline from ``05_probes_pixels.csv`` beside it."""
+    df = pd.read_csv(path)
+    df = df[df.probe == "ridge"].set_index("target")
+    pixels_path = path.with_name("05_probes_pixels.csv")
+    pixels = {}
+    if pixels_path.is_file():
+        px = pd.read_csv(pixels_path)
+        pixels = dict(zip(px[px.metric == "r2"].target, px[px.metric == "r2"].value, strict=True))
+    rows = []
+    for key, label in PROBE_ROWS:
+        if key not in df.index:
+            continue
+        r = df.loc[key]
+        pre = _fmt(r.pretrained, 3)
+        rows.append({"target": label, "pretrained": f"**{pre}**" if r.gain_lo > 0 else pre,
+                     "random init": _fmt(r.random, 3),
+                     "gain interval": f"{r.gain_lo:+.3f} … {r.gain_hi:+.3f}",
+                     "pixels": _fmt(pixels[key], 3) if key in pixels else ""})
+    return markdown(pd.DataFrame(rows))
+
+
+def _forecast(path: Path) -> str:
+    """Notebook 05's forecast error of the last hidden frame (pretraining predictor / refit on the frozen encoder /
+    copy baseline), bold for the lower of the two predictors where it beats copying, per modality and horizon."""
+    df = pd.read_csv(path)
+    rows = []
+    for h in sorted(df.horizon.unique()):
+        row = {"N (control steps)": f"{h} ({int(df[df.horizon == h].horizon_steps.iloc[0])})"}
+        for modality, label, digits in (("tactile", "tactile", 1), ("rgb", "RGB", 2)):
+            g = df[(df.horizon == h) & (df.modality == modality)].set_index("predictor")
+            if g.empty:
+                continue
+            pre, fro = g.loc["pretraining", "pred_error"], g.loc["frozen", "pred_error"]
+            copy = g.copy_error.iloc[0]
+            cells = [_fmt(pre, digits), _fmt(fro, digits)]
+            best = 0 if pre <= fro else 1
+            if min(pre, fro) < copy:
+                cells[best] = f"**{cells[best]}**"
+            row[f"{label}: pretraining / frozen / copy"] = " / ".join([*cells, _fmt(copy, digits)])
+        rows.append(row)
+    return markdown(pd.DataFrame(rows))
+
+
 # name → (CSV file in the figures folder, renderer)
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "touch_probe": ("02_touch_probe.csv", _touch_probe),
+    "probes": ("05_probe_gains.csv", _probes),
+    "forecast": ("05_forecast.csv", _forecast),
     "action_errors": ("06_action_errors.csv", _action_errors),
     "dream_errors": ("06_dream_errors.csv", _dream_errors),
     "table_mujoco": ("07_table_mujoco.csv", _success),
