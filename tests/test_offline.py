@@ -114,7 +114,7 @@ class HandMade:
     def __init__(self, stats, chunk):
         self.normalizer = Normalizer(stats)
         self.model = _CopyModel(stats, chunk)
-        self.model_cfg = SimpleNamespace(chunk=chunk, dream_horizon=SMOKE.model.dream_horizon)
+        self.model_cfg = SimpleNamespace(chunk=chunk, dream_horizon=SMOKE.model.dream_horizon, action_targets="delta")
         self.config = SimpleNamespace(preset="smoke")
 
     def observation_batch(self, obs):

@@ -54,6 +54,8 @@ class ModelConfig:
     latent_dim: int = 32  # CVAE latent size
     chunk: int = 20  # action chunk length H
     action_dim: int = 7  # 6-D end-effector Δ-pose + gripper
+    action_targets: str = "delta"  # what the chunk predicts: "delta" (the stored Δ-pose) or "absolute" (flange position
+    # targets in the base frame, the Δ-pose's rotation and the gripper; dtlib.data.dataset.to_action_targets)
     dropout: float = 0.0  # transformer dropout (paper 0.1; cpu 0: CPU masks cost ~40 % of a step, bench/train.py)
     kl_weight: float = 10.0  # β_KL of the CVAE
     rgb_backbone: str = "resnet18"  # torchvision trunk for the TPV and wrist cameras

@@ -29,6 +29,14 @@ Normalization: per dimension, ``x ↦ (x − mean) / std`` for `action` and the 
 training episodes (std below 1e-6 is replaced by 1). `NormStats` saves them as JSON;
 `NormStats.unnormalize("action", a)` maps the policy's output back to metres / radians.
 
+Action targets (`ModelConfig.action_targets`, `to_action_targets`): ``"delta"`` trains on the stored action, the
+flange Δ-pose ``p* − p`` from the measured pose; ``"absolute"`` replaces its position by the commanded target
+``p* = p + (p* − p)`` in the base frame (ACT's own choice: absolute joint targets), leaving the rotation Δ and the
+gripper as they are. Statistics and normalisation then apply to the targets. A Δ-policy is told "descend" where
+the expert already stood over the fit; an absolute one is told where the fit is, wherever the arm now stands, so
+its chunk corrects an offset the demonstrations never showed (docs/TRAINING.md §12). The policy turns a target
+back into the twin's Δ-pose with the pose measured at the step it executes it (`dtlib.policies.tda`).
+
 Split: per task, episodes are ranked by SHA-256 of their seed and the first
 ``round(val_fraction · n)`` (at least 1 when n ≥ 2) form the validation split, so the split of an
 episode does not depend on which other files are present or on their order.
@@ -64,6 +72,7 @@ NORM_KEYS = ("action", *PROPRIO_KEYS)
 BOX_KEYS = ("obs/box_wrist", "obs/box_tpv")
 SMALL_KEYS = (*NORM_KEYS, *BOX_KEYS)
 SPLITS = ("train", "val", "all")
+ACTION_TARGETS = ("delta", "absolute")  # `ModelConfig.action_targets` (module docstring)
 STD_FLOOR = 1e-6
 MAX_OPEN_FILES = 64  # HDF5 handles kept open per worker process (least recently used closed first)
 
@@ -144,6 +153,48 @@ def compute_stats(small: Sequence[dict[str, np.ndarray]]) -> NormStats:
     return NormStats(mean, std, len(small), sum(len(s["action"]) for s in small))
 
 
+def check_action_targets(mode: str) -> str:
+    """`mode`, or a ValueError naming `ModelConfig.action_targets` and the valid values."""
+    if mode not in ACTION_TARGETS:
+        raise ValueError(f"action_targets must be one of {ACTION_TARGETS}, got {mode!r}")
+    return mode
+
+
+def to_action_targets(action: np.ndarray, ee_pose: np.ndarray, mode: str) -> np.ndarray:
+    """The training label of stored actions (T, 7) whose steps measured the flange poses `ee_pose` (T, 7):
+    unchanged for ``"delta"``; for ``"absolute"`` the position becomes the commanded target ``p + Δp``."""
+    check_action_targets(mode)
+    out = np.array(action, dtype=np.float32, copy=True)
+    if mode == "absolute":
+        ee = np.asarray(ee_pose)
+        if ee.shape[:-1] != out.shape[:-1] or ee.shape[-1] != 7:
+            raise ValueError(f"ee_pose must be (…, 7) matching action {out.shape}, got {ee.shape}")
+        out[..., :3] = (np.asarray(action, np.float64)[..., :3] + ee[..., :3]).astype(np.float32)
+    return out
+
+
+def to_command(target: np.ndarray, ee_pose: np.ndarray, mode: str) -> np.ndarray:
+    """Inverse of `to_action_targets` at one step: the Δ-action (7,) the twin executes for a predicted `target`
+    when the flange is measured at `ee_pose` (7,)."""
+    check_action_targets(mode)
+    out = np.array(target, dtype=np.float64, copy=True)
+    if mode == "absolute":
+        out[..., :3] -= np.asarray(ee_pose, np.float64)[..., :3]
+    return out
+
+
+def chunk_as_deltas(chunk: np.ndarray, ee_pose: np.ndarray, mode: str) -> np.ndarray:
+    """A predicted chunk (H, 7) of targets as the chain of Δ-poses that visits them from the flange pose `ee_pose`
+    (7,) (what `dtlib.viewer.chunks.integrate_chunk` draws): the chunk itself for ``"delta"``; for ``"absolute"``
+    the first position step from `ee_pose` and each next one from the previous target."""
+    check_action_targets(mode)
+    out = np.array(chunk, dtype=np.float64, copy=True)
+    if mode == "absolute":
+        pos = np.asarray(chunk, np.float64)[:, :3]
+        out[:, :3] = np.diff(np.concatenate([np.asarray(ee_pose, np.float64)[None, :3], pos]), axis=0)
+    return out
+
+
 def _seed_rank(seed: int) -> bytes:
     return hashlib.sha256(str(int(seed)).encode()).digest()
 
@@ -191,7 +242,7 @@ class EpisodeDataset(Dataset):
     def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str = "cpu",
                  split: str = "train", val_fraction: float = 0.1, stats: NormStats | str | os.PathLike | None = None,
                  normalize: bool = True, extra_keys: Sequence[str] = (), chunk: int | None = None,
-                 dream_horizon: int | None = None, images: bool = True) -> None:
+                 dream_horizon: int | None = None, images: bool = True, action_targets: str | None = None) -> None:
         from dtlib.data.generate import task_names
 
         if isinstance(preset, str):
@@ -200,6 +251,8 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         self.chunk = int(chunk if chunk is not None else preset.model.chunk)
         self.dream_horizon = int(dream_horizon if dream_horizon is not None else preset.model.dream_horizon)
+        self.action_targets = check_action_targets(action_targets if action_targets is not None
+                                                   else preset.model.action_targets)
         if self.chunk < 1 or self.dream_horizon < 0:
             raise ValueError(f"chunk must be ≥ 1 and dream_horizon ≥ 0, got {self.chunk}, {self.dream_horizon}")
         bad = [k for k in extra_keys if k not in SCHEMA or k in IMAGE_KEYS or k in SMALL_KEYS]
@@ -222,7 +275,9 @@ class EpisodeDataset(Dataset):
                     raise ValueError(f"episode file {path} has image sizes {ep.dims}, the first file has {dims}")
                 if ep.attrs["task"] not in self.task_names:
                     raise ValueError(f"episode file {path} has unknown task {ep.attrs['task']!r}")
-                small.append({k: ep.read(k) for k in SMALL_KEYS})
+                arrays = {k: ep.read(k) for k in SMALL_KEYS}
+                arrays["action"] = to_action_targets(arrays["action"], arrays["obs/ee_pose"], self.action_targets)
+                small.append(arrays)
                 extra.append({k: np.asarray(ep.read(k)) for k in self.extra_keys})  # small fields: read once
                 attrs.append(dict(ep.attrs))
         parts = split_indices([a["task"] for a in attrs], [a["seed"] for a in attrs], val_fraction)

@@ -200,7 +200,7 @@ def batched_actions(policies: Sequence[Policy], observations: Sequence[dict[str,
         chunks = dict(zip(query, lead.predict_chunks_for(forks, seen), strict=True)) if query else {}
         for i, p in enumerate(policies):
             try:
-                out[i] = p.act_on_chunk(chunks.get(i))
+                out[i] = p.act_on_chunk(chunks.get(i), observations[i])
             except ValueError as err:
                 out[i] = err
             p.observe(observations[i])

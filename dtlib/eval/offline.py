@@ -49,7 +49,7 @@ import pandas as pd
 import torch
 
 from dtlib.core.config import Preset, get_preset
-from dtlib.data.dataset import resolve_files, split_indices
+from dtlib.data.dataset import resolve_files, split_indices, to_action_targets
 from dtlib.data.episode import open_episode
 from dtlib.models.batch import concat_batches
 
@@ -224,11 +224,14 @@ def chunk_target(actions: np.ndarray, t: int, chunk: int) -> tuple[np.ndarray, n
     return out, valid
 
 
-def _episode_samples(info: EpisodeInfo, steps: np.ndarray) -> dict[str, Any]:
+def _episode_samples(info: EpisodeInfo, steps: np.ndarray, action_targets: str = "delta") -> dict[str, Any]:
+    """The observations at `steps` and the episode's actions as the policy's targets (`to_action_targets`: the
+    error of an absolute target is that of the Δ-pose it stands for, measured from the same pose)."""
     with open_episode(info.path) as ep:
         data = {k: ep.read(k) for k in (*OBS_KEYS, "action")}
     obs = [{**{k: data[k][t] for k in OBS_KEYS}, "instruction": info.instruction} for t in steps]
-    return {"obs": obs, "action": np.asarray(data["action"], np.float64), "tactile": data["obs/tactile_rgb"]}
+    action = to_action_targets(data["action"], data["obs/ee_pose"], action_targets)
+    return {"obs": obs, "action": np.asarray(action, np.float64), "tactile": data["obs/tactile_rgb"]}
 
 
 class _Errors:
@@ -262,7 +265,7 @@ def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: 
     """(info, steps, episode data, batch of steps) over the held-out episodes, `batch_size` observations at a time."""
     for info in vals:
         steps = sampled_steps(info.steps, stride)
-        data = _episode_samples(info, steps)
+        data = _episode_samples(info, steps, policy.model_cfg.action_targets)
         for i in range(0, len(steps), batch_size):
             yield info, steps[i:i + batch_size], data, observation_batch(policy, data["obs"][i:i + batch_size])
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from dtlib.core.config import Preset
 from dtlib.core.se3 import pose7
+from dtlib.data.dataset import chunk_as_deltas
 from dtlib.eval.closed_loop import _checked, _Episode
 from dtlib.policies.base import Policy
 from dtlib.sim.rollout import get_backend
@@ -32,10 +33,16 @@ OBS_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/tactile_dept
 
 
 def tda_chunks(policy: Any, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(draft, final) chunks (H, 7), dataset units, of a `TDAPolicy` for one observation (module docstring)."""
+    """(draft, final) chunks (H, 7) of Δ-poses of a `TDAPolicy` for one observation (module docstring); absolute
+    targets (`ModelConfig.action_targets`) come as the Δ chain from the flange pose that visits them."""
     batch = policy.observation_batch(obs)
-    draft = policy.chunks_of_batch(batch, dream=False)[0]
-    return draft, (policy.chunks_of_batch(batch)[0] if policy.dreams else draft)
+    mode = policy.model_cfg.action_targets  # absolute targets are drawn as the Δ chain that visits them
+
+    def deltas(chunk: np.ndarray) -> np.ndarray:
+        return chunk_as_deltas(chunk, obs["obs/ee_pose"], mode)
+
+    draft = deltas(policy.chunks_of_batch(batch, dream=False)[0])
+    return draft, (deltas(policy.chunks_of_batch(batch)[0]) if policy.dreams else draft)
 
 
 def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco"

@@ -53,6 +53,7 @@ import torch
 
 from dtlib.core.config import BaselineConfig, ModelConfig, TrainConfig, get_preset
 from dtlib.core.io import atomic_folder
+from dtlib.data.dataset import to_command
 from dtlib.models import losses
 from dtlib.models.batch import CAMERAS, concat_batches
 from dtlib.models.ensembling import TemporalEnsembler
@@ -423,15 +424,29 @@ class TDAPolicy(Policy):
         chunk queue is empty."""
         return self.config.inference == "ensemble" or not self.queue
 
-    def act_on_chunk(self, chunk: np.ndarray | None) -> np.ndarray:
-        """This step's action from a freshly predicted `chunk` (when `needs_chunk`), else (None) from the queue."""
+    def act_on_chunk(self, chunk: np.ndarray | None, obs: Mapping[str, Any] | None = None) -> np.ndarray:
+        """This step's action from a freshly predicted `chunk` (when `needs_chunk`), else (None) from the queue.
+
+        A chunk holds the model's action targets (`ModelConfig.action_targets`); with ``"absolute"`` ones the
+        step's observation `obs` is needed to turn the target into the Δ-pose from the flange pose measured now
+        (`dtlib.data.dataset.to_command`)."""
         if chunk is not None:
             if self.config.inference == "ensemble":
-                return check_action(self.ensembler.step(chunk), self.name)
+                return self.command(self.ensembler.step(chunk), obs)
             self.queue.extend(chunk[: self.n_action_steps])
         if not self.queue:
             raise ValueError(f"policy {self.name!r}: act_on_chunk(None) with an empty queue (call needs_chunk first)")
-        return check_action(self.queue.popleft(), self.name)
+        return self.command(self.queue.popleft(), obs)
+
+    def command(self, target: np.ndarray, obs: Mapping[str, Any] | None) -> np.ndarray:
+        """The twin's action (7,) for one predicted target (module docstring of `dtlib.data.dataset`)."""
+        mode = self.model_cfg.action_targets
+        if mode == "delta":
+            return check_action(target, self.name)
+        if obs is None or "obs/ee_pose" not in obs:
+            raise ValueError(f"policy {self.name!r} predicts {mode} action targets: act_on_chunk needs the step's "
+                             "observation with 'obs/ee_pose' to turn them into a Δ-pose")
+        return check_action(to_command(target, obs["obs/ee_pose"], mode), self.name)
 
     def predict_chunks_for(self, forks: Sequence[TDAPolicy], observations: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """The chunks (B, H, 7) of `forks` (forks of this policy) for their `observations`, in one pass. Each row is
@@ -448,7 +463,7 @@ class TDAPolicy(Policy):
         """Called with every control step's observation after its action (a model with memory keeps it)."""
 
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
-        action = self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None)
+        action = self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None, obs)
         self.observe(obs)
         return action
 
