@@ -12,6 +12,9 @@ flow head) have neither pass and record none. These are extra model passes for t
 its own queries, as in evaluation.
 
     python -m dtlib view --policy data/cpu/policies/full --task peg_in_hole --seed 100000
+
+`approach_offsets` reads such a trace (or a dataset episode) for docs/TRAINING.md §9–12: how far off the fit's
+axis the held object is when it first comes within a height above the fixture, and the closest it comes after.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from dtlib.core.config import Preset
-from dtlib.core.se3 import pose7
+from dtlib.core.se3 import pose7, pose7_to_matrix
 from dtlib.data.dataset import chunk_as_deltas
 from dtlib.eval.closed_loop import _checked, _Episode
 from dtlib.policies.base import Policy
@@ -89,3 +92,32 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
              "control_hz": float(preset.sim.control_hz), "physics_dt": float(ep.backend.physics_dt),
              "policy": policy.name, "failure": trial.failure}
     return arrays, attrs, ((np.stack(drafts), np.stack(finals)) if traced else None)
+
+
+def approach_offsets(arrays: dict[str, np.ndarray], height: float = 0.025) -> dict[str, float]:
+    """The held object's lateral distance (m) from the fixture's axis at the first step its origin is at most
+    `height` (m) above the fixture's top (``at_height``) and the smallest from then on (``closest``), from an
+    episode's ``privileged/object_pose`` (T, 2, 7: held, fixture); NaN for both when it never gets that low."""
+    if height <= 0:
+        raise ValueError(f"height must be > 0 m, got {height}")
+    poses = np.asarray(arrays["privileged/object_pose"], np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (2, 7):
+        raise ValueError(f"privileged/object_pose must be (T, 2, 7) (held, fixture), got {poses.shape}")
+    rel = np.stack([(inv(pose7_to_matrix(f)) @ pose7_to_matrix(h))[:3, 3] for h, f in poses])
+    lateral = np.hypot(rel[:, 0], rel[:, 1])
+    low = np.flatnonzero(rel[:, 2] <= height)
+    if not len(low):
+        return {"at_height": float("nan"), "closest": float("nan")}
+    return {"at_height": float(lateral[low[0]]), "closest": float(lateral[low[0]:].min())}
+
+
+def approach_study(policy: Policy, jobs: list[tuple[str, int]], preset: Preset | str = "cpu",
+                   engine: str = "mujoco", height: float = 0.025) -> list[dict[str, Any]]:
+    """`approach_offsets` (in mm) of `policy`'s rollouts for the (task, seed) `jobs`, with each trial's outcome."""
+    rows = []
+    for task, seed in jobs:  # the episode resets the policy
+        arrays, attrs, _ = policy_episode(policy, task, seed, preset, engine)
+        off = approach_offsets(arrays, height)
+        rows.append({"task": task, "seed": int(seed), "success": attrs["success"], "failure": attrs["failure"],
+                     "at_height_mm": 1e3 * off["at_height"], "closest_mm": 1e3 * off["closest"]})
+    return rows

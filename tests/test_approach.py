@@ -1,0 +1,45 @@
+"""dtlib.eval.trace.approach_offsets: the lateral distance from the fit's axis at a height above the fixture,
+checked against poses built with scipy's Rotation (an independent construction of the frames)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from dtlib.eval.trace import approach_offsets
+
+
+def _pose7(R: Rotation, p) -> np.ndarray:
+    x, y, z, w = R.as_quat()
+    return np.array([*p, w, x, y, z])
+
+
+def _episode(yaw: float, centre, offsets_xy: np.ndarray, heights: np.ndarray) -> dict[str, np.ndarray]:
+    """A held object at `offsets_xy` / `heights` in the frame of a fixture at `centre` turned by `yaw`."""
+    R = Rotation.from_euler("z", yaw)
+    fixture = _pose7(R, centre)
+    held = [_pose7(R, np.asarray(centre) + R.apply([x, y, z])) for (x, y), z in zip(offsets_xy, heights, strict=True)]
+    return {"privileged/object_pose": np.stack([np.stack([h, fixture]) for h in held])}
+
+
+@settings(max_examples=30, deadline=None)
+@given(yaw=st.floats(-3.0, 3.0), cx=st.floats(-0.5, 0.5), cy=st.floats(-0.5, 0.5), k=st.integers(1, 18))
+def test_offsets_are_read_in_the_fixture_frame(yaw, cx, cy, k):
+    heights = np.linspace(0.06, -0.01, 20)
+    offsets = np.stack([np.linspace(0.02, 0.001, 20), np.full(20, 0.003)], axis=1)
+    offsets[k:, 0] = 0.004  # settles 4 mm off in x from step k on
+    out = approach_offsets(_episode(yaw, (cx, cy, 0.1), offsets, heights), height=0.025)
+    first = int(np.flatnonzero(heights <= 0.025)[0])
+    lateral = np.hypot(offsets[:, 0], offsets[:, 1])
+    assert out["at_height"] == pytest.approx(lateral[first], abs=1e-9)
+    assert out["closest"] == pytest.approx(lateral[first:].min(), abs=1e-9)
+
+
+def test_an_object_that_never_comes_low_gives_nan_and_bad_input_is_named():
+    ep = _episode(0.3, (0.4, 0.0, 0.1), np.zeros((5, 2)), np.full(5, 0.05))
+    assert np.isnan(approach_offsets(ep)["at_height"])
+    with pytest.raises(ValueError, match="height"):
+        approach_offsets(ep, height=0.0)
+    with pytest.raises(ValueError, match="object_pose"):
+        approach_offsets({"privileged/object_pose": np.zeros((5, 7))})
