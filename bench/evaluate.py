@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dtlib.core.config import get_preset  # noqa: E402
+from dtlib.core.throughput import Report  # noqa: E402
 from dtlib.data.dataset import compute_stats  # noqa: E402
 from dtlib.eval import closed_loop  # noqa: E402
 from dtlib.eval import evaluate as E  # noqa: E402
@@ -100,6 +101,9 @@ class Timers:
         self._undo.clear()
 
 
+REPORT = Report("evaluate")  # every figure printed below, recorded in figures/throughput.csv at the end
+
+
 def run(label: str, policy: str | Path, engine: str, trials: int, workers: int, out_dir: Path,
         inference: str | None = None, envs: int = 1) -> dict[str, float]:
     """Evaluate `trials` seeds spread over the four tasks; print and return the rates."""
@@ -143,7 +147,7 @@ def run(label: str, policy: str | Path, engine: str, trials: int, workers: int, 
         res["episodes_per_min_incl_startup"] = 60 * n / wall
         res["startup_s"] = done[0] - t0 - float(rows["wall_s"].min())  # first result minus its own trial time
     for key, value in res.items():
-        print(f"{tag}_{key}: {value:.3f}" if isinstance(value, float) else f"{tag}_{key}: {value}", flush=True)
+        REPORT(f"{tag}_{key}", value)
     return res
 
 
@@ -180,24 +184,25 @@ def main() -> None:
             expert = run("expert", "expert", engine, args.expert_trials, 1, out)
             full = run("full", learned, engine, args.learned_trials, 1, out)
             at = 60 * full["steps_per_s"] / expert["mean_steps"]
-            print(f"full_{engine}_episodes_per_min_at_expert_length: {at:.3f}")
+            REPORT(f"full_{engine}_episodes_per_min_at_expert_length", at)
             chunk = run("full_chunk", learned, engine, args.learned_trials, 1, out, inference="chunk")
-            print(f"full_chunk_{engine}_episodes_per_min_at_expert_length: "
-                  f"{60 * chunk['steps_per_s'] / expert['mean_steps']:.3f}")
+            REPORT(f"full_chunk_{engine}_episodes_per_min_at_expert_length",
+                   60 * chunk["steps_per_s"] / expert["mean_steps"])
             if args.envs > 1:
                 for label, inference in (("full", None), ("full_chunk", "chunk")):
                     r = run(label, learned, engine, args.envs * args.learned_trials, 1, out, inference=inference,
                             envs=args.envs)
-                    print(f"{label}_{engine}_envs{args.envs}_episodes_per_min_at_expert_length: "
-                          f"{60 * r['steps_per_s'] / expert['mean_steps']:.3f}")
+                    REPORT(f"{label}_{engine}_envs{args.envs}_episodes_per_min_at_expert_length",
+                           60 * r["steps_per_s"] / expert["mean_steps"])
             if not args.no_parallel:
                 run("expert", "expert", engine, args.expert_trials, 2, out)
                 w2 = run("full", learned, engine, 2 * args.learned_trials, 2, out)
-                print(f"full_{engine}_w2_episodes_per_min_at_expert_length: "
-                      f"{w2['episodes_per_min'] * w2['mean_steps'] / expert['mean_steps']:.3f}")
+                REPORT(f"full_{engine}_w2_episodes_per_min_at_expert_length",
+                       w2["episodes_per_min"] * w2["mean_steps"] / expert["mean_steps"])
             if args.profile:
                 profile(learned, engine, out)
     print(f"load_average_1min_end: {os.getloadavg()[0]:.2f}")
+    REPORT.save()
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from dtlib.core.config import get_preset  # noqa: E402
+from dtlib.core.throughput import Report  # noqa: E402
 from dtlib.sim import rollout  # noqa: E402
 from dtlib.sim.tasks import TASKS  # noqa: E402
 
@@ -127,12 +128,13 @@ def main() -> None:
         res = measure(engine, args.episodes, args.success_attempts)
         print(f"{engine}: bench took {time.perf_counter() - t0:.0f} s wall")
         results[engine] = res
+    report = Report("generate")
     for engine, res in results.items():
-        prefix = "" if len(engines) == 1 else f"{engine}_"
         if not res:
-            print(f"{prefix}steps_per_s_per_core: not available")
+            print(f"{engine}_steps_per_s_per_core: not available")
         for name, value in res.items():
-            print(f"{prefix}{name}: {value:.3f}")
+            report(f"{engine}_{name}", float(value))
+    report.save()
 
 
 if __name__ == "__main__":

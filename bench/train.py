@@ -22,6 +22,7 @@ import time
 import torch
 
 from dtlib.core.config import get_preset
+from dtlib.core.throughput import Report
 from dtlib.policies import make_policy
 from dtlib.train.policy import make_optimizer
 
@@ -114,15 +115,17 @@ def main() -> None:
         step_ms, fwd_ms = best_ms(train_step, args.steps), best_ms(forward, args.steps)
         out[stage] = (step_ms, fwd_ms)
         print(f"  stage {stage}: train step {step_ms:7.1f} ms, forward {fwd_ms:7.1f} ms")
+    report = Report("train")
     for stage, (step_ms, fwd_ms) in out.items():
-        print(f"stage{stage}_samples_per_s: {b / step_ms * 1000:.1f}")
-        print(f"stage{stage}_step_ms: {step_ms:.1f}")
-        print(f"stage{stage}_train_over_forward_ratio: {step_ms / fwd_ms:.2f}")
+        report(f"stage{stage}_samples_per_s", b / step_ms * 1000, 1)
+        report(f"stage{stage}_step_ms", step_ms, 1)
+        report(f"stage{stage}_train_over_forward_ratio", step_ms / fwd_ms, 2)
     if args.data:
         ms = batch_ms(args.data, policy, b, args.steps)
         for k, v in ms.items():
-            print(f"batch_ms[{k}]: {v:.1f}")
-        print(f"batch_with_over_without_images_ratio: {ms['images=True'] / ms['images=False']:.1f}")
+            report(f"batch_ms[{k}]", v, 1)
+        report("batch_with_over_without_images_ratio", ms["images=True"] / ms["images=False"], 1)
+    report.save()
 
 
 if __name__ == "__main__":

@@ -47,3 +47,23 @@ def test_probe_and_forecast_blocks_bold_only_what_their_rule_says(tmp_path):
                  ).to_csv(tmp_path / "05_forecast.csv", index=False)
     line = R.block("forecast", tmp_path).splitlines()[2]
     assert line == "| 1 (2) | **10.0** / 11.0 / 12.0 | 3.00 / 2.50 / 2.00 |"  # RGB: neither beats copying
+
+
+def test_bench_figures_are_recorded_per_bench_and_rendered(tmp_path):
+    from dtlib.core import throughput as T
+
+    T.record("generate", {"mujoco_steps_per_s_per_core": 83.2, "pybullet_steps_per_s_per_core": 38.0}, tmp_path)
+    T.record("train", {"stage1_samples_per_s": 170.0}, tmp_path)
+    T.record("generate", {"mujoco_steps_per_s_per_core": 90.0}, tmp_path)  # a rerun replaces that bench's rows
+    df = T.read(tmp_path / T.FILE)
+    assert sorted(zip(df["bench"], df["metric"], df["value"], strict=True)) == [
+        ("generate", "mujoco_steps_per_s_per_core", 90.0), ("train", "stage1_samples_per_s", 170.0)]
+    lines = R.block("throughput", tmp_path).splitlines()
+    assert lines[2].startswith("| MuJoCo generation, synchronized steps/s per core, all in | 90 | ≥ 200 | "
+                               "`bench/generate.py` |")
+    assert len(lines) == 4  # the figures that were measured, in the table's order
+    with pytest.raises(ValueError, match="numbers"):
+        T.record("train", {"x": "fast"}, tmp_path)
+    (tmp_path / T.FILE).write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="expected columns"):
+        T.read(tmp_path / T.FILE)

@@ -143,6 +143,35 @@ def _forecast(path: Path) -> str:
 
 
 # name → (CSV file in the figures folder, renderer)
+THROUGHPUT = (  # (bench, metric, what it measures, the issues' target) of the README's speed table
+    ("generate", "mujoco_steps_per_s_per_core", "MuJoCo generation, synchronized steps/s per core, all in", "≥ 200"),
+    ("generate", "mujoco_steps_per_s_per_core_without_tactile_rgb", "… without the tactile RGB", ""),
+    ("generate", "pybullet_steps_per_s_per_core", "PyBullet generation, steps/s per core, all in", ""),
+    ("train", "stage1_samples_per_s", "Stage-1 training, samples/s (`full`, cached tokens)", ""),
+    ("train", "stage1_train_over_forward_ratio", "… a training step over a forward pass", ""),
+    ("train", "stage2_samples_per_s", "Stage-2 training, samples/s", ""),
+    ("evaluate", "full_mujoco_w2_episodes_per_min_at_expert_length",
+     "closed loop, `full`, MuJoCo, 2 workers, episodes/min", "≥ 60"),
+    ("evaluate", "full_pybullet_w2_episodes_per_min_at_expert_length",
+     "closed loop, `full`, PyBullet, 2 workers, episodes/min", "≥ 20"),
+    ("evaluate", "full_mujoco_share_policy", "… share of a MuJoCo trial's time in the policy", ""),
+)
+
+
+def _throughput(path: Path) -> str:
+    """The bench figures of `THROUGHPUT` that `dtlib.core.throughput` recorded, with their run's date and load."""
+    from dtlib.core.throughput import read
+
+    df = read(path).set_index(["bench", "metric"])
+    rows = []
+    for bench, metric, what, target in THROUGHPUT:
+        if (bench, metric) in df.index:
+            r = df.loc[(bench, metric)]
+            rows.append({"figure": what, "value": f"{float(r['value']):.3g}", "target": target or "—",
+                         "script": f"`bench/{bench}.py`", "run": f"{r['date']}, load {float(r['load_1min']):.1f}"})
+    return markdown(pd.DataFrame(rows, columns=["figure", "value", "target", "script", "run"]))
+
+
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "touch_probe": ("02_touch_probe.csv", _touch_probe),
     "probes": ("05_probe_gains.csv", _probes),
@@ -153,6 +182,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "table_pybullet": ("07_table_pybullet.csv", _success),
     "paired": ("07_paired.csv", _paired),
     "ablations_design": ("08_design.csv", _ablations),
+    "throughput": ("throughput.csv", _throughput),
 }
 
 
