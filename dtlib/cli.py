@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "dtlib.eval.evaluate",
     "dtlib.eval.ablations",
     "dtlib.eval.steps",
+    "dtlib.eval.trace",
     "dtlib.eval.readme",
 ]
 

@@ -43,3 +43,12 @@ def test_an_object_that_never_comes_low_gives_nan_and_bad_input_is_named():
         approach_offsets(ep, height=0.0)
     with pytest.raises(ValueError, match="object_pose"):
         approach_offsets({"privileged/object_pose": np.zeros((5, 7))})
+
+
+def test_the_cli_names_bad_tasks_and_missing_checkpoints(tmp_path, capsys):
+    from dtlib.cli import main
+
+    assert main(["approach", "--policy", str(tmp_path), "--task", "tool_stabilization", "--out", "x.csv"]) == 2
+    assert "--task must name tasks of" in capsys.readouterr().err
+    assert main(["approach", "--policy", str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "policy checkpoint folder" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()

@@ -15,10 +15,15 @@ its own queries, as in evaluation.
 
 `approach_offsets` reads such a trace (or a dataset episode) for docs/TRAINING.md §9–12: how far off the fit's
 axis the held object is when it first comes within a height above the fixture, and the closest it comes after.
+`approach_study` does it over evaluation seeds:
+
+    python -m dtlib approach --policy RUN --trials 10 --out approach.csv   # the three insertion tasks
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
 from typing import Any
 
 import numpy as np
@@ -121,3 +126,46 @@ def approach_study(policy: Policy, jobs: list[tuple[str, int]], preset: Preset |
         rows.append({"task": task, "seed": int(seed), "success": attrs["success"], "failure": attrs["failure"],
                      "at_height_mm": 1e3 * off["at_height"], "closest_mm": 1e3 * off["closest"]})
     return rows
+
+
+INSERTIONS = ("peg_in_hole", "usb_insert", "gear_assembly")  # the tasks with a fit's axis
+
+
+def _cmd_approach(args: argparse.Namespace) -> int:
+    import pandas as pd
+    import torch
+
+    from dtlib.eval.evaluate import eval_seeds, resolve_checkpoint
+    from dtlib.policies import load_policy
+
+    torch.set_num_threads(1)
+    tasks = INSERTIONS if args.task == "all" else tuple(args.task.split(","))
+    bad = [t for t in tasks if t not in INSERTIONS]
+    if bad or args.trials < 1:
+        print(f"python -m dtlib approach: error: --task must name tasks of {INSERTIONS} (or 'all') and --trials "
+              f"be ≥ 1, got {args.task!r}, {args.trials}", file=sys.stderr)
+        return 2
+    try:
+        policy = load_policy(resolve_checkpoint(args.policy), inference=args.inference)
+    except ValueError as err:  # not a checkpoint: say what is expected without a traceback
+        print(f"python -m dtlib approach: error: {err}", file=sys.stderr)
+        return 2
+    jobs = [(t, s) for t in tasks for s in eval_seeds(args.seed, t, args.trials)]
+    df = pd.DataFrame(approach_study(policy, jobs, args.preset, args.engine, args.height))
+    df.to_csv(args.out, index=False)
+    print(df.groupby("task")[["at_height_mm", "closest_mm"]].describe().round(2).to_string())
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("approach", help="a policy's lateral distance from the fit's axis near the fixture")
+    p.add_argument("--policy", required=True, help="a policy checkpoint folder or a training run folder")
+    p.add_argument("--task", default="all", help=f"tasks of {INSERTIONS}, comma-separated, or 'all'")
+    p.add_argument("--trials", type=int, default=10, help="evaluation seeds per task (those of `evaluate`)")
+    p.add_argument("--seed", type=int, default=0, help="base evaluation seed")
+    p.add_argument("--height", type=float, default=0.025, help="m above the fixture's top where it is read")
+    p.add_argument("--engine", default="mujoco", help="mujoco or pybullet")
+    p.add_argument("--preset", default="cpu", help="the checkpoint's preset")
+    p.add_argument("--inference", default="chunk", help="chunk or ensemble")
+    p.add_argument("--out", required=True, help="CSV of one row per trial")
+    p.set_defaults(func=_cmd_approach)
