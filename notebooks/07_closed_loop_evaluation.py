@@ -42,6 +42,8 @@ TRIALS_PYBULLET = 25  # trials per task per row on the PyBullet twin
 TRIALS_ENSEMBLE = 10  # MuJoCo trials per task of act and full with temporal ensembling (the other inference mode)
 ENVS = 4  # episodes side by side per process
 WORKERS = 2  # trial processes (one per core)
+STEPS_LONG = 15000  # Stage-1 steps of the success-vs-steps run of act (5× the recipe's 3000)
+TRIALS_STEPS = 10  # MuJoCo trials per task per snapshot of that run
 
 # %%
 import matplotlib.pyplot as plt
@@ -54,7 +56,9 @@ from dtlib.core.paths import data_dir, figures_dir
 from dtlib.eval import evaluate as E
 from dtlib.eval import offline, tables
 from dtlib.eval.stats import binomial_floor
+from dtlib.eval.steps import ensure_snapshot_run, success_vs_steps
 from dtlib.figures import rollouts
+from dtlib.figures.ablations import plot_success_vs_steps
 from dtlib.policies import load_policy
 from dtlib.policies.tda import TRAINABLE
 from dtlib.sim.tasks import TASKS
@@ -170,6 +174,25 @@ inference = tables.paired_table(results, "mujoco", [("act (chunk)", "act (ensemb
                                                     ("full (chunk)", "full (ensemble)")])
 inference.to_csv(FIG / "07_chunk_vs_ensemble.csv", index=False)
 inference
+
+# %% [markdown]
+# ## Success against training steps
+#
+# Is it the budget? `act` with the recipe's everything but 5× the Stage-1 steps, a snapshot every fifth of the run,
+# each snapshot evaluated closed loop on the same MuJoCo seeds (`dtlib.eval.steps`). The learning rate follows one
+# warm-up + cosine schedule over the whole run, so a snapshot at step n is that run part-way, not a run trained
+# for n steps. `full` (Stage 1 + Stage 2 with the world model) is not run here: docs/TRAINING.md §13 says why.
+
+# %%
+steps_run = ensure_snapshot_run("act", preset, data_dir(PRESET) / "hybrid.txt",
+                                data_dir(PRESET) / "policies_steps" / "act", steps=4 if smoke else STEPS_LONG,
+                                snapshots=2 if smoke else 5, threads=2, progress=not smoke)
+by_steps = success_vs_steps(steps_run, "mujoco", tasks, trials=1 if smoke else TRIALS_STEPS, preset=preset,
+                            envs=ENVS, workers=1 if smoke else WORKERS)
+by_steps.to_csv(FIG / "07_success_vs_steps.csv", index=False)
+fig = plot_success_vs_steps({"act": by_steps})
+fig.savefig(FIG / "07_success_vs_steps.png", dpi=120)
+by_steps[by_steps.task == "average"]
 
 # %% [markdown]
 # ## Videos: one success and one failure of Full and of ACT per task

@@ -10,7 +10,7 @@ from dtlib.core.config import get_preset
 from dtlib.data.generate import ensure_dataset
 from dtlib.eval import evaluate as E
 from dtlib.eval.stats import wilson
-from dtlib.eval.steps import snapshot_folders, success_vs_steps
+from dtlib.eval.steps import ensure_snapshot_run, snapshot_folders, success_vs_steps
 from dtlib.figures.ablations import plot_success_vs_steps
 from dtlib.train.policy import TrainerOptions, train_policy
 
@@ -62,6 +62,16 @@ def test_every_snapshot_is_evaluated_on_the_same_seeds_and_a_rerun_resumes(snap_
     assert list(line.get_xdata()) == [1, 2] and list(line.get_ydata()) == list(avg.rate * 100)
     with pytest.raises(ValueError, match="tables must map"):
         plot_success_vs_steps({})
+
+
+def test_a_finished_snapshot_run_is_kept_and_bad_counts_are_named(snap_run):
+    before = {p: p.stat().st_mtime_ns for p in snap_run.rglob("*") if p.is_file()}
+    ensure_snapshot_run("act", SMOKE, ensure_dataset(SMOKE, progress=False), snap_run, steps=2, snapshots=2,
+                        options=TrainerOptions(val_every=2, val_batches=1), world_model=snap_run / "no_world_model",
+                        cache_root=snap_run.parent / "cache", progress=False, threads=1)
+    assert {p: p.stat().st_mtime_ns for p in snap_run.rglob("*") if p.is_file()} == before  # done: nothing redone
+    with pytest.raises(ValueError, match="snapshots in"):
+        ensure_snapshot_run("act", SMOKE, "x", snap_run, steps=2, snapshots=3)
 
 
 def test_a_run_without_snapshots_is_named(tmp_path):

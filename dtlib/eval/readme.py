@@ -150,11 +150,13 @@ THROUGHPUT = (  # (bench, metric, what it measures, the issues' target) of the R
     ("train", "stage1_samples_per_s", "Stage-1 training, samples/s (`full`, cached tokens)", ""),
     ("train", "stage1_train_over_forward_ratio", "… a training step over a forward pass", ""),
     ("train", "stage2_samples_per_s", "Stage-2 training, samples/s", ""),
+    ("evaluate", "full_chunk_mujoco_envs4_episodes_per_min_at_expert_length",
+     "closed loop, `full` (TDA every query), MuJoCo, chunks, 4 episodes batched, 1 process, episodes/min", "≥ 60"),
+    ("evaluate", "full_chunk_pybullet_envs4_episodes_per_min_at_expert_length",
+     "… the same on PyBullet", "≥ 20"),
     ("evaluate", "full_mujoco_w2_episodes_per_min_at_expert_length",
-     "closed loop, `full`, MuJoCo, 2 workers, episodes/min", "≥ 60"),
-    ("evaluate", "full_pybullet_w2_episodes_per_min_at_expert_length",
-     "closed loop, `full`, PyBullet, 2 workers, episodes/min", "≥ 20"),
-    ("evaluate", "full_mujoco_share_policy", "… share of a MuJoCo trial's time in the policy", ""),
+     "… MuJoCo, temporal ensembling (a query every step), 2 processes", ""),
+    ("evaluate", "full_mujoco_share_policy", "… share of a MuJoCo trial's time in the policy (ensembling)", ""),
 )
 
 

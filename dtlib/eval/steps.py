@@ -48,6 +48,23 @@ def snapshot_folders(run: str | os.PathLike, stage: int = 1) -> list[tuple[int, 
     return sorted(found)
 
 
+def ensure_snapshot_run(variant: str, preset: Preset | str, data: str | os.PathLike, out: str | os.PathLike,
+                        steps: int, snapshots: int = 5, options: Any = None, **train_kw: Any) -> Path:
+    """Train (or resume, or skip when done) `variant`'s Stage 1 for `steps` steps into the run folder `out` with
+    `snapshots` evenly spaced snapshots, for `success_vs_steps`; returns `out`. The rest of the recipe is the
+    preset's (and `options`', a `TrainerOptions`), so the last snapshot is that recipe run `steps` long;
+    `train_kw` go to `dtlib.train.policy.train_policy` (threads, progress, world_model, cache_root)."""
+    from dataclasses import replace
+
+    from dtlib.train.policy import TrainerOptions, train_policy
+
+    if steps < 1 or not 1 <= snapshots <= steps:
+        raise ValueError(f"steps must be ≥ 1 and snapshots in [1, steps], got {steps}, {snapshots}")
+    options = replace(options or TrainerOptions(), snapshot_every=steps // snapshots)
+    train_policy(variant, preset, data, out, stage=1, steps=steps, options=options, **train_kw)
+    return Path(out)
+
+
 def _val_loss(run: Path, stage: int) -> dict[int, float]:
     from dtlib.train.policy import LOG
 
