@@ -36,7 +36,7 @@ OUTPUTS = {
            "06_dream_retrieval.png", "06_action_errors.csv", "06_action_errors.png", "06_dream_errors.csv"],
     "07": ["07_summary.csv", "07_table_mujoco.csv", "07_table_pybullet.csv", "07_paired.csv", "07_success_mujoco.png",
            "07_success_pybullet.png", "07_failures_mujoco.png", "07_failures_pybullet.png", "07_chunk_vs_ensemble.csv",
-           "07_videos.csv"],
+           "07_success_vs_steps.csv", "07_success_vs_steps.png", "07_videos.csv"],
     "08": ["08_design.csv", "08_data.csv", "08_design_paired.csv", "08_design.png", "08_data.png", "08_times.csv"],
     "09": ["09_scene.png", "09_action_paths.png"],
 }
@@ -48,7 +48,8 @@ NEEDS_CHROMIUM = {"09_scene.png", "09_action_paths.png"}
 # read and wrote there (a notebook run alone builds what it needs, so each holds after its own run too).
 DATA_WRITTEN = {"02": ["mujoco/*/*.h5"], "03": ["pybullet/*/*.h5", "hybrid.txt"],
                 "05": ["world_model_tactile/encoder.pt", "world_model_rgb/encoder.pt"],
-                "06": ["policies/*/stage*/best/policy.json"], "07": ["eval/results.csv"],
+                "06": ["policies/*/stage*/best/policy.json"],
+                "07": ["eval/results.csv", "policies_steps/act/stage1/snapshots/step_*/policy.json"],
                 "08": ["ablations/*/*/cell.json"]}
 MTIME_SLACK_S = 0.5  # file timestamps come from a coarser clock than time.time()
 
