@@ -20,7 +20,8 @@ With 1 worker the trials run in this process and the wall time is split (`share_
 resets (the twin's and the policy's: the expert plans there) and the rest (CSV writes, the harness).
 With 2 workers, `*_w2_episodes_per_min` is the steady rate 2 / (mean trial wall time) of two busy workers; the
 rate over the whole call, with the spawning of two processes that import torch and build a twin, is
-`*_episodes_per_min_incl_startup` (and `startup_s` the time to the first result less that trial's own). The issue's
+`*_episodes_per_min_incl_startup` (and `startup_s` the time to the first result less that trial's own); with
+``--envs N`` also ``full_chunk_w2_envsN_*``, the evaluations' own setting. The issue's
 targets on the cpu preset: ≥ 60 episodes/min in MuJoCo and ≥ 20 in PyBullet for the full model. With
 ``--envs N`` the learned policy also runs N episodes side by side in one process, its model queries batched into
 one pass per control step (`dtlib.eval.closed_loop.run_trials`): ``full_envsN_*`` and ``full_chunk_envsN_*``
@@ -142,8 +143,8 @@ def run(label: str, policy: str | Path, engine: str, trials: int, workers: int, 
             for part in ("policy", "observer", "physics", "ik", "reset"):
                 res[f"share_{part}"] = timers.total[part] / wall
             res["share_other"] = 1 - sum(timers.total.values()) / wall
-    else:  # each worker runs its trials one after another: W / (mean trial time) once they have started
-        res["episodes_per_min"] = 60 * workers / float(rows["wall_s"].mean())
+    else:  # each worker runs `envs` trials at a time: W · envs / (mean trial time) once they have started
+        res["episodes_per_min"] = 60 * workers * envs / float(rows["wall_s"].mean())
         res["episodes_per_min_incl_startup"] = 60 * n / wall
         res["startup_s"] = done[0] - t0 - float(rows["wall_s"].min())  # first result minus its own trial time
     for key, value in res.items():
@@ -199,6 +200,11 @@ def main() -> None:
                 w2 = run("full", learned, engine, 2 * args.learned_trials, 2, out)
                 REPORT(f"full_{engine}_w2_episodes_per_min_at_expert_length",
                        w2["episodes_per_min"] * w2["mean_steps"] / expert["mean_steps"])
+                if args.envs > 1:  # how the evaluations run: 2 processes, chunks, `envs` episodes batched in each
+                    w2c = run("full_chunk", learned, engine, 2 * args.envs * args.learned_trials, 2, out,
+                              inference="chunk", envs=args.envs)
+                    REPORT(f"full_chunk_{engine}_w2_envs{args.envs}_episodes_per_min_at_expert_length",
+                           w2c["episodes_per_min"] * w2c["mean_steps"] / expert["mean_steps"])
             if args.profile:
                 profile(learned, engine, out)
     print(f"load_average_1min_end: {os.getloadavg()[0]:.2f}")
