@@ -151,7 +151,8 @@ THROUGHPUT = (  # (bench, metric, what it measures, the issues' target) of the R
     ("train", "stage1_train_over_forward_ratio", "… a training step over a forward pass", ""),
     ("train", "stage2_samples_per_s", "Stage-2 training, samples/s", ""),
     ("evaluate", "full_chunk_mujoco_w2_envs4_episodes_per_min_at_expert_length",
-     "closed loop, `full` (TDA every query), MuJoCo, chunks, 2 processes × 4 episodes batched, episodes/min", "≥ 60"),
+     "closed loop, `full` (TDA every query), MuJoCo, chunks, 2 processes × 4 episodes batched, episodes/min "
+     "at the expert's episode length", "≥ 60"),
     ("evaluate", "full_chunk_pybullet_w2_envs4_episodes_per_min_at_expert_length", "… the same on PyBullet", "≥ 20"),
     ("evaluate", "full_chunk_mujoco_envs4_episodes_per_min_at_expert_length",
      "… MuJoCo, chunks, 1 process × 4 episodes batched", ""),
