@@ -101,6 +101,18 @@ def one_thread():
     torch.set_num_threads(saved)
 
 
+def tiny_act_run(root, preset=SMOKE, snapshot_every: int = 0):
+    """A two-step `act` run on the smoke dataset into ``root/act`` (no world model: act never reads touch), with a
+    validation at step 2; returns ``(dataset folder, run folder)``."""
+    from dtlib.data.generate import ensure_dataset
+    from dtlib.train.policy import TrainerOptions, train_policy
+
+    data = ensure_dataset(SMOKE, progress=False)
+    train_policy("act", preset, data, root / "act", steps=2, world_model=root / "no_world_model",
+                 cache_root=root / "cache", progress=False, threads=1,
+                 options=TrainerOptions(val_every=2, val_batches=1, snapshot_every=snapshot_every))
+    return data, root / "act"
+
 
 @pytest.fixture(scope="session")
 def smoke_world_model(tmp_path_factory):

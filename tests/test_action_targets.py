@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import tiny_act_run
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -15,7 +16,6 @@ from dtlib.data.dataset import EpisodeDataset, chunk_as_deltas, to_action_target
 from dtlib.data.episode import open_episode
 from dtlib.data.generate import ensure_dataset
 from dtlib.policies import load_policy
-from dtlib.train.policy import TrainerOptions, train_policy
 from dtlib.viewer.chunks import integrate_chunk
 
 SMOKE = get_preset("smoke")
@@ -56,12 +56,8 @@ def test_bad_modes_and_shapes_are_named():
 
 @pytest.fixture(scope="module")
 def absolute_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("absolute")
-    data = ensure_dataset(SMOKE, progress=False)
-    train_policy("act", ABSOLUTE, data, root / "act", steps=2, world_model=root / "no_world_model",
-                 cache_root=root / "cache", progress=False, options=TrainerOptions(val_every=2, val_batches=1),
-                 threads=1)
-    return data, root / "act" / "stage1" / "best"
+    data, run = tiny_act_run(tmp_path_factory.mktemp("absolute"), ABSOLUTE)
+    return data, run / "stage1" / "best"
 
 
 def test_the_dataset_labels_are_the_commanded_positions(absolute_run):

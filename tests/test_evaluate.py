@@ -13,19 +13,18 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import tiny_act_run
 
 from dtlib.cli import main
 from dtlib.core.config import PRESET_NAMES, get_preset
 from dtlib.core.paths import ROOT, data_dir
 from dtlib.data import generate as G
-from dtlib.data.generate import ensure_dataset
 from dtlib.eval import evaluate as E
 from dtlib.eval.closed_loop import FAILURES
 from dtlib.eval.stats import wilson
 from dtlib.policies import load_policy
 from dtlib.sim.rollout import run_expert_episode
 from dtlib.sim.tasks import TASKS
-from dtlib.train.policy import TrainerOptions, train_policy
 
 SMOKE = get_preset("smoke")
 SHORT = replace(SMOKE, sim=replace(SMOKE.sim, max_steps=20))  # a learned policy's trials in seconds, not minutes
@@ -37,12 +36,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def act_run(tmp_path_factory):
     """A two-step `act` run on the smoke dataset (no world model: act never reads touch)."""
-    root = tmp_path_factory.mktemp("eval")
-    data = ensure_dataset(SMOKE, progress=False)
-    train_policy("act", SMOKE, data, root / "act", steps=2, world_model=root / "no_world_model",
-                 cache_root=root / "cache", progress=False, options=TrainerOptions(val_every=2, val_batches=1),
-                 threads=1)
-    return root / "act"
+    return tiny_act_run(tmp_path_factory.mktemp("eval"))[1]
 
 
 @pytest.fixture(scope="module")

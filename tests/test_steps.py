@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import pandas as pd
 import pytest
+from conftest import tiny_act_run
 
 from dtlib.core.config import get_preset
 from dtlib.data.generate import ensure_dataset
@@ -12,7 +13,7 @@ from dtlib.eval import evaluate as E
 from dtlib.eval.stats import wilson
 from dtlib.eval.steps import ensure_snapshot_run, snapshot_folders, success_vs_steps
 from dtlib.figures.ablations import plot_success_vs_steps
-from dtlib.train.policy import TrainerOptions, train_policy
+from dtlib.train.policy import TrainerOptions
 
 SMOKE = get_preset("smoke")
 SHORT = replace(SMOKE, sim=replace(SMOKE.sim, max_steps=12))  # a learned policy's trials in seconds
@@ -23,12 +24,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def snap_run(tmp_path_factory):
     """A two-step `act` run with a snapshot after each step and a validation at step 2."""
-    root = tmp_path_factory.mktemp("steps")
-    data = ensure_dataset(SMOKE, progress=False)
-    train_policy("act", SMOKE, data, root / "act", steps=2, world_model=root / "no_world_model",
-                 cache_root=root / "cache", progress=False,
-                 options=TrainerOptions(val_every=2, val_batches=1, snapshot_every=1), threads=1)
-    return root / "act"
+    return tiny_act_run(tmp_path_factory.mktemp("steps"), snapshot_every=1)[1]
 
 
 def test_every_snapshot_is_evaluated_on_the_same_seeds_and_a_rerun_resumes(snap_run, tmp_path):
