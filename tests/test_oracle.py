@@ -61,3 +61,39 @@ def test_the_oracle_rolls_out_and_refuses_to_act_blind(oracle):
         from dtlib.models.batch import in_hand
 
         in_hand({})
+
+
+def test_the_perception_oracle_reads_the_object_poses_the_dataset_records(tmp_path):
+    from dataclasses import replace
+
+    from dtlib.models.batch import FIT_KEY, fit_offset
+    from dtlib.policies.tda import TDAPolicy, TDAPolicyConfig
+
+    preset = replace(SMOKE, model=replace(SMOKE.model, oracle_fit=True))
+    data = ensure_dataset(SMOKE, progress=False)
+    result = train_policy("oracle", preset, data, tmp_path / "fit", cache_root=tmp_path / "cache", progress=False,
+                          options=TrainerOptions(val_every=3, val_batches=2), threads=1)
+    policy = load_policy(result["policy"], name="oracle", preset="smoke", inference="chunk")
+    assert policy.model_cfg.oracle_fit and policy.model.policy.fit is not None
+    arrays, meta = run_expert_episode("peg_in_hole", 11, SMOKE)
+    backend = get_backend("mujoco", SMOKE)
+    spec = sample_episode("peg_in_hole", 11)
+    backend.reset(spec)
+    observer = Observer(backend, SMOKE)
+    observer.reset(spec, 11)
+    obs, _ = observer.observe()
+    policy.reset(EpisodeContext(spec=spec, backend=backend, preset=SMOKE, seed=11))
+    batch = policy.observation_batch(obs)
+    np.testing.assert_allclose(batch[FIT_KEY][0].numpy(), arrays["privileged/object_pose"][0], atol=1e-5)
+    features = fit_offset(batch)[0].numpy()
+    offset = arrays["privileged/object_pose"][0, 1, :3] - arrays["privileged/object_pose"][0, 0, :3]
+    np.testing.assert_allclose(features, np.r_[10 * offset, np.tanh(300 * offset)], atol=1e-5)
+    with torch.no_grad():  # a 2 mm move of the fit changes the chunk
+        a = policy.chunks_of_batch(batch)
+        batch[FIT_KEY][:, 1, 0] += 0.002
+        b = policy.chunks_of_batch(batch)
+    assert not np.allclose(a, b)
+    with pytest.raises(ValueError, match="oracle_fit needs a privileged variant"):
+        TDAPolicy(TDAPolicyConfig(variant="act", preset="smoke"), model_cfg=preset.model)
+    with pytest.raises(ValueError, match="privileged/object_pose"):
+        fit_offset({})

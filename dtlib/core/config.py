@@ -88,6 +88,7 @@ class ModelConfig:
     learned_null: bool = False  # H_null: zeros (False) or a learned token (True)
     tactile: bool = True  # feed the two tactile token streams (False: the vision-only ACT baseline, no touch)
     oracle_in_hand: bool = False  # add the privileged in-hand offset to the proprio token (the "oracle" row)
+    oracle_fit: bool = False  # also add the privileged fit offset (fixture − held object, base frame): perfect vision
 
 
 @dataclass(frozen=True)

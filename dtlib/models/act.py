@@ -179,6 +179,8 @@ class ACTPolicy(ObservationInputs):
         self.action_head = nn.Linear(d, cfg.action_dim)
         # the oracle row: the privileged in-hand offset (along, across, tilt) joins the proprio token
         self.in_hand = nn.Linear(3, d) if getattr(cfg, "oracle_in_hand", False) else None
+        # the perception-oracle diagnostic: the privileged fit offset joins it too (perfect vision)
+        self.fit = nn.Linear(6, d) if getattr(cfg, "oracle_fit", False) else None
         if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
             self.tactile.heads.requires_grad_(False)
             self.tactile_proj.requires_grad_(False)
@@ -214,6 +216,8 @@ class ACTPolicy(ObservationInputs):
         prop_token = self.proprio(prop)
         if self.in_hand is not None:
             prop_token = prop_token + self.in_hand(B_.in_hand(batch).to(prop.device))
+        if self.fit is not None:
+            prop_token = prop_token + self.fit(B_.fit_offset(batch).to(prop.device))
         head = torch.stack([self.latent_proj(latent), prop_token,
                             self.lang_proj(self.lang_embedding(batch).to(prop.device))], dim=1)
         parts = [head + self.extra_pos[:3], rgb + self.rgb_pos]

@@ -134,6 +134,23 @@ def in_hand(batch: Mapping) -> torch.Tensor:
     return x * torch.tensor(IN_HAND_SCALE)
 
 
+FIT_KEY = "privileged/object_pose"  # (B, 2, 7): held object, fixture (m, wxyz; base frame; the fit oracle only)
+FIT_SCALE = (10.0, 300.0)  # coarse (10 cm → 1) and fine (tanh, about linear within ±3 mm) scales of the fit offset
+
+
+def fit_offset(batch: Mapping) -> torch.Tensor:
+    """The privileged fit offset, fixture origin − held object origin in the base frame, as (B, 6) features:
+    the offset at the coarse scale and its tanh at the fine one (`FIT_SCALE`), so that the last millimetres are
+    as visible to a linear layer as the transport's decimetres. ValueError naming the key when absent."""
+    if FIT_KEY not in batch:
+        raise ValueError(f"batch has no {FIT_KEY!r}: the fit oracle reads the privileged object poses")
+    x = torch.as_tensor(batch[FIT_KEY]).float()
+    if x.dim() != 3 or x.shape[1:] != (2, 7) or not torch.isfinite(x).all():
+        raise ValueError(f"batch[{FIT_KEY!r}] must be finite with shape (B, 2, 7), got {tuple(x.shape)}")
+    d = x[:, 1, :3] - x[:, 0, :3]
+    return torch.cat([d * FIT_SCALE[0], torch.tanh(d * FIT_SCALE[1])], dim=1)
+
+
 def concat_batches(rows: list[Mapping]) -> dict:
     """Batches of the same keys joined along the batch dimension (tensors concatenated, ``instruction`` lists
     chained): B one-observation batches → one batch of B."""

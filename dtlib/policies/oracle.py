@@ -6,6 +6,11 @@ ACT's proprio token through a linear layer (`ModelConfig.oracle_in_hand`; `dtlib
 is `act`'s: no tactile streams, the same data, recipe and budget. The trainer reads the offset from the episode
 files (``privileged/in_hand_offset``); at deployment the policy reads it from the episode's privileged
 `EpisodeContext` (like the expert, and unlike every other learned row).
+
+With ``ModelConfig.oracle_fit`` it is also the *perception oracle*, a diagnostic rather than a table row: the fit's
+offset from the held object (`dtlib.models.batch.fit_offset`, from ``privileged/object_pose``) joins the proprio
+token as well, so the policy knows everything the expert knows. What it scores says whether imitation itself
+(model, loss, chunking, inference) or perception is what keeps the learned rows from the fits (docs/TRAINING.md).
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from dtlib.models.batch import IN_HAND_KEY
+from dtlib.core.se3 import pose7
+from dtlib.models.batch import FIT_KEY, IN_HAND_KEY
 from dtlib.policies.tda import TDAPolicy
 from dtlib.sim.observer import EpisodeContext
 from dtlib.sim.tasks import in_hand_offset, inv
@@ -43,10 +49,22 @@ class OraclePolicy(TDAPolicy):
         b, v = self._context.backend, self._context.spec.variant
         return in_hand_offset(v, inv(b.flange_pose()) @ b.object_pose(v.held.name))
 
+    def object_poses_now(self) -> np.ndarray:
+        """The held object's and the fixture's poses now (2, 7: m, wxyz; base frame), from the privileged context:
+        what the perception oracle (`ModelConfig.oracle_fit`) reads instead of the cameras' estimate."""
+        if self._context is None:
+            raise ValueError("the oracle is privileged: reset(context) needs the episode's "
+                             "dtlib.sim.observer.EpisodeContext")
+        b, v = self._context.backend, self._context.spec.variant
+        return np.stack([pose7(b.object_pose(v.held.name)), pose7(b.object_pose(v.fixture.name))])
+
     def observation_batch(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         batch = super().observation_batch(obs)
         offset = obs[IN_HAND_KEY] if IN_HAND_KEY in obs else self.in_hand_now()
         batch[IN_HAND_KEY] = torch.as_tensor(np.asarray(offset, np.float32)).reshape(1, 3)
+        if self.model_cfg.oracle_fit:
+            poses = obs[FIT_KEY] if FIT_KEY in obs else self.object_poses_now()
+            batch[FIT_KEY] = torch.as_tensor(np.asarray(poses, np.float32)).reshape(1, 2, 7)
         return batch
 
     def fork(self) -> OraclePolicy:

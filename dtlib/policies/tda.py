@@ -189,6 +189,9 @@ class TDAPolicy(Policy):
         self.name = config.variant  # the registry name (instances of the base class too)
         self.model_cfg = replace(model_cfg or preset.model, tactile=config.variant not in NO_TOUCH,
                                  oracle_in_hand=config.variant in ORACLES)
+        if self.model_cfg.oracle_fit and config.variant not in ORACLES:
+            raise ValueError(f"model_cfg.oracle_fit needs a privileged variant ({', '.join(ORACLES)}): "
+                             f"{config.variant!r} cannot read the object poses at deployment")
         self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))

@@ -73,7 +73,7 @@ from torch.utils.data import default_collate
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
-from dtlib.models.batch import CAMERAS, IN_HAND_KEY
+from dtlib.models.batch import CAMERAS, FIT_KEY, IN_HAND_KEY
 from dtlib.models.diffusion import as_previous
 from dtlib.models.encoders import feature_stats, torch_threads
 from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
@@ -208,6 +208,8 @@ def _model_recipe(preset: Preset, variant: str) -> dict:
     model = asdict(replace(preset.model, tactile=variant not in NO_TOUCH, oracle_in_hand=variant in ORACLES))
     if variant not in ORACLES:
         del model["oracle_in_hand"]
+    if not model["oracle_fit"]:  # recorded only when on: runs from before the field existed still resume
+        del model["oracle_fit"]
     return model
 
 
@@ -464,6 +466,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
     extra = (IN_HAND_KEY,) if variant in ORACLES else ()  # the oracle reads the privileged in-hand offset
+    if policy.model_cfg.oracle_fit:  # … and, as the perception oracle, the object poses
+        extra = (*extra, FIT_KEY)
     train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats,
                               images=False, extra_keys=extra)  # the token cache stands in for every frame
     val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats,
