@@ -50,6 +50,7 @@ def fake_episode(T: int = 12, seed: int = 0, H: int = 9, W: int = 16, h: int = 6
         "privileged/object_pose": f(T, K, 7),
         "privileged/in_hand_offset": f(T, 3),
         "privileged/contact_force": np.abs(f(T, 2)),
+        "privileged/command_offset": np.zeros((T, 2), np.float32),
     }
     attrs = dict(task=task, engine=engine, seed=seed, success=True, instruction="insert the peg",
                  preset=preset, variant="square", control_hz=30.0, physics_dt=1 / 60)

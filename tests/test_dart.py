@@ -63,3 +63,24 @@ def test_a_perturbed_demonstration_records_the_experts_correction():
     big = np.linalg.norm(off[:n - 1], axis=1) > 1e-3
     assert big.sum() > 5
     assert np.mean(np.sum(off[:n - 1][big] * back[big], axis=1) < 0) > 0.8
+
+
+def test_the_recorded_offset_makes_chunk_labels_match_the_unperturbed_plan():
+    """Same seed with and without DART: the expert's free-space plan is the same, so a chunk element k ≥ 1 built
+    as a_{t+k} + δ_{t+k−1} (`dtlib.data.dataset.chunk_offsets`) is the clean rollout's action, where the raw
+    perturbed label is not."""
+    smoke = get_preset("smoke")
+    clean = replace(smoke, sim=replace(smoke.sim, dart_sigma_mm=0.0))
+    noisy = replace(smoke, sim=replace(smoke.sim, dart_sigma_mm=5.0))
+    a, _ = run_expert_episode("peg_in_hole", 7, clean)
+    b, _ = run_expert_episode("peg_in_hole", 7, noisy)
+    delta = b["privileged/command_offset"]
+    assert not a["privileged/command_offset"].any()
+    on = np.linalg.norm(delta, axis=1) > 0
+    assert on.sum() > 20 and not on[-10:].any()  # free space only: none in the insertion and the retreat
+    ts = np.flatnonzero(on[:-1] & (np.linalg.norm(delta[:-1], axis=1) > 1e-3)) + 1  # steps after a shift
+    ts = ts[ts < min(len(a["action"]), len(b["action"]))]
+    raw = np.linalg.norm(b["action"][ts, :2] - a["action"][ts, :2], axis=1)
+    fixed = np.linalg.norm(b["action"][ts, :2] + delta[ts - 1] - a["action"][ts, :2], axis=1)
+    assert len(ts) > 10
+    assert np.median(fixed) < 0.3 * np.median(raw)

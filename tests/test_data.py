@@ -231,3 +231,30 @@ def test_padding_and_future_for_any_chunk(folder, chunk, horizon, t):
         np.testing.assert_array_equal(s["action"][:valid].numpy(), f["action"][t:t + valid])
         future = h5_frame(f, "obs/tactile_rgb", min(t + horizon, T - 1))
         np.testing.assert_array_equal(s["future/tactile_rgb"].numpy(), future)
+
+
+@pytest.mark.parametrize("targets", ["delta", "absolute"])
+def test_dart_chunks_take_later_actions_from_the_plan(tmp_path, targets):
+    arrays, attrs = fake_episode(T=9, seed=5)
+    rng = np.random.default_rng(0)
+    arrays["privileged/command_offset"] = rng.normal(0, 0.004, (9, 2)).astype(np.float32)
+    (tmp_path / "mujoco").mkdir()
+    write_episode(tmp_path / "mujoco" / "dart.h5", arrays, attrs)
+    ds = D.EpisodeDataset(tmp_path, "smoke", chunk=CHUNK, dream_horizon=HORIZON, split="all", normalize=False,
+                          action_targets=targets)
+    label = D.to_action_targets(arrays["action"], arrays["obs/ee_pose"], targets)
+    delta = arrays["privileged/command_offset"] if targets == "delta" else np.zeros((9, 2), np.float32)
+    for t in range(9):
+        chunk = ds[t]["action"].numpy()
+        n = min(CHUNK, 9 - t)
+        np.testing.assert_allclose(chunk[0], label[t], atol=1e-6)  # the first action sees the shifted arm
+        want = label[t + 1: t + n].copy()
+        want[:, :2] += delta[t: t + n - 1]  # later ones start from the plan a_t brought the arm back to
+        np.testing.assert_allclose(chunk[1:n], want, atol=1e-6)
+    # normalised labels shift by δ / std alone
+    normed = D.EpisodeDataset(tmp_path, "smoke", chunk=CHUNK, dream_horizon=HORIZON, split="all",
+                              action_targets=targets)
+    np.testing.assert_allclose(normed.stats.unnormalize("action", normed[2]["action"]).numpy(),
+                               ds[2]["action"].numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="command_offset must be finite"):
+        D.chunk_offsets(np.zeros((4, 3)), "delta")

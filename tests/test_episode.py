@@ -45,7 +45,7 @@ def test_round_trip_against_h5py(tmp_path):
     for key, value in arrays.items():
         assert ep[key].dtype == value.dtype
         np.testing.assert_array_equal(ep[key], as_read(key, value))
-    assert ep.attrs == {**attrs, "schema_version": 1}
+    assert ep.attrs == {**attrs, "schema_version": 2}
     assert isinstance(ep.attrs["success"], bool) and isinstance(ep.attrs["seed"], int)
     sub = E.read_episode(path, keys=["action"])
     assert list(sub.arrays) == ["action"]
@@ -139,7 +139,7 @@ def test_value_ranges(tmp_path):
     ("seed", True, "must be int"),
     ("success", 1, "must be bool"),
     ("physics_dt", float("nan"), "must be finite"),
-    ("schema_version", 2, "must be one of"),
+    ("schema_version", 3, "must be one of"),
     ("extra", [1, 2], "extra attribute 'extra'"),
 ])
 def test_bad_attributes(tmp_path, name, value, match):

@@ -73,7 +73,7 @@ def test_mismatched_schema_versions_are_refused_naming_the_files(folders, tmp_pa
     sim, real = folders
     bad = sorted((real / "pybullet" / "usb_insert").glob("*.h5"))[0]
     with h5py.File(bad, "a") as f:
-        f.attrs["schema_version"] = 2
+        f.attrs["schema_version"] = 3
     with pytest.raises(ValueError, match="schema versions") as err:
         hybrid.build_manifest(sim, real, tmp_path / "m.json", tasks=("peg_in_hole", "usb_insert"))
     assert bad.name in str(err.value)

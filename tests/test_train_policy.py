@@ -324,7 +324,7 @@ def test_bad_input_is_named(env, tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match="run `python -m dtlib train --variant full --stage 1"):
         run(env, "full", "never_trained", stage=2)
     for attr, value, match in (("preset", "cpu", "holds episodes of preset 'cpu'"),
-                               ("schema_version", 2, "has schema_version 2")):
+                               ("schema_version", 3, "has schema_version 3")):
         folder = tmp_path / attr
         folder.mkdir()
         for i, f in enumerate(list_episodes(env["data"])[:2]):

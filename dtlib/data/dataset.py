@@ -37,6 +37,15 @@ the expert already stood over the fit; an absolute one is told where the fit is,
 its chunk corrects an offset the demonstrations never showed (docs/TRAINING.md §12). The policy turns a target
 back into the twin's Δ-pose with the pose measured at the step it executes it (`dtlib.policies.tda`).
 
+DART labels for chunks (`chunk_offsets`): an episode collected with DART (`dtlib.sim.dart`) executed the
+expert's command shifted by δ_t (``privileged/command_offset``) and recorded the clean one, so its action at t+1
+also undoes δ_t. That is right for the chunk's first action, which sees the shifted arm, but a chunk executes its
+later actions open loop on an unperturbed arm: summed over H steps, the raw labels would undo each δ up to H times
+(session 3's DART policies overshot the fit by up to 21 mm). Chunk element k ≥ 1 of the sample at t is therefore
+``a_{t+k} + δ_{t+k−1}`` in the position's x and y: the expert's step from its own plan, which is what the arm
+executes after a_t brought it back. Δ-targets only; an absolute target is the plan already. For data without
+DART (δ = 0) nothing changes.
+
 Split: per task, episodes are ranked by SHA-256 of their seed and the first
 ``round(val_fraction · n)`` (at least 1 when n ≥ 2) form the validation split, so the split of an
 episode does not depend on which other files are present or on their order.
@@ -71,6 +80,7 @@ PROPRIO_KEYS = ("obs/joint_pos", "obs/ee_pose", "obs/gripper")
 NORM_KEYS = ("action", *PROPRIO_KEYS)
 BOX_KEYS = ("obs/box_wrist", "obs/box_tpv")
 SMALL_KEYS = (*NORM_KEYS, *BOX_KEYS)
+OFFSET_KEY = "privileged/command_offset"  # DART's executed offset (`chunk_offsets`)
 SPLITS = ("train", "val", "all")
 ACTION_TARGETS = ("delta", "absolute")  # `ModelConfig.action_targets` (module docstring)
 STD_FLOOR = 1e-6
@@ -195,6 +205,16 @@ def chunk_as_deltas(chunk: np.ndarray, ee_pose: np.ndarray, mode: str) -> np.nda
     return out
 
 
+def chunk_offsets(command_offset: np.ndarray, mode: str) -> np.ndarray:
+    """What chunk element k ≥ 1 adds to the stored action's position x, y (T, 2; m): DART's executed offset of the
+    step before (module docstring) for ``"delta"`` targets, 0 for ``"absolute"`` ones (the plan itself)."""
+    check_action_targets(mode)
+    offset = np.asarray(command_offset, np.float32)
+    if offset.ndim != 2 or offset.shape[1] != 2 or not np.isfinite(offset).all():
+        raise ValueError(f"command_offset must be finite with shape (T, 2), got {offset.shape}")
+    return offset.copy() if mode == "delta" else np.zeros_like(offset)
+
+
 def _seed_rank(seed: int) -> bytes:
     return hashlib.sha256(str(int(seed)).encode()).digest()
 
@@ -266,7 +286,7 @@ class EpisodeDataset(Dataset):
         self.images = images
         self.task_names = task_names()
         all_files = resolve_files(source)
-        small, extra, attrs, dims = [], [], [], None
+        small, extra, attrs, shifts, dims = [], [], [], [], None
         for path in all_files:
             with open_episode(path) as ep:  # validates attributes and layout; names the file
                 if dims is None:
@@ -278,6 +298,7 @@ class EpisodeDataset(Dataset):
                 arrays = {k: ep.read(k) for k in SMALL_KEYS}
                 arrays["action"] = to_action_targets(arrays["action"], arrays["obs/ee_pose"], self.action_targets)
                 small.append(arrays)
+                shifts.append(chunk_offsets(ep.read(OFFSET_KEY), self.action_targets))
                 extra.append({k: np.asarray(ep.read(k)) for k in self.extra_keys})  # small fields: read once
                 attrs.append(dict(ep.attrs))
         parts = split_indices([a["task"] for a in attrs], [a["seed"] for a in attrs], val_fraction)
@@ -292,6 +313,8 @@ class EpisodeDataset(Dataset):
         self.attrs = [attrs[i] for i in keep]
         self.normalize = normalize
         self._small = [self._prepare(small[i]) for i in keep]
+        scale = np.asarray(self.stats.std["action"][:2], np.float32) if normalize else np.ones(2, np.float32)
+        self._shift = [shifts[i] / scale for i in keep]  # `chunk_offsets` in the labels' units
         self._extra = [extra[i] for i in keep]
         self._index = np.array([(e, t) for e, s in enumerate(self._small) for t in range(len(s["action"]))],
                                dtype=np.int64).reshape(-1, 2)
@@ -355,6 +378,7 @@ class EpisodeDataset(Dataset):
         end = min(t + self.chunk, T)
         action = np.zeros((self.chunk, small["action"].shape[1]), np.float32)
         action[: end - t] = small["action"][t:end]
+        action[1: end - t, :2] += self._shift[e][t: end - 1]  # DART: later chunk elements from the plan (module doc)
         pad = np.ones(self.chunk, bool)
         pad[: end - t] = False
         sample["action"] = torch.from_numpy(action)

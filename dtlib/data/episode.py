@@ -1,4 +1,4 @@
-"""Episode files: one HDF5 file per demonstration, schema version 1 (docs/ARCHITECTURE.md §5, paper App. A.4).
+"""Episode files: one HDF5 file per demonstration, schema version 2 (docs/ARCHITECTURE.md §5, paper App. A.4).
 
 The paper logs every modality "with strict step-level synchronization; if any modality is missing
 at a timestep, the entire episode is discarded" (App. A.4). Here that is a schema: `SCHEMA` lists
@@ -45,7 +45,7 @@ import numpy as np
 
 from dtlib.core.io import atomic_path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: + privileged/command_offset (DART's perturbation, for chunk-consistent labels)
 ENGINES = ("mujoco", "pybullet")
 TASK_NAMES = ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization")
 SIDES = ("left", "right")
@@ -121,10 +121,13 @@ SCHEMA: dict[str, FieldSpec] = {
                                            "flange y (the closing axis), 0 when nominal"),
     "privileged/contact_force": FieldSpec(("T", 2), "float32", "N", "sensor normal",
                                           "normal force on each gel", min_value=0.0),
+    "privileged/command_offset": FieldSpec(("T", 2), "float32", "m", "robot base x, y",
+                                           "offset DART added to the executed flange command at this step "
+                                           "(`dtlib.sim.dart`; 0 when off): the recorded action stays the expert's"),
 }
 
 ATTRS: dict[str, AttrSpec] = {
-    "schema_version": AttrSpec(int, "schema version of the file (this is version 1)", (SCHEMA_VERSION,)),
+    "schema_version": AttrSpec(int, "schema version of the file (this is version 2)", (SCHEMA_VERSION,)),
     "task": AttrSpec(str, "task name", TASK_NAMES),
     "engine": AttrSpec(str, "simulator that produced the episode", ENGINES),
     "seed": AttrSpec(int, "seed of the attempt (the rollout is a pure function of it)"),

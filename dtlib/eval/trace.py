@@ -63,7 +63,8 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
     preset = _checked(policy, task, preset)
     ep = _Episode(policy, task, seed, preset, engine, get_backend(engine, preset), record=False, render=True)
     rec: dict[str, list[np.ndarray]] = {k: [] for k in (*OBS_KEYS, "action", "privileged/object_pose",
-                                                       "privileged/in_hand_offset", "privileged/contact_force")}
+                                                       "privileged/in_hand_offset", "privileged/contact_force",
+                                                       "privileged/command_offset")}
     drafts, finals = [], []
     traced = isinstance(policy, TDAPolicy) and policy.name not in BASELINES  # the baselines do not think or dream
     while not ep.done:
@@ -85,6 +86,7 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
             T_flange = ep.backend.flange_pose()
             rec["privileged/in_hand_offset"].append(in_hand_offset(ep.spec.variant, inv(T_flange) @ ep._T_held))
             rec["privileged/contact_force"].append(np.asarray(ep.raw["contact_force"]))
+            rec["privileged/command_offset"].append(np.zeros(2))  # a policy's commands are executed as given
         elif traced:
             drafts.pop()
             finals.pop()

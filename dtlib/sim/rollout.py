@@ -120,7 +120,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
     shapes = {  # preallocated for max_steps, trimmed at the end (no per-step allocation)
         "obs/joint_pos": (6,), "obs/ee_pose": (7,), "obs/gripper": (), "obs/sensor_pose": (2, 4, 4),
         "action": (7,), "privileged/object_pose": (2, 7), "privileged/in_hand_offset": (3,),
-        "privileged/contact_force": (2,),
+        "privileged/contact_force": (2,), "privileged/command_offset": (2,),
     }
     if render:
         shapes.update({"obs/tpv_rgb": (H, W, 3), "obs/wrist_rgb": (H, W, 3), "obs/tactile_depth": (2, h, w),
@@ -152,6 +152,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         oks.append(step_ok(spec, T_held, T_fix, support))
         phases.append(expert.phase)
         T_exec = dart.executed(T_cmd, expert.phase)  # the recorded action stays the expert's clean one
+        rec["privileged/command_offset"][t] = T_exec[:2, 3] - T_cmd[:2, 3]
         q_target, ok, (pe, re) = solve_ik(backend, T_exec, q)
         if not ok:  # rare: retry longer with less damping before declaring the step unreachable
             q_target, ok, (pe, re) = solve_ik(backend, T_exec, q, iters=300, damping=0.005)

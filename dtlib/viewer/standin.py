@@ -195,6 +195,7 @@ def synthetic_episode(preset, steps: int = 24, seed: int = 0, task: str = "peg_i
         "action": action, "privileged/object_pose": obj,
         "privileged/in_hand_offset": np.zeros((steps, 3), np.float32),
         "privileged/contact_force": depth.sum((2, 3)).astype(np.float32) * 1e-3,
+        "privileged/command_offset": np.zeros((steps, 2), np.float32),
     }
     attrs = {"task": task, "engine": "mujoco", "seed": int(seed), "success": True,
              "instruction": "Insert the peg into the hole (synthetic viewer demo).", "preset": preset.name,
