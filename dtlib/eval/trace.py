@@ -101,16 +101,22 @@ def policy_episode(policy: Policy, task: str, seed: int, preset: Preset | str = 
     return arrays, attrs, ((np.stack(drafts), np.stack(finals)) if traced else None)
 
 
+def held_in_fixture(object_pose: np.ndarray) -> np.ndarray:
+    """The held object's origin in the fixture's frame per step (T, 3; m), from ``privileged/object_pose``
+    (T, 2, 7: held, fixture)."""
+    poses = np.asarray(object_pose, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (2, 7):
+        raise ValueError(f"privileged/object_pose must be (T, 2, 7) (held, fixture), got {poses.shape}")
+    return np.stack([(inv(pose7_to_matrix(f)) @ pose7_to_matrix(h))[:3, 3] for h, f in poses])
+
+
 def approach_offsets(arrays: dict[str, np.ndarray], height: float = 0.025) -> dict[str, float]:
     """The held object's lateral distance (m) from the fixture's axis at the first step its origin is at most
     `height` (m) above the fixture's top (``at_height``) and the smallest from then on (``closest``), from an
     episode's ``privileged/object_pose`` (T, 2, 7: held, fixture); NaN for both when it never gets that low."""
     if height <= 0:
         raise ValueError(f"height must be > 0 m, got {height}")
-    poses = np.asarray(arrays["privileged/object_pose"], np.float64)
-    if poses.ndim != 3 or poses.shape[1:] != (2, 7):
-        raise ValueError(f"privileged/object_pose must be (T, 2, 7) (held, fixture), got {poses.shape}")
-    rel = np.stack([(inv(pose7_to_matrix(f)) @ pose7_to_matrix(h))[:3, 3] for h, f in poses])
+    rel = held_in_fixture(arrays["privileged/object_pose"])
     lateral = np.hypot(rel[:, 0], rel[:, 1])
     low = np.flatnonzero(rel[:, 2] <= height)
     if not len(low):
