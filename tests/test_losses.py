@@ -167,3 +167,22 @@ def test_stage_totals_use_preset_weights():
     assert math.isclose(s1.item(), tr.lambda_action * (1.0 + 10.0 * 0.5) + tr.lambda_hsa * 2.0)
     s2 = losses.stage2_loss(a, kl, h, w, tr, kl_weight=10.0)
     assert math.isclose(s2.item(), s1.item() + tr.lambda_w * 3.0)
+
+
+def test_the_first_action_weight_is_a_weighted_mean_of_the_steps():
+    from dtlib.models.losses import action_l1
+
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(3, 5, 7, generator=g), torch.randn(3, 5, 7, generator=g)
+    pad = torch.zeros(3, 5, dtype=torch.bool)
+    pad[2, 3:] = True
+    step = (pred - target).abs().sum(-1)
+    keep = (~pad).float()
+    assert torch.allclose(action_l1(pred, target, pad, 1.0), (step * keep).sum() / keep.sum())
+    w = keep.clone()
+    w[:, 0] *= 4.0
+    assert torch.allclose(action_l1(pred, target, pad, 4.0), (step * w).sum() / w.sum())
+    # a large weight tends to the first step's mean alone
+    assert torch.allclose(action_l1(pred, target, pad, 1e6), step[:, 0].mean(), rtol=1e-4)
+    with pytest.raises(ValueError, match="first_weight"):
+        action_l1(pred, target, pad, 0.0)

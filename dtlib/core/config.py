@@ -102,6 +102,8 @@ class TrainConfig:
     stage1_steps: int = 3000  # Stage-1 steps (L_action + λ_HSA L_HSA); cpu: short of convergence (docs/TRAINING.md)
     stage2_steps: int = 800  # Stage-2 steps (+ λ_W L_W)
     lambda_action: float = 1.0  # λ_a
+    first_action_weight: float = 1.0  # weight of the first chunk step in L_action (1: the paper's plain mean; at 1
+    # a torchrun shard's share of the global loss is exact, otherwise approximate where padding differs)
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
     seed: int = 0  # seed of every trainer

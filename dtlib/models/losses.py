@@ -20,6 +20,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 _EPS = 1e-8
@@ -116,14 +118,22 @@ def hsa_loss(tactile: torch.Tensor, wrist_tokens: torch.Tensor, tpv_tokens: torc
     return out
 
 
-def action_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq. (action_loss): per-step ℓ1 norm over action dims, mean over non-padded steps."""
+def action_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None = None,
+              first_weight: float = 1.0) -> torch.Tensor:
+    """Eq. (action_loss): per-step ℓ1 norm over action dims, mean over non-padded steps. `first_weight` ≠ 1 weighs
+    the chunk's first step that much more (a weighted mean; docs/TRAINING.md §18: the one step whose DART label
+    depends on the offset)."""
+    if not (math.isfinite(first_weight) and first_weight > 0):
+        raise ValueError(f"first_weight must be a finite number > 0, got {first_weight!r}")
     if pred.shape != target.shape or pred.ndim != 3:
         raise ValueError(f"pred and target must both be (B, H, A), got {tuple(pred.shape)}, {tuple(target.shape)}")
     step = (pred - target).abs().sum(-1)
     keep = torch.ones_like(step) if is_pad is None else (~is_pad.bool()).to(step.dtype)
     if keep.shape != step.shape:
         raise ValueError(f"is_pad must be (B, H) = {tuple(step.shape)}, got {tuple(keep.shape)}")
+    if first_weight != 1.0:
+        keep = keep.clone()
+        keep[:, 0] *= first_weight
     return (step * keep).sum() / keep.sum().clamp_min(1.0)
 
 

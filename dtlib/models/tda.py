@@ -128,7 +128,8 @@ class ThinkDreamAct(nn.Module):
         out = self.forward(batch, stage)
         enc = out.encoded
         terms = {"action": losses.action_l1(out.actions, torch.as_tensor(batch["action"]).float(),
-                                            torch.as_tensor(batch["action_is_pad"])),
+                                            torch.as_tensor(batch["action_is_pad"]),
+                                            getattr(train_cfg, "first_action_weight", 1.0)),
                  "kl": losses.kl_divergence(enc.mu, enc.logvar)}
         if self.cfg.tactile:
             terms.update(self.hsa_terms(batch, enc, image_hw))

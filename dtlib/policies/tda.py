@@ -361,7 +361,8 @@ class TDAPolicy(Policy):
         enc = out.encoded
         s = dict(scale or {})
         terms = {"l1": losses.action_l1(out.actions, torch.as_tensor(batch["action"]).float(),
-                                        torch.as_tensor(batch["action_is_pad"])) * s.get("l1", 1.0),
+                                        torch.as_tensor(batch["action_is_pad"]),
+                                        self.train_cfg.first_action_weight) * s.get("l1", 1.0),
                  "kl": losses.kl_divergence(enc.mu, enc.logvar) * s.get("kl", 1.0)}
         tc = self.train_cfg
         hsa = torch.zeros((), device=terms["l1"].device)

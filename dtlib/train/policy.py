@@ -213,6 +213,14 @@ def _model_recipe(preset: Preset, variant: str) -> dict:
     return model
 
 
+def _train_recipe(preset: Preset) -> dict:
+    """The training config as recorded; `first_action_weight` only when it is not 1 (runs from before it resume)."""
+    train = asdict(preset.train)
+    if train["first_action_weight"] == 1.0:
+        del train["first_action_weight"]
+    return train
+
+
 def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,
            world_digest: str | None, init_digest: str | None = None) -> dict:
     """Everything a resumed run must share with the run that wrote its checkpoint (flat, JSON-compatible):
@@ -227,7 +235,7 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                                else {}),
                             "model": _model_recipe(preset, variant),
                             **({"baselines": asdict(preset.baselines)} if variant in BASELINES else {}),
-                            "train": asdict(preset.train),
+                            "train": _train_recipe(preset),
                             "trainer": {k: v for k, v in asdict(options).items() if k != "snapshot_every"},
                             "box_image_hw": list(preset.sim.image_hw),
                             **({"stage2_finetune": STAGE2_FINETUNE, "stage2_dream_proj": "zero"} if stage == 2
