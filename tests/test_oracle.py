@@ -27,16 +27,22 @@ def oracle(tmp_path_factory):
     return load_policy(result["policy"], name="oracle", preset="smoke", inference="chunk")
 
 
+def _first_observation(policy, task: str, seed: int):
+    """The twin reset to (task, seed), its first observation, and `policy` reset with the episode's context."""
+    backend = get_backend("mujoco", SMOKE)
+    spec = sample_episode(task, seed)
+    backend.reset(spec)
+    observer = Observer(backend, SMOKE)
+    observer.reset(spec, seed)
+    obs, _ = observer.observe()
+    policy.reset(EpisodeContext(spec=spec, backend=backend, preset=SMOKE, seed=seed))
+    return obs
+
+
 def test_the_oracle_reads_the_offset_the_dataset_records(oracle):
     arrays, meta = run_expert_episode("usb_insert", 21, SMOKE)
     assert meta["success"]
-    backend = get_backend("mujoco", SMOKE)
-    spec = sample_episode("usb_insert", 21)
-    backend.reset(spec)
-    observer = Observer(backend, SMOKE)
-    observer.reset(spec, 21)
-    obs, _ = observer.observe()
-    oracle.reset(EpisodeContext(spec=spec, backend=backend, preset=SMOKE, seed=21))
+    obs = _first_observation(oracle, "usb_insert", 21)
     np.testing.assert_allclose(oracle.in_hand_now(), arrays["privileged/in_hand_offset"][0], atol=1e-6)
     batch = oracle.observation_batch(obs)
     np.testing.assert_allclose(batch[IN_HAND_KEY][0].numpy(), arrays["privileged/in_hand_offset"][0], atol=1e-6)
@@ -76,13 +82,7 @@ def test_the_perception_oracle_reads_the_object_poses_the_dataset_records(tmp_pa
     policy = load_policy(result["policy"], name="oracle", preset="smoke", inference="chunk")
     assert policy.model_cfg.oracle_fit and policy.model.policy.fit is not None
     arrays, meta = run_expert_episode("peg_in_hole", 11, SMOKE)
-    backend = get_backend("mujoco", SMOKE)
-    spec = sample_episode("peg_in_hole", 11)
-    backend.reset(spec)
-    observer = Observer(backend, SMOKE)
-    observer.reset(spec, 11)
-    obs, _ = observer.observe()
-    policy.reset(EpisodeContext(spec=spec, backend=backend, preset=SMOKE, seed=11))
+    obs = _first_observation(policy, "peg_in_hole", 11)
     batch = policy.observation_batch(obs)
     np.testing.assert_allclose(batch[FIT_KEY][0].numpy(), arrays["privileged/object_pose"][0], atol=1e-5)
     features = fit_offset(batch)[0].numpy()
