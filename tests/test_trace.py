@@ -52,7 +52,7 @@ def test_viewer_serves_the_policy_layer(full_run, tmp_path):
         if find_chromium() is None:
             pytest.skip("no Chromium on this machine (Debian package `chromium`; .ci installs it)")
         shot = screenshot(handle.url, tmp_path / "policy.png", wait_s=1.0, size=(800, 500), wait_text="usb_insert",
-                          timeout_s=40)
+                          timeout_s=40, min_drawn=0.10)
     finally:
         handle.stop()
     assert "usb_insert" in shot.page_text and "TDA" in shot.page_text

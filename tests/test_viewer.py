@@ -19,6 +19,7 @@ from dtlib.viewer import (
     coloured_fraction,
     demo_episode,
     draw_boxes,
+    drawn_fraction,
     find_chromium,
     integrate_chunk,
     load_episode,
@@ -290,14 +291,13 @@ def test_browser_shows_the_scene_and_the_task(tmp_path):
     handle = start_viewer(episode, port=free_port(), verbose=False)
     try:
         shot = screenshot(handle.url, tmp_path / "scene.png", wait_s=1.0, size=(800, 500),
-                          wait_text="peg_in_hole", timeout_s=40)
+                          wait_text="peg_in_hole", timeout_s=40, min_drawn=0.10)
     finally:
         handle.stop()
     assert shot.path.is_file()
     assert "peg_in_hole" in shot.page_text and "Success: yes" in shot.page_text
     x, y, w, h = shot.canvas_box
-    canvas = shot.image[y : y + h, x : x + w]
-    left = canvas[:, : int(0.55 * w)]  # the GUI panel sits on the right
-    not_white = (np.abs(left.astype(int) - 255).max(-1) > 30).mean()
+    left = shot.image[y : y + h, x : x + int(0.55 * w)]  # the GUI panel sits on the right
+    not_white = drawn_fraction(shot.image, shot.canvas_box)
     assert not_white > 0.10, f"canvas looks blank: {not_white:.1%} non-background pixels"
     assert coloured_fraction(left, 40) > 0.002  # the robot, the objects, the coloured layers

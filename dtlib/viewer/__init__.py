@@ -22,10 +22,10 @@ from dtlib.viewer.app import (
     serve_forever,
     start_viewer,
 )
-from dtlib.viewer.browser import coloured_fraction, find_chromium, screenshot, screenshots
+from dtlib.viewer.browser import coloured_fraction, drawn_fraction, find_chromium, screenshot, screenshots
 from dtlib.viewer.chunks import TDAChunks, integrate_chunk, synthetic_tda
 from dtlib.viewer.cli import add_cli
 
 __all__ = ["TDAChunks", "ViewerHandle", "add_cli", "camera_url", "coloured_fraction", "demo_episode", "draw_boxes",
-           "find_chromium", "free_port", "integrate_chunk", "load_episode", "screenshot", "screenshots",
-           "serve_forever", "start_viewer", "synthetic_tda"]
+           "drawn_fraction", "find_chromium", "free_port", "integrate_chunk", "load_episode", "screenshot",
+           "screenshots", "serve_forever", "start_viewer", "synthetic_tda"]

@@ -48,19 +48,23 @@ class Screenshot:
 
 
 def screenshot(url: str, path: str | os.PathLike, wait_s: float = 2.0, size: tuple[int, int] = (1100, 700),
-               wait_text: str | None = None, timeout_s: float = 45.0, hide_gui: bool = False) -> Screenshot:
+               wait_text: str | None = None, timeout_s: float = 45.0, hide_gui: bool = False,
+               min_drawn: float = 0.0) -> Screenshot:
     """Open `url` in headless Chromium and save a PNG of the page to `path`.
 
     Waits (each step at most `timeout_s`) for the canvas, for `wait_text` in the page when given,
-    then `wait_s` more for the scene to draw. `hide_gui` hides viser's control panel (for figures).
+    then `wait_s` more for the scene to draw. With `min_drawn` > 0 it then re-shoots every 0.5 s, up to
+    `timeout_s`, until that fraction of the canvas's left part (the GUI panel sits on the right) differs from
+    the white background (`drawn_fraction`): on a loaded machine WebGL's first frames can lag the page by
+    seconds. `hide_gui` hides viser's control panel (for figures).
     Raises RuntimeError when no Chromium exists, TimeoutError when the page does not come up.
     """
-    return screenshots([(url, path, hide_gui)], wait_s, size, wait_text, timeout_s)[0]
+    return screenshots([(url, path, hide_gui)], wait_s, size, wait_text, timeout_s, min_drawn)[0]
 
 
 def screenshots(shots: list[tuple[str, str | os.PathLike, bool]], wait_s: float = 2.0,
                 size: tuple[int, int] = (1100, 700), wait_text: str | None = None,
-                timeout_s: float = 45.0) -> list[Screenshot]:
+                timeout_s: float = 45.0, min_drawn: float = 0.0) -> list[Screenshot]:
     """Several `(url, path, hide_gui)` shots from one browser launch (see `screenshot`).
 
     Inside a running asyncio loop (a Jupyter kernel) the browser is driven from a worker thread,
@@ -69,7 +73,7 @@ def screenshots(shots: list[tuple[str, str | os.PathLike, bool]], wait_s: float 
     import asyncio
     from concurrent.futures import ThreadPoolExecutor
 
-    args = (list(shots), wait_s, size, wait_text, timeout_s)
+    args = (list(shots), wait_s, size, wait_text, timeout_s, min_drawn)
     try:
         asyncio.get_running_loop()
     except RuntimeError:
@@ -79,7 +83,7 @@ def screenshots(shots: list[tuple[str, str | os.PathLike, bool]], wait_s: float 
 
 
 def _screenshots(shots: list, wait_s: float, size: tuple[int, int], wait_text: str | None,
-                 timeout_s: float) -> list[Screenshot]:
+                 timeout_s: float, min_drawn: float) -> list[Screenshot]:
     from playwright.sync_api import sync_playwright
 
     exe = find_chromium()
@@ -92,7 +96,7 @@ def _screenshots(shots: list, wait_s: float, size: tuple[int, int], wait_text: s
         browser = p.chromium.launch(executable_path=exe, args=list(CHROMIUM_ARGS), headless=True, timeout=ms)
         try:
             for url, path, hide_gui in shots:
-                out.append(_shoot(browser, url, Path(path), wait_s, size, wait_text, ms, hide_gui, t0))
+                out.append(_shoot(browser, url, Path(path), wait_s, size, wait_text, ms, hide_gui, t0, min_drawn))
                 t0 = time.monotonic()
         finally:
             browser.close()
@@ -100,7 +104,9 @@ def _screenshots(shots: list, wait_s: float, size: tuple[int, int], wait_text: s
 
 
 def _shoot(browser, url: str, path: Path, wait_s: float, size: tuple[int, int], wait_text: str | None,
-           ms: int, hide_gui: bool, t0: float) -> Screenshot:
+           ms: int, hide_gui: bool, t0: float, min_drawn: float) -> Screenshot:
+    import io
+
     from PIL import Image
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
@@ -121,13 +127,27 @@ def _shoot(browser, url: str, path: Path, wait_s: float, size: tuple[int, int], 
             page.add_style_tag(content=".mantine-Paper-root, .mantine-Notifications-root "
                                        "{ visibility: hidden !important; }")
         page.wait_for_timeout(int(1000 * wait_s))
-        page.screenshot(path=str(path), timeout=ms)
         bb = canvas.bounding_box() or {"x": 0, "y": 0, "width": size[0], "height": size[1]}
+        box = tuple(int(round(bb[k])) for k in ("x", "y", "width", "height"))
+        deadline = time.monotonic() + ms / 1000
+        while True:
+            png = page.screenshot(timeout=ms)
+            image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+            if min_drawn <= 0 or drawn_fraction(image, box) >= min_drawn or time.monotonic() > deadline:
+                break
+            page.wait_for_timeout(500)
+        path.write_bytes(png)
     finally:
         page.close()
-    image = np.asarray(Image.open(path).convert("RGB"))
-    box = tuple(int(round(bb[k])) for k in ("x", "y", "width", "height"))
     return Screenshot(path, image, box, text, time.monotonic() - t0)
+
+
+def drawn_fraction(image: np.ndarray, box: tuple[int, int, int, int], left: float = 0.55) -> float:
+    """Fraction of the canvas `box` = (x, y, w, h)'s left `left` share whose pixels differ from white by over 30
+    in some channel: how much of the 3D view has drawn (viser's GUI panel covers the right of the canvas)."""
+    x, y, w, h = box
+    part = np.asarray(image, dtype=np.int16)[y : y + h, x : x + int(left * w), :3]
+    return float((np.abs(part - 255).max(-1) > 30).mean()) if part.size else 0.0
 
 
 def coloured_fraction(image: np.ndarray, min_chroma: int = 40) -> float:
