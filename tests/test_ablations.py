@@ -92,3 +92,26 @@ def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     n_all = len(A.data_subset(list((Path(data)).rglob("*.h5"))))
     assert avg.loc["act@50%", "episodes"] < n_all
     assert (tmp_path / "grid" / "act@50%" / "data.txt").is_file()
+    # the correction study's table: gains recorded once, per-task counts and failure causes from the results
+    from dtlib.eval.correction import correction_gain
+    from dtlib.eval.offline import final_checkpoint
+    from dtlib.policies import load_policy
+
+    record = A.run_cell(cells[1], SMOKE, data, tmp_path / "grid", gain=True, **kw)
+    assert (tmp_path / "grid" / "act_tactile" / "run" / "stage1" / "log.csv").read_text() == log  # still not retrained
+    policy = load_policy(final_checkpoint(tmp_path / "grid" / "act_tactile" / "run"), preset="smoke",
+                         inference="chunk")
+    direct = correction_gain(policy, data, SMOKE).set_index("task").loc["all", "gain"]
+    assert record["correction_gain"] == pytest.approx(direct, abs=1e-3)
+    study = A.study_table(tmp_path / "grid", ["act@50%", "act_tactile"], SMOKE).set_index("cell")
+    assert study.loc["act_tactile", "correction_gain"] == record["correction_gain"]
+    assert pd.isna(study.loc["act@50%", "correction_gain"])  # never asked for
+    assert list(study.successes) == list(avg.successes) and list(study.trials) == [2, 2]
+    assert study.loc["act_tactile", "peg_in_hole"] == avg.loc["act_tactile", "successes"]
+    assert study.loc["act_tactile", "changes"] == '{"train.lr": 0.001}'
+    assert (study.dart_sigma_mm == SMOKE.sim.dart_sigma_mm).all() and (study.chunk == SMOKE.model.chunk).all()
+    for _, row in study.iterrows():
+        causes = [int(part.rsplit(" ", 1)[1]) for part in row.failures.split("; ") if part]
+        assert sum(causes) == row.trials - row.successes
+    with pytest.raises(ValueError, match="nope"):
+        A.study_table(tmp_path / "grid", ["nope"], SMOKE)

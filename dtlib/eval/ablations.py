@@ -121,9 +121,13 @@ def _write_manifest(path: Path, files: Sequence[Path]) -> Path:
 
 def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: str | os.PathLike, *,
              tasks: Sequence[str] | str = "all", trials: int = 30, engine: str = "mujoco", world_model=None,
-             envs: int = 4, workers: int = 1, progress: bool = False, threads: int | None = None) -> dict[str, Any]:
-    """Train (or resume / skip) and evaluate (or resume / skip) one cell; returns its ``cell.json`` record."""
+             envs: int = 4, workers: int = 1, progress: bool = False, threads: int | None = None,
+             gain: bool = False) -> dict[str, Any]:
+    """Train (or resume / skip) and evaluate (or resume / skip) one cell; returns its ``cell.json`` record. With
+    `gain`, the record also gets the trained policy's pooled correction gain on the held-out episodes of `data`
+    (`dtlib.eval.correction.correction_gain`; computed once, kept on reruns)."""
     from dtlib.data.clips import episode_files
+    from dtlib.data.episode import open_episode
     from dtlib.eval.evaluate import evaluate
     from dtlib.eval.offline import final_checkpoint
     from dtlib.train.policy import train_policy
@@ -133,17 +137,27 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     folder.mkdir(parents=True, exist_ok=True)
     record_path = folder / CELL_JSON
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
-    record.update(cell=asdict(cell), preset=base.name, engine=engine, trials=int(trials))
+    record.update(cell=asdict(cell), preset=base.name, engine=engine, trials=int(trials), data=str(data))
     files = episode_files(Path(data))
     subset = data_subset(files, cell.data_fraction, cell.episodes_per_task)
     manifest = _write_manifest(folder / "data.txt", subset) if len(subset) < len(files) else Path(data)
     record["episodes"] = len(subset)
+    with open_episode(subset[0]) as ep:
+        record["dart_sigma_mm"] = float(ep.attrs.get("dart_sigma_mm", 0.0))  # DART's noise in the demonstrations
     t0 = time.perf_counter()
     run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
                        progress=progress, threads=threads)
     record["train_s"] = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
                                   if k.startswith("stage") and s["history"]), 1)  # the stages' logged wall time
     record["train_call_s"] = round(time.perf_counter() - t0, 1)
+    if gain and "correction_gain" not in record:
+        from dtlib.eval.correction import correction_gain
+        from dtlib.eval.offline import ALL
+        from dtlib.policies import load_policy
+
+        policy = load_policy(final_checkpoint(folder / "run"), preset=base.name, inference="chunk")
+        table = correction_gain(policy, manifest, base).set_index("task")
+        record["correction_gain"] = round(float(table.loc[ALL, "gain"]), 3)
     write_json_atomic(record_path, record)
     t1 = time.perf_counter()
     rows = evaluate(final_checkpoint(folder / "run"), engine, tasks, trials=trials, seed=0, out=folder / "results.csv",
@@ -201,6 +215,43 @@ def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None) -> p
                          "episodes_per_task": record["cell"]["episodes_per_task"],
                          "train_s": record.get("train_s"), "eval_s": record.get("eval_s")})
     return pd.DataFrame(rows)
+
+
+STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "chunk", "stage1_steps", "correction_gain",
+                 "successes", "trials", "failures", "train_s", "eval_wall_s")
+
+
+def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | str) -> pd.DataFrame:
+    """One row per cell of `names` (each evaluated under `root`): its variant, the config fields it changes, its
+    data manifest and that data's DART σ (mm, from the first episode), the chunk and Stage-1 steps it trained with,
+    its correction gain when recorded (`run_cell(gain=True)`), successes per task and pooled, the failure causes
+    by count, and its train / evaluation seconds: the table of notebook 07's correction study (TRAINING §14–19)."""
+    from dtlib.eval.evaluate import read_results
+
+    base = get_preset(preset) if isinstance(preset, str) else preset
+    root, rows, tasks = Path(root), [], set()
+    for name in names:
+        folder = root / name
+        if not (folder / "results.csv").is_file() or not (folder / CELL_JSON).is_file():
+            raise ValueError(f"cell {name!r} has no results under {root} (run_cell writes results.csv and {CELL_JSON})")
+        record = json.loads((folder / CELL_JSON).read_text())
+        cell = Cell(**record["cell"])
+        cfg = cell.preset(base)
+        trials = pd.DataFrame(read_results(folder / "results.csv"))
+        failures = trials.loc[~trials["success"].astype(bool), "failure"].value_counts()
+        changes = {**cell.model, **{f"train.{k}": v for k, v in cell.train.items()}}
+        row = {"cell": name, "variant": cell.variant, "changes": json.dumps(changes, sort_keys=True),
+               "data": record.get("data"), "dart_sigma_mm": record.get("dart_sigma_mm"), "chunk": cfg.model.chunk,
+               "stage1_steps": cfg.train.stage1_steps,
+               "correction_gain": record.get("correction_gain"), "successes": int(trials["success"].sum()),
+               "trials": len(trials), "failures": "; ".join(f"{k} {v}" for k, v in failures.items()),
+               "train_s": record.get("train_s"), "eval_wall_s": record.get("eval_call_s")}
+        for task, g in trials.groupby("task"):
+            row[task] = int(g["success"].sum())
+            tasks.add(task)
+        rows.append(row)
+    columns = list(STUDY_COLUMNS[:8]) + sorted(tasks) + list(STUDY_COLUMNS[8:])
+    return pd.DataFrame(rows).reindex(columns=columns)
 
 
 def paired_to(root: str | os.PathLike, reference: str, names: Sequence[str], alpha: float = 0.05) -> pd.DataFrame:
