@@ -420,3 +420,29 @@ def test_a_fresh_frozen_rgb_trunk_uses_its_stored_batchnorm_statistics():
     with torch.no_grad():
         alone, together = enc.trunk(x[:1]), enc.trunk(x)[:1]
     torch.testing.assert_close(alone, together, rtol=1e-4, atol=1e-5)
+
+
+def test_a_wrist_crop_feeds_the_trunk_the_cut_out_pixels(smoke):
+    from dataclasses import replace
+
+    from dtlib.models.encoders import crop_pixels
+    from dtlib.models.token_cache import encoder_fingerprint
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 255, (2, 72, 128, 3), dtype=np.uint8)
+    crop = (0.0, 0.25, 0.75, 0.5)
+    rows, cols = crop_pixels(crop, (72, 128))
+    assert (rows, cols) == (slice(0, 54), slice(32, 96))
+    whole = RGBEncoder(8, (36, 64), 2, seed=1)
+    cut = RGBEncoder(8, (36, 64), 2, seed=1, crop=crop)
+    torch.testing.assert_close(cut.features(frames), whole.features(frames[:, 0:54, 32:96]))
+    assert not torch.allclose(cut.features(frames), whole.features(frames))
+    preset, _ = smoke
+    plain = ThinkDreamAct(preset.model).policy
+    cropped = ThinkDreamAct(replace(preset.model, wrist_crop=crop)).policy
+    assert cropped.rgb["wrist_rgb"].crop == crop and cropped.rgb["tpv_rgb"].crop == (0.0, 0.0, 1.0, 1.0)
+    assert encoder_fingerprint(cropped) != encoder_fingerprint(plain)  # a cropped cache is another cache
+    assert encoder_fingerprint(ThinkDreamAct(preset.model).policy) == encoder_fingerprint(plain)
+    for bad in [(0.0, 0.5, 1.0, 0.6), (0.0, 0.0, 0.0, 1.0), (-0.1, 0.0, 0.5, 0.5), (0.0, 0.0, 1.0)]:
+        with pytest.raises(ValueError, match="wrist_crop"):
+            ThinkDreamAct(replace(preset.model, wrist_crop=bad))

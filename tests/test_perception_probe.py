@@ -101,8 +101,10 @@ def test_feature_probe_reads_what_the_features_locate(tmp_path):
         files.append(tmp_path / "peg_in_hole" / f"e{e}.h5")
         write_episode(files[-1], arrays, attrs)
     table = feature_probe(files[:9], files[9:], {"sees": {"wrist": _Centroid(), "tpv": _Centroid()},
-                                                  "blind": {"wrist": _Blind(), "tpv": _Blind()}},
+                                                  "blind": {"wrist": _Blind(), "tpv": _Blind()},
+                                                  "wrist_only": {"wrist": _Centroid()}},
                           tasks=["peg_in_hole"], stride=1)
+    assert set(table[table.encoder == "wrist_only"].camera) == {"wrist"}  # a camera it lacks is skipped
     rms = table.set_index(["encoder", "camera"])["rms_mm"]
     base = float(table["baseline_rms_mm"].iloc[0])
     assert base > 1.0

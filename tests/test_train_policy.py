@@ -296,6 +296,20 @@ def test_a_killed_run_resumes_and_reproduces_the_losses(env, act_run, monkeypatc
         assert weights == (reference / kind / "model.safetensors").read_bytes()
 
 
+def test_later_fields_are_recorded_only_when_they_differ_from_their_defaults():
+    # runs recorded before these fields existed hold none of them and must still resume
+    model = TP._model_recipe(SMOKE, "act")
+    train = TP._train_recipe(SMOKE)
+    assert not set(TP.LATER_MODEL_FIELDS) & set(model) and not set(TP.LATER_TRAIN_FIELDS) & set(train)
+    for field, value in TP.LATER_MODEL_FIELDS.items():
+        assert getattr(SMOKE.model, field) == value
+    changed = replace(SMOKE, model=replace(SMOKE.model, wrist_crop=(0.0, 0.25, 0.75, 0.5), oracle_fit=True),
+                      train=replace(SMOKE.train, first_action_weight=20.0))
+    assert TP._model_recipe(changed, "oracle")["wrist_crop"] == (0.0, 0.25, 0.75, 0.5)
+    assert TP._model_recipe(changed, "oracle")["oracle_fit"] is True
+    assert TP._train_recipe(changed)["first_action_weight"] == 20.0
+
+
 def test_another_recipe_is_refused_naming_the_fields(env, act_run):
     other = replace(SMOKE, train=replace(SMOKE.train, lr=3e-4))
     with pytest.raises(ValueError, match=re.escape(f"another recipe (train.lr: {SMOKE.train.lr} → 0.0003); delete")

@@ -60,6 +60,8 @@ class ModelConfig:
     kl_weight: float = 10.0  # β_KL of the CVAE
     rgb_backbone: str = "resnet18"  # torchvision trunk for the TPV and wrist cameras
     rgb_image_hw: tuple[int, int] = (36, 64)  # (H, W) fed to the RGB trunk (renders are resized to it)
+    wrist_crop: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)  # (top, left, height, width) share of the
+    # wrist frame cut out before the resize: a crop around the fingers puts more pixels on the fit (issue 15, item 7)
     rgb_frozen: bool = True  # frozen trunk whose tokens are cached (App. B freezes ResNets)
     rgb_layers: int = 2  # ResNet-18 stages kept (1–4); token stride 2^(rgb_layers+1) (ACT keeps 4)
     rgb_weights: str = ""  # local file of ResNet-18 weights (state dict); "" = seeded random init

@@ -185,13 +185,12 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
                   tasks: Sequence[str] = INSERTION_TASKS, stride: int = 2) -> pd.DataFrame:
     """What a frozen RGB trunk's features say about the fit at approach: a ridge (α by grouped CV over training
     episodes) from one camera's flattened features (`RGBEncoder.features`, the token cache's input) to the fit's
-    offset from the tip (`approach_frames`), scored on the held-out episodes `test_files`.
-
-    `encoders`: name → {camera: RGBEncoder}. One row per (task, camera, encoder) with the held-out RMS and median
-    error (mm, over x and y) and the predict-the-training-mean baseline. The features are standardised per
-    (token, channel) by the training frames exactly as the policy's `RGBEncoder` does (`feature_stats`). Unlike
-    `fit_probe`'s CNN this trains nothing in the trunk: it says what a linear read-out of the cached features can
-    place."""
+    offset from the tip (`approach_frames`), scored on the held-out episodes `test_files`. `encoders`: name →
+    {camera: RGBEncoder} (a camera it lacks is skipped). One row per (task, camera, encoder) with the held-out
+    RMS and median error (mm, over x and y) and the predict-the-training-mean baseline. The features are
+    standardised per (token, channel) by the training frames exactly as the policy's `RGBEncoder` does
+    (`feature_stats`). Unlike `fit_probe`'s CNN this trains nothing in the trunk: it says what a linear read-out
+    of the cached features can place."""
     from dtlib.eval.metrics import ridge_probe
     from dtlib.models.encoders import feature_stats
 
@@ -206,6 +205,8 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
             a, b = approach_frames(tr, camera, stride=stride), approach_frames(te, camera, stride=stride)
             base = float(np.sqrt(((b.target_mm - a.target_mm.mean(0)) ** 2).sum(1).mean()))
             for name, by_camera in encoders.items():
+                if camera not in by_camera:  # an encoder set for some cameras only (e.g. a wrist crop)
+                    continue
                 enc = by_camera[camera]
                 with torch.no_grad():
                     fa, fb = (np.concatenate([enc.features(f.images[i:i + 256]).numpy()
@@ -221,13 +222,15 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
     return pd.DataFrame(rows)
 
 
-def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "") -> pd.DataFrame:
+def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "",
+                        wrist_crop: Sequence[float] | None = None) -> pd.DataFrame:
     """`feature_probe` on the MuJoCo episodes of `data` split as the policy trainer splits them (its validation
-    episodes held out), for the preset's seeded random trunks and, with `rgb_weights`, a trunk from that file."""
+    episodes held out), for the preset's seeded random trunks, with `rgb_weights` a trunk from that file, and with
+    `wrist_crop` (`ModelConfig.wrist_crop`) the random wrist trunk fed that crop (encoder ``random_crop``)."""
     from dtlib.core.config import get_preset
     from dtlib.data.clips import episode_files
     from dtlib.models.batch import CAMERAS as STREAMS
-    from dtlib.models.encoders import RGBEncoder
+    from dtlib.models.encoders import RGBEncoder, check_crop
     from dtlib.train.policy import trainer_split
     from dtlib.train.rgb_pretrain import engine_of
 
@@ -239,12 +242,16 @@ def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "") ->
                            for i, s in enumerate(STREAMS)}}  # the policy's seeds (dtlib.models.act)
     if rgb_weights:
         encoders["in_domain"] = {c: RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, weights=rgb_weights) for c in CAMERAS}
+    if wrist_crop is not None:
+        encoders["random_crop"] = {"wrist": RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=STREAMS.index("wrist_rgb"),
+                                                       crop=check_crop(wrist_crop, "wrist_crop"))}
     return feature_probe(split["train"], split["val"], encoders)
 
 
 def _cmd(args: argparse.Namespace) -> int:
     if args.features:
-        table = feature_probe_split(args.preset, args.data, args.rgb_weights)
+        crop = tuple(float(v) for v in args.wrist_crop.split(",")) if args.wrist_crop else None
+        table = feature_probe_split(args.preset, args.data, args.rgb_weights, crop)
         print(table.to_string(index=False))
         if args.out:
             write_table_atomic(table, args.out)
@@ -271,4 +278,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="probe the frozen trunks' features instead (ridge; --data: a manifest, split as the trainer)")
     p.add_argument("--preset", default="cpu", help="preset of --features")
     p.add_argument("--rgb-weights", default="", help="with --features: also a trunk from this weights file")
+    p.add_argument("--wrist-crop", default="", help="with --features: also the wrist trunk on this crop, 'top,left,"
+                                                     "height,width' shares of the frame (e.g. 0,0.25,0.75,0.5)")
     p.set_defaults(func=_cmd)

@@ -32,10 +32,12 @@ from torch import nn
 
 from dtlib.models import batch as B_
 from dtlib.models.encoders import (
+    FULL_FRAME,
     LanguageEncoder,
     ProprioEncoder,
     RGBEncoder,
     TactileEncoder,
+    check_crop,
     lang_dim,
 )
 from dtlib.models.vit import ViT, sincos_1d, sincos_2d
@@ -73,8 +75,10 @@ class ObservationInputs(nn.Module):
             raise ValueError(f"tactile must be True or False (feed the tactile streams), got {cfg.tactile!r}")
         self.cfg = cfg
         d = cfg.hidden_dim
+        crops = {"wrist_rgb": check_crop(cfg.wrist_crop, "wrist_crop")}  # the TPV stays whole: HSA's boxes live on it
         self.rgb = nn.ModuleDict({cam: RGBEncoder(d, cfg.rgb_image_hw, cfg.rgb_layers, cfg.rgb_frozen,
-                                                  cfg.rgb_weights, seed=i) for i, cam in enumerate(B_.CAMERAS)})
+                                                  cfg.rgb_weights, seed=i, crop=crops.get(cam, FULL_FRAME))
+                                  for i, cam in enumerate(B_.CAMERAS)})
         self.tactile = TactileEncoder(cfg, SENSORS, vit)
         self.lang_dim = lang_dim(cfg)
         self.grid_hw = self.rgb["tpv_rgb"].grid_hw

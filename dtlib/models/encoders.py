@@ -5,7 +5,9 @@
   cut after stage `rgb_layers` (token stride ``2^(rgb_layers+1)``: 8 after layer2, 32 after layer4 as
   in ACT), then a 1×1 projection to the transformer width. `rgb_grid_hw` gives the token grid, so a
   camera box maps onto tokens with `dtlib.core.camera.box_to_patch_mask` (`box_token_masks`). Tokens of
-  both cameras get the fixed 2-D sin-cos position of ACT's width-wise concatenation of the cameras.
+  both cameras get the fixed 2-D sin-cos position of ACT's width-wise concatenation of the cameras. A camera may
+  see a crop of its frame (`ModelConfig.wrist_crop`: the wrist camera around the fingers, at up to the render's
+  own resolution, since the fit fills a fifth of the full frame; the TPV stays whole, as HSA's boxes live on it).
 - Tactile (App. B "Residual Adapter"): a frozen patch-token ViT (`dtlib.models.vit.ViT`, the world model's
   encoder W_φ), then per sensor ``z' = z + α·MLP(LN(z))`` on all patch tokens (3 layers, hidden 512,
   GELU, dropout 0.1, α learnable, α₀ = 0.1) and attention pooling with one learned query and 8 heads
@@ -78,11 +80,39 @@ def rgb_grid_hw(image_hw: tuple[int, int], layers: int) -> tuple[int, int]:
     return h, w
 
 
-def images_to_float(images: torch.Tensor | np.ndarray, image_hw: tuple[int, int], name: str) -> torch.Tensor:
-    """uint8 or [0, 1] float images (B, H, W, 3) → float (B, 3, h, w) resized to `image_hw`."""
+FULL_FRAME = (0.0, 0.0, 1.0, 1.0)  # a crop (top, left, height, width) that keeps the whole frame
+
+
+def check_crop(crop: Sequence[float], name: str = "crop") -> tuple[float, float, float, float]:
+    """`crop` as a (top, left, height, width) tuple of frame shares inside [0, 1], or a ValueError naming `name`."""
+    c = tuple(float(v) for v in crop)
+    if (len(c) != 4 or not all(math.isfinite(v) for v in c) or c[0] < 0 or c[1] < 0 or c[2] <= 0 or c[3] <= 0
+            or c[0] + c[2] > 1 + 1e-9 or c[1] + c[3] > 1 + 1e-9):
+        raise ValueError(f"{name} must be (top, left, height, width) shares of the frame with top + height ≤ 1 and "
+                         f"left + width ≤ 1, all ≥ 0 and the sizes > 0, got {tuple(crop)}")
+    return c
+
+
+def crop_pixels(crop: Sequence[float], hw: tuple[int, int]) -> tuple[slice, slice]:
+    """The row and column slices of `crop` (shares, `check_crop`) on a frame of `hw` pixels (rounded to pixels,
+    at least one)."""
+    top, left, height, width = crop
+    y0, x0 = int(round(top * hw[0])), int(round(left * hw[1]))
+    y1 = max(y0 + 1, min(hw[0], int(round((top + height) * hw[0]))))
+    x1 = max(x0 + 1, min(hw[1], int(round((left + width) * hw[1]))))
+    return slice(y0, y1), slice(x0, x1)
+
+
+def images_to_float(images: torch.Tensor | np.ndarray, image_hw: tuple[int, int], name: str,
+                    crop: Sequence[float] = FULL_FRAME) -> torch.Tensor:
+    """uint8 or [0, 1] float images (B, H, W, 3) → float (B, 3, h, w): the `crop` (`check_crop`) resized to
+    `image_hw`."""
     x = torch.as_tensor(images)
     if x.ndim != 4 or x.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (B, H, W, 3), got {tuple(x.shape)}")
+    if tuple(crop) != FULL_FRAME:
+        rows, cols = crop_pixels(crop, (x.shape[1], x.shape[2]))
+        x = x[:, rows, cols]
     x = x.permute(0, 3, 1, 2)
     x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
     if tuple(x.shape[-2:]) != tuple(image_hw):
@@ -94,9 +124,10 @@ class RGBEncoder(nn.Module):
     """ResNet-18 trunk (to stage `layers`) + 1×1 projection: images (B, H, W, 3) → tokens (B, G, d)."""
 
     def __init__(self, hidden_dim: int, image_hw: tuple[int, int], layers: int = 2, frozen: bool = True,
-                 weights: str = "", seed: int = 0):
+                 weights: str = "", seed: int = 0, crop: Sequence[float] = FULL_FRAME):
         super().__init__()
         self.image_hw = tuple(int(v) for v in image_hw)
+        self.crop = check_crop(crop)  # the share of each frame the trunk sees (resized to image_hw)
         self.layers = layers
         self.grid_hw = rgb_grid_hw(self.image_hw, layers)
         self.stride = 2 ** (layers + 1)
@@ -153,7 +184,7 @@ class RGBEncoder(nn.Module):
 
     def features(self, images: torch.Tensor | np.ndarray, name: str = "images") -> torch.Tensor:
         """Trunk features, flattened row-major: (B, G, C) (what the token cache stores)."""
-        x = images_to_float(images, self.image_hw, name)
+        x = images_to_float(images, self.image_hw, name, self.crop)
         x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         if self.frozen:
             with torch.no_grad():

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from dtlib.core.io import write_atomic, write_text_atomic
 from dtlib.models.batch import CAMERAS
-from dtlib.models.encoders import torch_threads
+from dtlib.models.encoders import FULL_FRAME, torch_threads
 
 STREAMS = (*CAMERAS, "tactile_rgb")
 
@@ -40,6 +40,9 @@ def encoder_fingerprint(policy) -> str:
     h = hashlib.sha256()
     cfg = policy.cfg
     h.update(repr((cfg.rgb_image_hw, cfg.rgb_layers, cfg.tactile_image_hw, cfg.tactile_patch)).encode())
+    crops = tuple(policy.rgb[cam].crop for cam in CAMERAS)
+    if any(c != FULL_FRAME for c in crops):  # whole frames keep the fingerprints of the caches made before crops
+        h.update(repr(crops).encode())
     modules = [policy.rgb[cam].trunk for cam in CAMERAS] + [policy.tactile.vit]
     for module in modules:
         for name, t in sorted(module.state_dict().items()):

@@ -75,7 +75,7 @@ from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.models.batch import CAMERAS, FIT_KEY, IN_HAND_KEY
 from dtlib.models.diffusion import as_previous
-from dtlib.models.encoders import feature_stats, torch_threads
+from dtlib.models.encoders import FULL_FRAME, feature_stats, torch_threads
 from dtlib.models.token_cache import TokenCache, build_token_cache, cache_dir_for
 from dtlib.models.world_model import ENCODER
 from dtlib.policies.processor import Normalizer
@@ -202,23 +202,29 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+# fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
+# that the earlier runs still resume
+LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME}
+LATER_TRAIN_FIELDS = {"first_action_weight": 1.0}
+
+
+def _without_defaults(config: dict, later: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in later or v != later[k]}
+
+
 def _model_recipe(preset: Preset, variant: str) -> dict:
     """The model config a variant trains with. `oracle_in_hand` is recorded for the oracle only, so that the runs of
-    every other variant recorded before the field existed still resume (it is False for them)."""
+    every other variant recorded before the field existed still resume (it is False for them); likewise the
+    `LATER_MODEL_FIELDS` only when they differ from their defaults."""
     model = asdict(replace(preset.model, tactile=variant not in NO_TOUCH, oracle_in_hand=variant in ORACLES))
     if variant not in ORACLES:
         del model["oracle_in_hand"]
-    if not model["oracle_fit"]:  # recorded only when on: runs from before the field existed still resume
-        del model["oracle_fit"]
-    return model
+    return _without_defaults(model, LATER_MODEL_FIELDS)
 
 
 def _train_recipe(preset: Preset) -> dict:
-    """The training config as recorded; `first_action_weight` only when it is not 1 (runs from before it resume)."""
-    train = asdict(preset.train)
-    if train["first_action_weight"] == 1.0:
-        del train["first_action_weight"]
-    return train
+    """The training config as recorded; the `LATER_TRAIN_FIELDS` only when they differ from their defaults."""
+    return _without_defaults(asdict(preset.train), LATER_TRAIN_FIELDS)
 
 
 def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,
