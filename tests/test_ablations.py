@@ -1,6 +1,7 @@
 """Ablation grids (dtlib.eval.ablations): nested data subsets, cell validation, a two-cell smoke grid that
 resumes after a kill."""
 
+import json
 import math
 from pathlib import Path
 
@@ -97,7 +98,10 @@ def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     from dtlib.eval.offline import final_checkpoint
     from dtlib.policies import load_policy
 
+    before = json.loads((tmp_path / "grid" / "act_tactile" / "cell.json").read_text())
     record = A.run_cell(cells[1], SMOKE, data, tmp_path / "grid", gain=True, **kw)
+    for key in ("train_s", "train_call_s", "eval_s", "eval_call_s"):  # a rerun that did no work keeps the seconds
+        assert record[key] == before[key] > 0
     assert (tmp_path / "grid" / "act_tactile" / "run" / "stage1" / "log.csv").read_text() == log  # still not retrained
     policy = load_policy(final_checkpoint(tmp_path / "grid" / "act_tactile" / "run"), preset="smoke",
                          inference="chunk")

@@ -128,7 +128,7 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     (`dtlib.eval.correction.correction_gain`; computed once, kept on reruns)."""
     from dtlib.data.clips import episode_files
     from dtlib.data.episode import open_episode
-    from dtlib.eval.evaluate import evaluate
+    from dtlib.eval.evaluate import evaluate, read_results
     from dtlib.eval.offline import final_checkpoint
     from dtlib.train.policy import train_policy
 
@@ -147,9 +147,11 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     t0 = time.perf_counter()
     run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
                        progress=progress, threads=threads)
-    record["train_s"] = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
-                                  if k.startswith("stage") and s["history"]), 1)  # the stages' logged wall time
-    record["train_call_s"] = round(time.perf_counter() - t0, 1)
+    train_s = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
+                        if k.startswith("stage") and s["history"]), 1)  # the stages' logged wall time
+    if train_s != record.get("train_s") or "train_call_s" not in record:  # the calls that trained, summed over
+        record["train_call_s"] = round(record.get("train_call_s", 0.0) + time.perf_counter() - t0, 1)  # reruns
+    record["train_s"] = train_s
     if gain and "correction_gain" not in record:
         from dtlib.eval.correction import correction_gain
         from dtlib.eval.offline import ALL
@@ -160,10 +162,12 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
         record["correction_gain"] = round(float(table.loc[ALL, "gain"]), 3)
     write_json_atomic(record_path, record)
     t1 = time.perf_counter()
+    done = len(read_results(folder / "results.csv")) if (folder / "results.csv").is_file() else 0
     rows = evaluate(final_checkpoint(folder / "run"), engine, tasks, trials=trials, seed=0, out=folder / "results.csv",
                     preset=base, inference="chunk", envs=envs, workers=workers, progress=progress)
     record["eval_s"] = round(float(rows["wall_s"].sum()) if len(rows) else 0.0, 1)
-    record["eval_call_s"] = round(time.perf_counter() - t1, 1)
+    if len(rows) > done or "eval_call_s" not in record:  # the calls that ran trials, summed over resumes
+        record["eval_call_s"] = round(record.get("eval_call_s", 0.0) + time.perf_counter() - t1, 1)
     write_json_atomic(record_path, record)
     return record
 

@@ -91,6 +91,33 @@ def _ablations(path: Path) -> str:
     return markdown(out)
 
 
+def _changes(text: str) -> str:
+    """A cell's changed config fields (JSON) as ``field = value, …`` ("recipe" when none)."""
+    import json
+
+    fields = json.loads(text) if isinstance(text, str) and text else {}
+    return ", ".join(f"{k} = {json.dumps(v)}" for k, v in fields.items()) or "recipe"
+
+
+def _correction_study(path: Path) -> str:
+    """One row per cell of the correction study (`dtlib.eval.ablations.study_table`): what it changes, its data, the
+    offline correction gain, successes per task and pooled with the Wilson 95 % interval, and its failure causes."""
+    from dtlib.eval.stats import wilson
+
+    df = pd.read_csv(path)
+    tasks = [c for c in ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization") if c in df.columns]
+    pooled = []
+    for k, n in zip(df.successes, df.trials, strict=True):
+        lo, hi = wilson(int(k), int(n))
+        pooled.append(f"{k} / {n} [{100 * lo:.0f}–{100 * hi:.0f} %]")
+    data = [f"DART {s:g} mm" if s else "exact" for s in df.dart_sigma_mm.fillna(0.0)]
+    out = pd.DataFrame({"cell": df.cell, "variant": df.variant, "changes": df.changes.map(_changes),
+                        "data": data, "gain": df.correction_gain.map(lambda v: "" if pd.isna(v) else _fmt(v, 2)),
+                        **{t.split("_")[0]: df[t] for t in tasks}, "pooled [Wilson 95 %]": pooled,
+                        "failures": df.failures.fillna("")})
+    return markdown(out)
+
+
 PROBE_ROWS = (("contact_position", "tactile: contact position"), ("indentation_depth", "tactile: indentation depth"),
               ("slip_direction", "tactile: slip direction"),
               ("in_hand_offset", "tactile: in-hand offset (both gels touching)"),
@@ -186,6 +213,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "table_mujoco": ("07_table_mujoco.csv", _success),
     "table_pybullet": ("07_table_pybullet.csv", _success),
     "paired": ("07_paired.csv", _paired),
+    "correction_study": ("07_correction_study.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
     "throughput": ("throughput.csv", _throughput),
 }
