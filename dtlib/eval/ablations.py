@@ -221,15 +221,15 @@ def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None) -> p
     return pd.DataFrame(rows)
 
 
-STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "chunk", "stage1_steps", "correction_gain",
-                 "successes", "trials", "failures", "train_s", "eval_wall_s")
+STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "chunk", "stage1_steps", "correction_gain")
+STUDY_TOTALS = ("successes", "trials", "failures", "train_s", "eval_wall_s")  # after one column per task
 
 
 def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | str) -> pd.DataFrame:
     """One row per cell of `names` (each evaluated under `root`): its variant, the config fields it changes, its
-    data manifest and that data's DART σ (mm, from the first episode), the chunk and Stage-1 steps it trained with,
+    data manifest and that data's DART σ (mm, as run_cell recorded it), the chunk and Stage-1 steps it trained with,
     its correction gain when recorded (`run_cell(gain=True)`), successes per task and pooled, the failure causes
-    by count, and its train / evaluation seconds: the table of notebook 07's correction study (TRAINING §14–19)."""
+    by count, and its train / evaluation seconds: the table of notebook 07's correction study (TRAINING §14–20)."""
     from dtlib.eval.evaluate import read_results
 
     base = get_preset(preset) if isinstance(preset, str) else preset
@@ -254,7 +254,7 @@ def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | 
             row[task] = int(g["success"].sum())
             tasks.add(task)
         rows.append(row)
-    columns = list(STUDY_COLUMNS[:8]) + sorted(tasks) + list(STUDY_COLUMNS[8:])
+    columns = [*STUDY_COLUMNS, *sorted(tasks), *STUDY_TOTALS]
     return pd.DataFrame(rows).reindex(columns=columns)
 
 

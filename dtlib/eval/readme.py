@@ -103,9 +103,10 @@ def _correction_study(path: Path) -> str:
     """One row per cell of the correction study (`dtlib.eval.ablations.study_table`): what it changes, its data, the
     offline correction gain, successes per task and pooled with the Wilson 95 % interval, and its failure causes."""
     from dtlib.eval.stats import wilson
+    from dtlib.sim.tasks import TASKS
 
     df = pd.read_csv(path)
-    tasks = [c for c in ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization") if c in df.columns]
+    tasks = [c for c in TASKS if c in df.columns]
     pooled = []
     for k, n in zip(df.successes, df.trials, strict=True):
         lo, hi = wilson(int(k), int(n))

@@ -129,7 +129,7 @@ class ThinkDreamAct(nn.Module):
         enc = out.encoded
         terms = {"action": losses.action_l1(out.actions, torch.as_tensor(batch["action"]).float(),
                                             torch.as_tensor(batch["action_is_pad"]),
-                                            getattr(train_cfg, "first_action_weight", 1.0)),
+                                            train_cfg.first_action_weight),
                  "kl": losses.kl_divergence(enc.mu, enc.logvar)}
         if self.cfg.tactile:
             terms.update(self.hsa_terms(batch, enc, image_hw))
