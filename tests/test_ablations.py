@@ -119,3 +119,5 @@ def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
         assert sum(causes) == row.trials - row.successes
     with pytest.raises(ValueError, match="nope"):
         A.study_table(tmp_path / "grid", ["nope"], SMOKE)
+    with pytest.raises(ValueError, match="results_pybullet.csv"):  # no PyBullet evaluation was written
+        A.study_table(tmp_path / "grid", ["act_tactile"], SMOKE, results="results_pybullet.csv")

@@ -225,23 +225,26 @@ STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "chunk",
 STUDY_TOTALS = ("successes", "trials", "failures", "train_s", "eval_wall_s")  # after one column per task
 
 
-def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | str) -> pd.DataFrame:
+def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | str,
+                results: str = "results.csv") -> pd.DataFrame:
     """One row per cell of `names` (each evaluated under `root`): its variant, the config fields it changes, its
     data manifest and that data's DART σ (mm, as run_cell recorded it), the chunk and Stage-1 steps it trained with,
     its correction gain when recorded (`run_cell(gain=True)`), successes per task and pooled, the failure causes
-    by count, and its train / evaluation seconds: the table of notebook 07's correction study (TRAINING §14–20)."""
+    by count, and its train / evaluation seconds: the table of notebook 07's correction study (TRAINING §14–20).
+    `results`: the cell's results CSV to read (``results_pybullet.csv`` for a PyBullet evaluation written beside
+    the MuJoCo one; its evaluation seconds are then not the cell's recorded ones and are left empty)."""
     from dtlib.eval.evaluate import read_results
 
     base = get_preset(preset) if isinstance(preset, str) else preset
     root, rows, tasks = Path(root), [], set()
     for name in names:
         folder = root / name
-        if not (folder / "results.csv").is_file() or not (folder / CELL_JSON).is_file():
-            raise ValueError(f"cell {name!r} has no results under {root} (run_cell writes results.csv and {CELL_JSON})")
+        if not (folder / results).is_file() or not (folder / CELL_JSON).is_file():
+            raise ValueError(f"cell {name!r} has no {results} or {CELL_JSON} under {root}")
         record = json.loads((folder / CELL_JSON).read_text())
         cell = Cell(**record["cell"])
         cfg = cell.preset(base)
-        trials = pd.DataFrame(read_results(folder / "results.csv"))
+        trials = pd.DataFrame(read_results(folder / results))
         failures = trials.loc[~trials["success"].astype(bool), "failure"].value_counts()
         changes = {**cell.model, **{f"train.{k}": v for k, v in cell.train.items()}}
         row = {"cell": name, "variant": cell.variant, "changes": json.dumps(changes, sort_keys=True),
@@ -249,7 +252,8 @@ def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | 
                "stage1_steps": cfg.train.stage1_steps,
                "correction_gain": record.get("correction_gain"), "successes": int(trials["success"].sum()),
                "trials": len(trials), "failures": "; ".join(f"{k} {v}" for k, v in failures.items()),
-               "train_s": record.get("train_s"), "eval_wall_s": record.get("eval_call_s")}
+               "train_s": record.get("train_s"),
+               "eval_wall_s": record.get("eval_call_s") if results == "results.csv" else None}
         for task, g in trials.groupby("task"):
             row[task] = int(g["success"].sum())
             tasks.add(task)

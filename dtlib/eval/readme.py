@@ -215,6 +215,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "table_pybullet": ("07_table_pybullet.csv", _success),
     "paired": ("07_paired.csv", _paired),
     "correction_study": ("07_correction_study.csv", _correction_study),
+    "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
     "throughput": ("throughput.csv", _throughput),
 }
