@@ -78,6 +78,29 @@ def test_smoke_pretraining_scores_held_out_episodes_and_is_idempotent(tmp_path):
                      progress=False)
 
 
+def test_the_fine_scale_adds_a_saturating_target_and_refuses_a_negative_scale(tmp_path, monkeypatch):
+    """With `fine_mm` the heads also fit tanh(offset / fine_mm): the targets they see are the standardised offsets
+    and, per axis, that tanh (about linear near the fit, ±1 far from it)."""
+    import dtlib.train.rgb_pretrain as rp
+
+    data = ensure_dataset(SMOKE, progress=False)
+    seen = {}
+    mse = rp.F.mse_loss
+
+    def spy(pred, target):
+        seen["target"] = target.detach().clone()
+        return mse(pred, target)
+
+    monkeypatch.setattr(rp.F, "mse_loss", spy)
+    cfg = RGBPretrainConfig(steps=1, batch_size=8, stride=4, fine_mm=2.0)
+    path = pretrain_rgb(SMOKE, data, tmp_path / "fine", cfg, progress=False)
+    assert path.is_file() and seen["target"].shape == (8, 6)
+    fine = seen["target"][:, 3:]
+    assert (fine.abs() <= 1).all() and fine.abs().max() > 0.9  # far frames saturate
+    with pytest.raises(ValueError, match="fine_mm"):
+        pretrain_rgb(SMOKE, data, tmp_path / "neg", RGBPretrainConfig(steps=1, fine_mm=-1.0), progress=False)
+
+
 def test_a_policy_on_pretrained_weights_stores_its_trunk(tmp_path):
     """Trained with `rgb_weights`, the checkpoint holds the trunk: it loads (same features) after the file is gone,
     and the recipe records the file's digest."""

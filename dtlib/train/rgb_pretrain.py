@@ -58,6 +58,8 @@ class RGBPretrainConfig:
     stride: int = 3  # keep every stride-th control step of an episode
     engines: tuple[str, ...] = ("mujoco",)  # engines whose training episodes supply labels (module docstring)
     seed: int = 0  # initialisation (the policy's RGB seed) and batch order
+    fine_mm: float = 0.0  # also regress tanh(offset / fine_mm) per axis, so the fit's last millimetres weigh as much
+    # as the transport's decimetres (the fine scale of `dtlib.models.batch.fit_offset`: 1/300 m ≈ 3.3 mm); 0 = off
 
 
 def relative_offset(object_pose: np.ndarray) -> np.ndarray:
@@ -107,11 +109,11 @@ def load_frames(files: Sequence[Path], stride: int) -> Frames:
 class TrunkRegressor(nn.Module):
     """The policy's RGB trunk (trainable) with one head per camera: flattened feature grid → 3 offsets."""
 
-    def __init__(self, model_cfg: ModelConfig, seed: int):
+    def __init__(self, model_cfg: ModelConfig, seed: int, outputs: int = 3):
         super().__init__()
         self.encoder = RGBEncoder(8, model_cfg.rgb_image_hw, model_cfg.rgb_layers, frozen=False, seed=seed)
         width = self.encoder.num_tokens * self.encoder.channels
-        self.heads = nn.ModuleDict({c: nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 3))
+        self.heads = nn.ModuleDict({c: nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, outputs))
                                     for c in CAMERAS})
 
     def forward(self, images: torch.Tensor | np.ndarray, camera: str) -> torch.Tensor:
@@ -139,7 +141,8 @@ def _score(net: TrunkRegressor, frames: Frames, mu: torch.Tensor, sd: torch.Tens
     net.eval()
     with torch.no_grad():
         for cam in CAMERAS:
-            pred = torch.cat([net(frames.images[cam][i:i + 256], cam) for i in range(0, len(frames.target_mm), 256)])
+            pred = torch.cat([net(frames.images[cam][i:i + 256], cam)[:, :3]
+                              for i in range(0, len(frames.target_mm), 256)])
             err = (pred * sd + mu).numpy() - frames.target_mm
             base = mu.numpy() - frames.target_mm
             for task in sorted(set(tasks)):
@@ -181,9 +184,13 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
     y = torch.from_numpy(train.target_mm)
     mu, sd = y.mean(0), y.std(0) + 1e-6
     y = (y - mu) / sd
+    if cfg.fine_mm < 0 or not np.isfinite(cfg.fine_mm):
+        raise ValueError(f"fine_mm must be ≥ 0 (0: the offset alone), got {cfg.fine_mm!r}")
+    if cfg.fine_mm > 0:  # the fine scale: about linear within ±fine_mm, saturated beyond
+        y = torch.cat([y, torch.tanh(torch.from_numpy(train.target_mm) / cfg.fine_mm)], dim=1)
     gen = torch.Generator().manual_seed(cfg.seed)
     with torch_threads(threads):
-        net = TrunkRegressor(preset.model, seed=cfg.seed)
+        net = TrunkRegressor(preset.model, seed=cfg.seed, outputs=y.shape[1])
         opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 1.0, 0, cfg.steps))
         net.train()
@@ -216,7 +223,8 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    cfg = RGBPretrainConfig(**{k: v for k, v in (("steps", args.steps), ("stride", args.stride)) if v is not None})
+    given = (("steps", args.steps), ("stride", args.stride), ("fine_mm", args.fine_mm))
+    cfg = RGBPretrainConfig(**{k: v for k, v in given if v is not None})
     path = pretrain_rgb(args.preset, args.data, args.out, cfg, threads=args.threads)
     print(json.dumps(json.loads((path.parent / SUMMARY_FILE).read_text()), indent=1))
     return 0
@@ -229,5 +237,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="folder for resnet18.pt and summary.json")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (default: RGBPretrainConfig.steps)")
     p.add_argument("--stride", type=int, default=None, help="keep every stride-th control step")
+    p.add_argument("--fine-mm", type=float, default=None,
+                   help="also regress tanh(offset / FINE_MM): the fit's last millimetres (default: off)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.set_defaults(func=_cmd)
