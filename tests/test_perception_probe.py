@@ -112,3 +112,18 @@ def test_feature_probe_reads_what_the_features_locate(tmp_path):
     assert rms["blind"].min() > 0.8 * base
     with pytest.raises(ValueError, match="training and held-out episodes of 'usb_insert'"):
         feature_probe(files[:9], files[9:], {"b": {"wrist": _Blind(), "tpv": _Blind()}}, tasks=["usb_insert"])
+
+
+@pytest.mark.parametrize("text, parsed", [("72x128/2", ((72, 128), 2)), ("36x64/4", ((36, 64), 4))])
+def test_a_trunk_spec_parses_to_its_size_and_depth(text, parsed):
+    from dtlib.eval.perception_probe import parse_trunk
+
+    assert parse_trunk(text) == parsed
+
+
+@pytest.mark.parametrize("bad", ["72x128", "72-128/2", "72x128/5", "4x4/2", "axb/1"])
+def test_a_malformed_trunk_spec_is_refused_with_the_expected_form(bad):
+    from dtlib.eval.perception_probe import parse_trunk
+
+    with pytest.raises(ValueError, match="HxW/L|L one of"):
+        parse_trunk(bad)

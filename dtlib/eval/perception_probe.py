@@ -222,11 +222,27 @@ def feature_probe(train_files: Sequence[str | Path], test_files: Sequence[str | 
     return pd.DataFrame(rows)
 
 
+def parse_trunk(text: str) -> tuple[tuple[int, int], int]:
+    """``"HxW/L"`` (e.g. ``"72x128/2"``) → ((H, W), L): a trunk's input size and ResNet-18 stages kept."""
+    try:
+        size, layers = text.split("/")
+        h, w = (int(v) for v in size.split("x"))
+        hw, n = (h, w), int(layers)
+    except ValueError:
+        raise ValueError(f"trunk must read 'HxW/L', e.g. '72x128/2', got {text!r}") from None
+    if min(hw) < 8 or not 1 <= n <= 4:
+        raise ValueError(f"trunk {text!r}: H and W must be ≥ 8 pixels and L one of 1–4 ResNet-18 stages")
+    return hw, n
+
+
 def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "",
-                        wrist_crop: Sequence[float] | None = None) -> pd.DataFrame:
+                        wrist_crop: Sequence[float] | None = None,
+                        trunks: Sequence[tuple[tuple[int, int], int]] = ()) -> pd.DataFrame:
     """`feature_probe` on the MuJoCo episodes of `data` split as the policy trainer splits them (its validation
-    episodes held out), for the preset's seeded random trunks, with `rgb_weights` a trunk from that file, and with
-    `wrist_crop` (`ModelConfig.wrist_crop`) the random wrist trunk fed that crop (encoder ``random_crop``)."""
+    episodes held out), for the preset's seeded random trunks, with `rgb_weights` a trunk from that file, with
+    `wrist_crop` (`ModelConfig.wrist_crop`) the random wrist trunk fed that crop (encoder ``random_crop``), and
+    for each ((H, W), L) of `trunks` the same seeded random trunks at that input size and depth (encoder
+    ``random_HxW_L``: what `ModelConfig.rgb_image_hw` and `rgb_layers` would give)."""
     from dtlib.core.config import get_preset
     from dtlib.data.clips import episode_files
     from dtlib.models.batch import CAMERAS as STREAMS
@@ -245,13 +261,17 @@ def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "",
     if wrist_crop is not None:
         encoders["random_crop"] = {"wrist": RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=STREAMS.index("wrist_rgb"),
                                                        crop=check_crop(wrist_crop, "wrist_crop"))}
+    for hw, layers in trunks:
+        encoders[f"random_{hw[0]}x{hw[1]}_{layers}"] = {s.removesuffix("_rgb"): RGBEncoder(8, hw, layers, seed=i)
+                                                        for i, s in enumerate(STREAMS)}
     return feature_probe(split["train"], split["val"], encoders)
 
 
 def _cmd(args: argparse.Namespace) -> int:
     if args.features:
         crop = tuple(float(v) for v in args.wrist_crop.split(",")) if args.wrist_crop else None
-        table = feature_probe_split(args.preset, args.data, args.rgb_weights, crop)
+        trunks = [parse_trunk(t) for t in args.trunk or ()]
+        table = feature_probe_split(args.preset, args.data, args.rgb_weights, crop, trunks)
         print(table.to_string(index=False))
         if args.out:
             write_table_atomic(table, args.out)
@@ -280,4 +300,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rgb-weights", default="", help="with --features: also a trunk from this weights file")
     p.add_argument("--wrist-crop", default="", help="with --features: also the wrist trunk on this crop, 'top,left,"
                                                      "height,width' shares of the frame (e.g. 0,0.25,0.75,0.5)")
+    p.add_argument("--trunk", nargs="*", help="with --features: also the random trunks at these input sizes and "
+                                              "depths, 'HxW/L' each (e.g. 72x128/2 72x128/3)")
     p.set_defaults(func=_cmd)
