@@ -254,16 +254,17 @@ def feature_probe_split(preset: str, data: str | Path, rgb_weights: str = "",
     m = cfg.model
     split = {s: [f for f in part if engine_of(f) == "mujoco"]
              for s, part in trainer_split(episode_files(Path(data)), cfg).items()}
-    encoders = {"random": {s.removesuffix("_rgb"): RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=i)
-                           for i, s in enumerate(STREAMS)}}  # the policy's seeds (dtlib.models.act)
+    def random_trunks(hw: tuple[int, int], layers: int) -> dict:  # the policy's seeds (dtlib.models.act)
+        return {s.removesuffix("_rgb"): RGBEncoder(8, hw, layers, seed=i) for i, s in enumerate(STREAMS)}
+
+    encoders = {"random": random_trunks(m.rgb_image_hw, m.rgb_layers)}
     if rgb_weights:
         encoders["in_domain"] = {c: RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, weights=rgb_weights) for c in CAMERAS}
     if wrist_crop is not None:
         encoders["random_crop"] = {"wrist": RGBEncoder(8, m.rgb_image_hw, m.rgb_layers, seed=STREAMS.index("wrist_rgb"),
                                                        crop=check_crop(wrist_crop, "wrist_crop"))}
     for hw, layers in trunks:
-        encoders[f"random_{hw[0]}x{hw[1]}_{layers}"] = {s.removesuffix("_rgb"): RGBEncoder(8, hw, layers, seed=i)
-                                                        for i, s in enumerate(STREAMS)}
+        encoders[f"random_{hw[0]}x{hw[1]}_{layers}"] = random_trunks(hw, layers)
     return feature_probe(split["train"], split["val"], encoders)
 
 

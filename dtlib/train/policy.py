@@ -208,7 +208,9 @@ LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME}
 LATER_TRAIN_FIELDS = {"first_action_weight": 1.0}
 
 
-def _without_defaults(config: dict, later: dict) -> dict:
+def without_defaults(config: dict, later: dict) -> dict:
+    """`config` without the fields of `later` (name → default) that hold their default: a recipe recorded before
+    those fields existed still matches."""
     return {k: v for k, v in config.items() if k not in later or v != later[k]}
 
 
@@ -219,12 +221,12 @@ def _model_recipe(preset: Preset, variant: str) -> dict:
     model = asdict(replace(preset.model, tactile=variant not in NO_TOUCH, oracle_in_hand=variant in ORACLES))
     if variant not in ORACLES:
         del model["oracle_in_hand"]
-    return _without_defaults(model, LATER_MODEL_FIELDS)
+    return without_defaults(model, LATER_MODEL_FIELDS)
 
 
 def _train_recipe(preset: Preset) -> dict:
     """The training config as recorded; the `LATER_TRAIN_FIELDS` only when they differ from their defaults."""
-    return _without_defaults(asdict(preset.train), LATER_TRAIN_FIELDS)
+    return without_defaults(asdict(preset.train), LATER_TRAIN_FIELDS)
 
 
 def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,

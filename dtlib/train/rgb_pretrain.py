@@ -40,6 +40,8 @@ from dtlib.data.episode import open_episode
 from dtlib.models.encoders import RGBEncoder, torch_threads
 from dtlib.train.schedules import warmup_cosine
 
+LATER_FIELDS = {"fine_mm": 0.0}  # RGBPretrainConfig fields added later: in a run's key only when not the default
+
 CAMERAS = ("tpv", "wrist")
 WEIGHTS_FILE = "resnet18.pt"
 SUMMARY_FILE = "summary.json"
@@ -161,18 +163,20 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
     from tqdm.auto import tqdm
 
     from dtlib.data.clips import episode_files
-    from dtlib.train.policy import data_digest, trainer_split
+    from dtlib.train.policy import data_digest, trainer_split, without_defaults
 
     preset = get_preset(preset) if isinstance(preset, str) else preset
     cfg = cfg or RGBPretrainConfig()
+    if cfg.fine_mm < 0 or not np.isfinite(cfg.fine_mm):
+        raise ValueError(f"fine_mm must be ≥ 0 (0: the offset alone), got {cfg.fine_mm!r}")
     out = Path(out)
     files = episode_files(Path(data))
     split = trainer_split(files, preset)
     train_files = [f for f in split["train"] if engine_of(f) in cfg.engines]
     if not train_files:
         raise ValueError(f"no training episode of {data} comes from the engines {cfg.engines}")
-    key = {"config": asdict(cfg), "data": data_digest(files), "rgb_image_hw": list(preset.model.rgb_image_hw),
-           "rgb_layers": preset.model.rgb_layers}
+    key = {"config": without_defaults(asdict(cfg), LATER_FIELDS), "data": data_digest(files),
+           "rgb_image_hw": list(preset.model.rgb_image_hw), "rgb_layers": preset.model.rgb_layers}
     key = json.loads(json.dumps(key))  # as it reads back from summary.json (tuples → lists)
     weights = out / WEIGHTS_FILE
     summary_path = out / SUMMARY_FILE
@@ -184,8 +188,6 @@ def pretrain_rgb(preset: Preset | str, data: str | Path, out: str | Path, cfg: R
     y = torch.from_numpy(train.target_mm)
     mu, sd = y.mean(0), y.std(0) + 1e-6
     y = (y - mu) / sd
-    if cfg.fine_mm < 0 or not np.isfinite(cfg.fine_mm):
-        raise ValueError(f"fine_mm must be ≥ 0 (0: the offset alone), got {cfg.fine_mm!r}")
     if cfg.fine_mm > 0:  # the fine scale: about linear within ±fine_mm, saturated beyond
         y = torch.cat([y, torch.tanh(torch.from_numpy(train.target_mm) / cfg.fine_mm)], dim=1)
     gen = torch.Generator().manual_seed(cfg.seed)
