@@ -155,6 +155,7 @@ def test_pybullet_order_matches_pybullet(q):
 
 @settings(max_examples=60, deadline=None)
 @given(unit_quats)
+@example(np.array([math.sqrt(0.5), 8.42936971e-08, math.sqrt(0.5), 0.0]))  # 1e-7 rad from the lock: a CI failure
 def test_rpy_matches_mujoco_and_pybullet_euler(q):
     R = mj_quat2mat(q)
     rpy = se3.mat_to_rpy(R)
@@ -171,6 +172,16 @@ def test_rpy_at_gimbal_lock_reproduces_the_rotation(pitch):
     assert rpy[0] == 0.0 and rpy[1] == pitch
     ref = np.zeros(4)
     mujoco.mju_euler2Quat(ref, rpy, "XYZ")
+    np.testing.assert_allclose(mj_quat2mat(ref), R, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-11.5, -5.5), st.sampled_from([1.0, -1.0]), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+def test_rpy_next_to_gimbal_lock_reproduces_the_rotation(log_eps, side, roll, yaw):
+    # 1e-12 to 3e-6 rad from the lock: asin's branch would lose the roll there (up to ~1e-6 in R)
+    R = se3.rot_z(yaw) @ se3.rot_y(side * (math.pi / 2 - 10.0 ** log_eps)) @ se3.rot_x(roll)
+    ref = np.zeros(4)
+    mujoco.mju_euler2Quat(ref, se3.mat_to_rpy(R), "XYZ")
     np.testing.assert_allclose(mj_quat2mat(ref), R, atol=1e-9)
 
 

@@ -204,8 +204,14 @@ def mat_to_rpy(R: ArrayLike) -> np.ndarray:
     sp = -R[2, 0]
     if abs(sp) < 1 - 1e-12:
         return np.array([math.atan2(R[2, 1], R[2, 2]), math.asin(sp), math.atan2(R[1, 0], R[0, 0])])
-    # gimbal lock: pitch ±90°, put everything into yaw
-    return np.array([0.0, math.copysign(math.pi / 2, sp), math.atan2(-R[0, 1], R[1, 1])])
+    c = math.hypot(R[2, 1], R[2, 2])  # cos(pitch)
+    if c < 1e-12:  # gimbal lock: pitch ±90°, put everything into yaw (what is dropped is below 1e-12)
+        return np.array([0.0, math.copysign(math.pi / 2, sp), math.atan2(-R[0, 1], R[1, 1])])
+    # within ~1e-6 rad of the lock asin loses the pitch, and dropping the roll would cost up to 1e-6: take roll and
+    # pitch from the last row, then yaw from what is left (R Rx(r)ᵀ Ry(p)ᵀ = Rz(y)), reproduced to rounding
+    roll, pitch = math.atan2(R[2, 1], R[2, 2]), math.atan2(sp, c)
+    Rz = R @ rot_x(roll).T @ rot_y(pitch).T
+    return np.array([roll, pitch, math.atan2(Rz[1, 0], Rz[0, 0])])
 
 
 # ------------------------------------------------------------------------------------------------
