@@ -105,7 +105,7 @@ def main() -> None:
             loss = policy.compute_loss(batch)["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            torch.nn.utils.clip_grad_norm_(params, 10.0, foreach=True)
             opt.step()
 
         def forward():

@@ -22,7 +22,10 @@ def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
 
 
 def adamw(params, lr: float, weight_decay: float) -> torch.optim.Optimizer:
-    """AdamW with weight decay on matrices only (biases, norms, embeddings of ndim < 2 undecayed)."""
+    """AdamW with weight decay on matrices only (biases, norms, embeddings of ndim < 2 undecayed).
+
+    `fused=True`: torch's one-kernel AdamW, also on the CPU. Its default there is the per-tensor loop, which took
+    17.6 ms a step over the cpu preset's 132 trainable tensors against 4.7 ms fused (`bench/train.py`)."""
     params = [p for p in params if p.requires_grad]
     return torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": weight_decay},
-                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=lr)
+                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=lr, fused=True)
