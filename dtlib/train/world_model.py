@@ -194,7 +194,8 @@ def pretrain(model: WorldModel, sampler: ClipSampler, preset: Preset, out: Path,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if wm.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], wm.grad_clip, foreach=True)
+            params = [p for g in opt.param_groups for p in g["params"]]
+            torch.nn.utils.clip_grad_norm_(params, wm.grad_clip, foreach=True)
         opt.step()
         model.update_teacher(ema_momentum(step, wm))
         step += 1
