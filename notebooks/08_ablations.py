@@ -26,13 +26,13 @@
 # table says **no measurable difference**.
 #
 # Not here: the world-model *target* grid (tactile vs RGB vs both) needs an RGB-latent dream target in
-# Think–Dream–Act, and the world-model *size* grid three pretrained tactile ViTs; neither exists yet.
+# Think–Dream–Act, which does not exist yet.
 
 # %% tags=["parameters"]
 PRESET = "cpu"
 TRIALS = 30  # MuJoCo trials per task per cell (the issue's minimum)
 TASKS = "peg_in_hole,usb_insert"  # the paper's size ablation used two tasks; "all" for the four
-GRIDS = "design,data"  # which grids of dtlib.eval.ablations.GRIDS to run
+GRIDS = "design,data,world_model_size"  # which grids of dtlib.eval.ablations.GRIDS to run
 ENVS = 4  # episodes side by side per evaluation process
 
 # %%
@@ -92,6 +92,23 @@ if "data" in tables:
     F.plot_data_curve(curve).savefig(FIG / "08_data.png", dpi=120)
     plt.show()
     display(curve[curve.task == "average"])
+
+# %% [markdown]
+# ## World-model size
+#
+# The paper's commented-out size table claims that a larger tactile world model (300M → 600M → 1B) lifts USB insert
+# from 61 to 78 % and pen stabilisation from 68 to 81 %. Those sizes are out of reach on a CPU. Here `full` is
+# trained on three tactile ViTs of our own scale (width × depth 64 × 2, 128 × 4 = the cpu preset's, 192 × 6), each
+# pretrained for its cell with notebook 05's recipe on the same data (`Cell.own_world_model`); the x-axis is the
+# ViT's parameter count. Whether the paper's trend holds at these sizes is what the line shows, with its bands.
+
+# %%
+if "world_model_size" in tables:
+    sizes = tables["world_model_size"]
+    F.plot_size_curve(sizes).savefig(FIG / "08_world_model_size.png", dpi=120)
+    plt.show()
+    display(sizes[sizes.task == "average"][["cell", "world_model_params", "successes", "trials", "rate", "lo",
+                                            "hi"]])
 
 # %% [markdown]
 # ## Cost of the grid

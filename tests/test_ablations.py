@@ -121,3 +121,40 @@ def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
         A.study_table(tmp_path / "grid", ["nope"], SMOKE)
     with pytest.raises(ValueError, match="results_pybullet.csv"):  # no PyBullet evaluation was written
         A.study_table(tmp_path / "grid", ["act_tactile"], SMOKE, results="results_pybullet.csv")
+
+
+def test_a_cell_with_its_own_world_model_pretrains_it_once_and_trains_on_it(tmp_path):
+    import torch
+
+    from dtlib.eval.offline import final_checkpoint
+    from dtlib.figures.ablations import plot_size_curve
+    from dtlib.policies import load_policy
+
+    with pytest.raises(ValueError, match="own_world_model needs a variant with touch"):
+        A.Cell("x", "act", own_world_model=True)
+    data = ensure_dataset(SMOKE, progress=False)
+    small = {"tactile_dim": 16, "tactile_depth": 1, "tactile_heads": 2}
+    cells = [A.Cell("vit_small", "act_tactile", model=small, own_world_model=True)]
+    kw = {"tasks": "peg_in_hole", "trials": 1, "envs": 1, "threads": 1}
+    table = A.run_grid(cells, SMOKE, data, tmp_path / "g", **kw)
+    folder = tmp_path / "g" / "vit_small"
+    encoder = folder / "world_model_tactile" / "encoder.pt"
+    assert encoder.is_file()
+    record = json.loads((folder / "cell.json").read_text())
+    assert record["world_model_params"] == A.world_model_params(cells[0].preset(SMOKE))
+    assert 0 < record["world_model_params"] < A.world_model_params(SMOKE) and record["pretrain_call_s"] > 0
+    policy = load_policy(final_checkpoint(folder / "run"), preset="smoke", inference="chunk")
+    vit = policy.model.policy.tactile.vit.state_dict()
+    want = torch.load(encoder, map_location="cpu")
+    assert vit.keys() == want.keys() and all(torch.equal(vit[k], want[k]) for k in want)  # W_φ is the cell's own
+    stamp = encoder.stat().st_mtime_ns
+    again = A.run_grid(cells, SMOKE, data, tmp_path / "g", **kw)
+    assert encoder.stat().st_mtime_ns == stamp  # not pretrained twice
+    assert json.loads((folder / "cell.json").read_text())["pretrain_call_s"] == record["pretrain_call_s"]
+    pd.testing.assert_frame_equal(table, again)
+    assert (table.world_model_params == record["world_model_params"]).all()
+    plot_size_curve(table)
+    with pytest.raises(ValueError, match="world_model_params"):
+        plot_size_curve(table.assign(world_model_params=None))
+    assert [A.world_model_params(c.preset(get_preset("cpu"))) for c in A.GRIDS["world_model_size"]] == sorted(
+        A.world_model_params(c.preset(get_preset("cpu"))) for c in A.GRIDS["world_model_size"])

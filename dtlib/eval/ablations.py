@@ -17,9 +17,13 @@ The grids (`GRIDS`):
 * `design`: full as configured; λ_HSA 0.1 (the draft text) vs 1.0 (the table); token rule overlap vs centre;
   learned vs zero H_null; dream horizon N = 1 / 3 / 5; κ = 0.2 vs 0.07.
 * `data`: full and act_tactile on 20 / 40 / 60 / 80 / 100 % of the demonstrations, and full on 50 per task.
+* `world_model_size`: full on three tactile ViTs (width × depth 64 × 2, 128 × 4 = the cpu preset's, 192 × 6), each
+  pretrained for its cell with notebook 05's recipe on the cell's data (`Cell.own_world_model`, into
+  ``ROOT/<cell>/world_model_tactile``; resumable like any pretraining). ``cell.json`` records the ViT's parameter
+  count (`world_model_params`) and its pretraining seconds. The paper's 300M / 600M / 1B are out of reach here.
 
-The world-model target (tactile / RGB / both) and world-model size grids of the issue are not here: the first needs
-an RGB-latent dream target in Think–Dream–Act, the second three pretrained tactile ViTs (docs/TRAINING.md).
+The world-model target grid of the issue (tactile / RGB / both latents as the dream) is not here: it needs an
+RGB-latent dream target in Think–Dream–Act (docs/TRAINING.md).
 
     python -m dtlib ablations --grid design --preset cpu --trials 30 [--tasks peg_in_hole,usb_insert]
 """
@@ -57,6 +61,7 @@ class Cell:
     train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields changed from the preset's
     data_fraction: float = 1.0  # share of each task's demonstrations (nested subsets)
     episodes_per_task: int = 0  # > 0: exactly this many demonstrations per task instead of a fraction
+    own_world_model: bool = False  # pretrain this cell's own tactile W_φ (its ViT fields, notebook 05's recipe)
 
     def __post_init__(self) -> None:
         from dtlib.policies.tda import check_variant
@@ -72,6 +77,8 @@ class Cell:
             raise ValueError(f"cell {self.name!r}: data_fraction must lie in (0, 1], got {self.data_fraction}")
         if self.episodes_per_task < 0:
             raise ValueError(f"cell {self.name!r}: episodes_per_task must be ≥ 0, got {self.episodes_per_task}")
+        if self.own_world_model and self.variant not in ("hsa_only", "dream_only", "full", "act_tactile"):
+            raise ValueError(f"cell {self.name!r}: own_world_model needs a variant with touch, got {self.variant!r}")
 
     def preset(self, base: Preset) -> Preset:
         """`base` with this cell's model and training fields."""
@@ -90,7 +97,31 @@ GRIDS: dict[str, tuple[Cell, ...]] = {
     ),
     "data": tuple(Cell(f"{v}@{p}%", v, data_fraction=p / 100) for v in ("full", "act_tactile")
                   for p in (20, 40, 60, 80, 100)) + (Cell("full@50demos", "full", episodes_per_task=50),),
+    "world_model_size": tuple(Cell(f"vit_d{d}_L{n}", model={"tactile_dim": d, "tactile_depth": n, "tactile_heads": h},
+                                   own_world_model=True) for d, n, h in ((64, 2, 2), (128, 4, 4), (192, 6, 6))),
 }
+
+
+def world_model_params(preset: Preset) -> int:
+    """Parameters of the tactile W_φ (the world model's ViT encoder) that `preset` pretrains: the x-axis of the
+    world-model size grid."""
+    from dtlib.models.world_model import build
+
+    return sum(p.numel() for p in build(preset, "tactile").student.parameters())
+
+
+def _own_world_model(cell: Cell, preset: Preset, data: Path, folder: Path, record: dict, progress: bool) -> Path:
+    """The cell's own W_φ under ``folder/world_model_tactile``, pretrained (or resumed) when it has no encoder."""
+    from dtlib.models.world_model import ENCODER
+    from dtlib.train.world_model import pretrain_from_dataset
+
+    world = folder / "world_model_tactile"
+    if not (world / ENCODER).is_file():
+        t0 = time.perf_counter()
+        pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
+        record["pretrain_call_s"] = round(record.get("pretrain_call_s", 0.0) + time.perf_counter() - t0, 1)
+    record["world_model_params"] = world_model_params(preset)
+    return world
 
 
 def data_subset(files: Sequence[str | os.PathLike], fraction: float = 1.0, per_task: int = 0,
@@ -144,6 +175,9 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
     record["episodes"] = len(subset)
     with open_episode(subset[0]) as ep:
         record["dart_sigma_mm"] = float(ep.attrs.get("dart_sigma_mm", 0.0))  # DART's noise in the demonstrations
+    if cell.own_world_model:
+        world_model = _own_world_model(cell, cell.preset(base), manifest, folder, record, progress)
+        write_json_atomic(record_path, record)
     t0 = time.perf_counter()
     run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
                        progress=progress, threads=threads)
@@ -217,6 +251,7 @@ def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None) -> p
                          "trials": n, "rate": k / n, "lo": lo, "hi": hi, "episodes": record.get("episodes"),
                          "data_fraction": record["cell"]["data_fraction"],
                          "episodes_per_task": record["cell"]["episodes_per_task"],
+                         "world_model_params": record.get("world_model_params"),
                          "train_s": record.get("train_s"), "eval_s": record.get("eval_s")})
     return pd.DataFrame(rows)
 

@@ -1,5 +1,5 @@
-"""Figures of the ablation grids (§4.3; `dtlib.eval.ablations`): bars for design choices, lines for data size and
-for success against training steps (`dtlib.eval.steps`)."""
+"""Figures of the ablation grids (§4.3; `dtlib.eval.ablations`): bars for design choices, lines for data size, for
+the world model's size and for success against training steps (`dtlib.eval.steps`)."""
 
 from __future__ import annotations
 
@@ -40,6 +40,27 @@ def plot_data_curve(table: pd.DataFrame, title: str = "success vs demonstrations
         ax.fill_between(x, g.lo * 100, g.hi * 100, color=f"C{i}", alpha=0.2)
     ax.set(xlabel="% of the demonstrations per task", ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_size_curve(table: pd.DataFrame, title: str = "success vs world-model size"):
+    """Success against the tactile W_φ's parameter count (log axis): pooled with its Wilson band, each task as a
+    thin line (the paper's size table is per task)."""
+    if "world_model_params" not in table or table["world_model_params"].isna().all():
+        raise ValueError("table must be a grid_table of cells with their own world model (world_model_params)")
+    fig, ax = plt.subplots(figsize=(4.8, 3.2))
+    for i, (task, g) in enumerate(table.groupby("task", sort=False)):
+        g = g.sort_values("world_model_params")
+        x = g.world_model_params.astype(float)
+        if task == "average":
+            ax.plot(x, g.rate * 100, "o-", color="k", lw=2, label=f"pooled (n={int(g.trials.iloc[0])} a cell)")
+            ax.fill_between(x, g.lo * 100, g.hi * 100, color="k", alpha=0.15)
+        else:
+            ax.plot(x, g.rate * 100, ".-", color=f"C{i}", lw=1, label=task)
+    ax.set_xscale("log")
+    ax.set(xlabel="tactile world-model parameters", ylabel="success % (Wilson 95 %)", ylim=(0, 105), title=title)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
