@@ -319,3 +319,27 @@ def test_rollout_exception_names_the_attempt(tmp_path, workers):
         G.generate("mujoco", ["usb_insert"], 1, 0, "smoke", tmp_path, workers=workers, rollout=_raising,
                    progress=False)
     assert not (tmp_path / G.LOCK_NAME).exists() and G.read_attempts(tmp_path / G.ATTEMPTS_CSV) == []
+
+
+def _dart_rollout(task, seed, preset, engine="mujoco"):
+    """The fake expert, recording DART's σ as the real rollout does (`dart_sigma_mm` attribute)."""
+    arrays, meta = fake_rollout(task, seed, preset, engine)
+    return arrays, {**meta, "dart_sigma_mm": float(preset.sim.dart_sigma_mm)}
+
+
+def test_dart_episodes_and_exact_ones_never_share_a_folder(tmp_path):
+    dart = G.with_dart("smoke", 5)
+    assert dart.sim.dart_sigma_mm == 5.0 and dart.name == "smoke"
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, dart, tmp_path, rollout=_dart_rollout, progress=False)
+    assert {read_episode(p, keys=["action"]).attrs["dart_sigma_mm"] for p in list_episodes(tmp_path)} == {5.0}
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, dart, tmp_path, rollout=_exploding, progress=False)  # resumes
+    with pytest.raises(ValueError, match="DART's σ differs"):
+        G.generate("mujoco", ["peg_in_hole"], 3, 0, "smoke", tmp_path, rollout=_dart_rollout, progress=False)
+
+
+@pytest.mark.parametrize("bad", ["-1", "nan", "inf"])
+def test_cli_refuses_a_bad_dart_sigma_before_work(tmp_path, bad):
+    proc = subprocess.run([sys.executable, "-m", "dtlib", "generate", "--episodes", "1", "--preset", "smoke",
+                           "--dart-sigma-mm", bad, "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 2 and b"dart_sigma_mm must be a finite number >= 0" in proc.stderr
+    assert not (tmp_path / "o").exists()

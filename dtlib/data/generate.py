@@ -49,7 +49,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
@@ -335,13 +335,18 @@ def _present_files(folder: Path, task: str, seed: int) -> dict[int, Path]:
     return present
 
 
-def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int) -> int:
+def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int,
+                dart_sigma_mm: float = 0.0) -> int:
     """Open an episode file (a bad one raises ValueError naming it), check its attributes; return its steps."""
     with open_episode(path) as ep:
-        want = {"task": task, "engine": engine, "preset": preset, "seed": attempt_seed(seed, task, attempt)}
-        got = {k: ep.attrs[k] for k in want}
+        want = {"task": task, "engine": engine, "preset": preset, "seed": attempt_seed(seed, task, attempt),
+                "dart_sigma_mm": float(dart_sigma_mm)}
+        got = {k: ep.attrs[k] for k in want if k != "dart_sigma_mm"}
+        got["dart_sigma_mm"] = float(ep.attrs.get("dart_sigma_mm", 0.0))  # absent before DART existed: off
         if got != want:
-            raise ValueError(f"episode file {path} has attributes {got}, expected {want}")
+            raise ValueError(f"episode file {path} has attributes {got}, expected {want}"
+                             + ("; DART's σ differs: use another --out" if got["dart_sigma_mm"] != want["dart_sigma_mm"]
+                                else ""))
         return ep.steps
 
 
@@ -356,7 +361,8 @@ def _scan(out: Path, engine: str, task: str, preset: Preset, seed: int, rows: li
     present = _present_files(folder, task, seed)
     logged = {r.attempt for r in mine if r.success}
     for attempt, path in sorted(present.items()):
-        steps = _check_file(path, engine, task, preset.name, seed, attempt)  # a bad file is reported, never skipped
+        steps = _check_file(path, engine, task, preset.name, seed, attempt,
+                            preset.sim.dart_sigma_mm)  # a bad file is reported, never skipped
         if attempt not in logged:  # killed between writing the file and logging it
             _append_attempt(csv_path, Attempt(engine, task, preset.name, seed, attempt,
                                               attempt_seed(seed, task, attempt), True, "", steps, 0.0,
@@ -799,9 +805,20 @@ def ensure_dataset(preset: Preset | str, engine: str = "mujoco", workers: int | 
     return out / engine
 
 
+def with_dart(preset: Preset | str, sigma_mm: float) -> Preset:
+    """`preset` with `SimConfig.dart_sigma_mm = sigma_mm` (TRAINING §15): the DART datasets' one difference."""
+    if isinstance(preset, str):
+        preset = get_preset(preset)
+    if not (isinstance(sigma_mm, int | float) and math.isfinite(sigma_mm) and sigma_mm >= 0):
+        raise ValueError(f"dart_sigma_mm must be a finite number >= 0 (mm), got {sigma_mm!r}")
+    return replace(preset, sim=replace(preset.sim, dart_sigma_mm=float(sigma_mm)))
+
+
 def _cmd_generate(args: argparse.Namespace) -> int:
     preset = get_preset(args.preset)
     try:
+        if args.dart_sigma_mm is not None:
+            preset = with_dart(preset, args.dart_sigma_mm)
         shard = parse_shard(args.shard) if args.shard is not None else None
         counts = generate(args.engine, args.task, args.episodes, args.seed, preset, args.out,
                           workers=args.workers or preset.sim.workers, shard=shard,
@@ -847,6 +864,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help=f"successes per task a shard makes beyond ceil(episodes / N) (default {SHARD_MARGIN})")
     p.add_argument("--through-attempt", type=int, default=None, metavar="A",
                    help="with --shard: also run every attempt of the shard up to index A (merge-shards says which)")
+    p.add_argument("--dart-sigma-mm", type=float, default=None, metavar="S",
+                   help="DART: perturb the executed command by S mm (σ, base x and y) while the expert's clean "
+                        "command is recorded (default: the preset's SimConfig.dart_sigma_mm)")
     p.set_defaults(func=_cmd_generate)
     m = sub.add_parser("merge-shards", help="merge the folders of generate --shard i/n into one dataset folder")
     m.add_argument("--out", required=True, help="dataset folder to write (may already hold other episodes)")
