@@ -88,6 +88,8 @@ class ModelConfig:
     temporal_k: float = 0.01  # temporal-ensembling decay, w_i ∝ exp(-k i) (ACT)
     dream_horizon: int = 5  # N: how many control steps ahead the world model dreams
     learned_null: bool = False  # H_null: zeros (False) or a learned token (True)
+    dream_target: str = "tactile"  # what F_η dreams (§4.3's world-model target): "tactile" (W_φ's latents, the
+    # paper's choice), "rgb" (the RGB world model's latents of both cameras, DreamVLA-like) or "both" (concatenated)
     tactile: bool = True  # feed the two tactile token streams (False: the vision-only ACT baseline, no touch)
     oracle_in_hand: bool = False  # add the privileged in-hand offset to the proprio token (the "oracle" row)
     oracle_fit: bool = False  # also add the privileged fit offset (fixture − held object, base frame): perfect vision

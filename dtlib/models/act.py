@@ -38,11 +38,20 @@ from dtlib.models.encoders import (
     RGBEncoder,
     TactileEncoder,
     check_crop,
+    images_to_float,
     lang_dim,
 )
 from dtlib.models.vit import ViT, sincos_1d, sincos_2d
 
 SENSORS = 2  # ("left", "right"), dtlib.core.kinematics.SENSOR_SIDES
+DREAM_TARGETS = ("tactile", "rgb", "both")  # `ModelConfig.dream_target`: what the forecaster dreams (§4.3)
+
+
+def check_dream_target(target: object) -> str:
+    """`target` when it is one of `DREAM_TARGETS`, else ValueError naming the field."""
+    if target not in DREAM_TARGETS:
+        raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {target!r}")
+    return str(target)
 
 
 @dataclass
@@ -53,7 +62,8 @@ class Encoded:
     tap_tpv: torch.Tensor  # (B, G, d) TPV tokens at layer hsa_layer
     tap_wrist: torch.Tensor  # (B, G, d) wrist tokens at layer hsa_layer
     tap_tactile: torch.Tensor  # (B, S, d) tactile tokens at layer hsa_layer ((B, 0, d) without touch)
-    z_tau: torch.Tensor  # (B, S·D) frozen world-model latent z_τ(t): mean patch token per sensor (0 without touch)
+    z_tau: torch.Tensor  # (B, z_dim) frozen world-model latent z(t) of `ModelConfig.dream_target`: the mean patch
+    # token per tactile sensor (0 without touch), per camera of the RGB world model, or both concatenated
     mu: torch.Tensor | None  # (B, latent) CVAE mean (None at inference)
     logvar: torch.Tensor | None  # (B, latent) CVAE log-variance
 
@@ -83,6 +93,7 @@ class ObservationInputs(nn.Module):
         self.lang_dim = lang_dim(cfg)
         self.grid_hw = self.rgb["tpv_rgb"].grid_hw
         self._language: LanguageEncoder | None = None
+        self.rgb_world: ViT | None = None  # the frozen RGB world model when ACT dreams RGB latents (`ACTPolicy`)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -132,19 +143,54 @@ class ObservationInputs(nn.Module):
         return rgb, tac
 
     def future_latent(self, batch: Mapping) -> torch.Tensor:
-        """Stop-gradient target z_τ(t+N) = mean-pooled frozen W_φ tokens of frame t+N: (B, S·D)."""
+        """Stop-gradient target z(t+N) of `dream_target` (B, z_dim): the mean-pooled frozen W_φ tokens of frame
+        t+N per sensor, the RGB world model's per camera (`rgb_latent`), or both concatenated."""
+        parts = []
         with torch.no_grad():
-            if B_.tactile_cached(batch):
-                tok = torch.as_tensor(batch["tokens/future_tactile_rgb"]).float()
-            else:
-                tok = self.tactile.patch_tokens(batch["future/tactile_rgb"], "future/tactile_rgb")
-            return tok.mean(2).flatten(1)
+            if self.dream_target != "rgb":
+                if B_.tactile_cached(batch):
+                    tok = torch.as_tensor(batch["tokens/future_tactile_rgb"]).float()
+                else:
+                    tok = self.tactile.patch_tokens(batch["future/tactile_rgb"], "future/tactile_rgb")
+                parts.append(tok.mean(2).flatten(1))
+            if self.dream_target != "tactile":
+                parts.append(self.rgb_latent(batch, future=True))
+        return torch.cat(parts, 1)
+
+    @property
+    def dream_target(self) -> str:
+        return getattr(self.cfg, "dream_target", "tactile")
+
+    def rgb_latent(self, batch: Mapping, future: bool = False) -> torch.Tensor:
+        """The RGB world model's latent (B, 2·D_rgb): its mean patch token of the TPV and the wrist frame at t (or
+        t+N, `future`, which only the token cache carries: ``tokens/future_rgb_world``)."""
+        if self.rgb_world is None:
+            raise ValueError("this model has no RGB world model: it was built with dream_target='tactile'")
+        key = "tokens/future_rgb_world" if future else "tokens/rgb_world"
+        if key in batch:
+            z = torch.as_tensor(batch[key]).float()
+            want = (z.shape[0], len(B_.CAMERAS), self.rgb_world.dim)
+            if tuple(z.shape) != want:
+                raise ValueError(f"batch[{key!r}] must have shape (B, {want[1]}, {want[2]}), got {tuple(z.shape)}")
+            return z.flatten(1)
+        if future or B_.rgb_cached(batch):
+            raise ValueError(f"batch is missing {key!r}: with dream_target={self.dream_target!r} a cached batch (and "
+                             "L_W's frame t+N always) needs the RGB world model's latents from the token cache "
+                             "(`dtlib.models.token_cache`)")
+        return self.rgb_world_latents([batch[f"obs/{cam}"] for cam in B_.CAMERAS]).flatten(1)
+
+    @torch.no_grad()
+    def rgb_world_latents(self, frames: list) -> torch.Tensor:
+        """Mean patch tokens of the frozen RGB world model over (B, H, W, 3) frames per camera → (B, 2, D_rgb)."""
+        vit = self.rgb_world
+        return torch.stack([vit(images_to_float(x, vit.image_hw, f"obs/{cam}")).mean(1)
+                            for cam, x in zip(B_.CAMERAS, frames, strict=True)], dim=1)
 
 
 class ACTPolicy(ObservationInputs):
     """ACT over cached or raw observations; see the module docstring for the token layout."""
 
-    def __init__(self, cfg, vit: ViT | None = None):
+    def __init__(self, cfg, vit: ViT | None = None, rgb_world: ViT | None = None):
         if not 1 <= cfg.hsa_layer <= cfg.enc_layers:
             raise ValueError(f"hsa_layer must be in 1..enc_layers={cfg.enc_layers}, got {cfg.hsa_layer}")
         if cfg.hidden_dim % 4:
@@ -156,7 +202,14 @@ class ACTPolicy(ObservationInputs):
         self.lang_proj = nn.Linear(self.lang_dim, d)
         self.proprio = ProprioEncoder(cfg.proprio_dim, d)
         self.latent_proj = nn.Linear(cfg.latent_dim, d)
-        self.z_dim = SENSORS * cfg.tactile_dim
+        target = check_dream_target(getattr(cfg, "dream_target", "tactile"))
+        if (target == "tactile") != (rgb_world is None):
+            raise ValueError(f"dream_target={target!r} " + ("needs the frozen RGB world model's ViT (rgb_world)"
+                                                             if rgb_world is None else "takes no rgb_world"))
+        self.rgb_world = rgb_world.requires_grad_(False).eval() if rgb_world is not None else None
+        z_rgb = len(B_.CAMERAS) * rgb_world.dim if rgb_world is not None else 0
+        self.z_dim = {"tactile": SENSORS * cfg.tactile_dim, "rgb": z_rgb,
+                      "both": SENSORS * cfg.tactile_dim + z_rgb}[target]
         self.dream_proj = nn.Linear(self.z_dim, d)
         self.null_dream = nn.Parameter(torch.zeros(self.z_dim), requires_grad=bool(cfg.learned_null))
         # learned positions: latent, proprio, language, tactile L, tactile R; then the dream token
@@ -235,7 +288,10 @@ class ACTPolicy(ObservationInputs):
             if i == cfg.hsa_layer:
                 tap = x
         memory = self.encoder_norm(x)
-        z_tau = tac_tokens.mean(2).flatten(1) if cfg.tactile else torch.zeros(b, self.z_dim, device=x.device)
+        z_tac = (tac_tokens.mean(2).flatten(1) if cfg.tactile
+                 else torch.zeros(b, SENSORS * cfg.tactile_dim, device=x.device))
+        z_tau = {"tactile": lambda: z_tac, "rgb": lambda: self.rgb_latent(batch),
+                 "both": lambda: torch.cat([z_tac, self.rgb_latent(batch)], 1)}[self.dream_target]()
         return Encoded(memory=memory, tap_tpv=tap[:, 3:3 + g], tap_wrist=tap[:, 3 + g:3 + 2 * g],
                        tap_tactile=tap[:, 3 + 2 * g:], z_tau=z_tau, mu=mu, logvar=logvar)
 

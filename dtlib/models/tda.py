@@ -15,6 +15,11 @@ encoder already runs (V-JEPA-style, `dtlib.models.vit.ViT`): z_τ is its mean pa
 concatenated over the two sensors. F_η is a residual MLP, ``H_dream = z_τ + MLP([z_τ, a_draft[:N]])``,
 whose last layer starts at zero (the dream starts as "nothing changes").
 
+The dream target (`ModelConfig.dream_target`, §4.3's world-model-target ablation): "tactile" is the above;
+"rgb" dreams the frozen RGB world model's latents instead (its mean patch token of the TPV and the wrist frame,
+DreamVLA-like: notebook 05's `pretrain-world-model --modality rgb`); "both" concatenates the two, so that
+z(t), H_dream and L_W's target are [z_τ, z_rgb]. The policy's observation tokens are the same for all three.
+
 A model without touch (`ModelConfig.tactile = False`, the ACT baseline) has nothing to dream about and
 nothing to align: Stage 2, `act(dream=True)` and `hsa_terms` refuse it, and `losses` leaves L_HSA at 0.
 """
@@ -57,19 +62,19 @@ class TDAOutput:
     actions: torch.Tensor  # (B, chunk, 7) the trained prediction (final in Stage 2, null-dream in Stage 1)
     encoded: Encoded  # the shared encoder pass
     draft: torch.Tensor | None = None  # (B, chunk, 7) stop-gradient draft (Stage 2)
-    dream: torch.Tensor | None = None  # (B, S·D) H_dream (Stage 2)
-    target: torch.Tensor | None = None  # (B, S·D) sg(W_φ(I_τ(t+N))) (Stage 2)
+    dream: torch.Tensor | None = None  # (B, z_dim) H_dream (Stage 2)
+    target: torch.Tensor | None = None  # (B, z_dim) sg(W(I(t+N))) of the dream target (Stage 2)
 
 
 class ThinkDreamAct(nn.Module):
     """ACT policy + forecaster F_η. `forward(batch, stage)` for training, `act(batch)` at inference."""
 
-    def __init__(self, cfg, vit: ViT | None = None):
+    def __init__(self, cfg, vit: ViT | None = None, rgb_world: ViT | None = None):
         super().__init__()
         if not 1 <= cfg.dream_horizon <= cfg.chunk:
             raise ValueError(f"dream_horizon must be in 1..chunk={cfg.chunk}, got {cfg.dream_horizon}")
         self.cfg = cfg
-        self.policy = ACTPolicy(cfg, vit)
+        self.policy = ACTPolicy(cfg, vit, rgb_world)
         self.forecaster = Forecaster(self.policy.z_dim, cfg.dream_horizon, cfg.action_dim, cfg.forecaster_hidden)
 
     @property

@@ -8,6 +8,10 @@ runs them over every frame of a list of episode files and writes, per episode,
     <stem>.wrist_rgb.npy   (T, G, C)     float16
     <stem>.tactile_rgb.npy (T, S, N, D)  float16   ViT patch tokens (before the trainable adapter)
 
+and, for a policy that dreams RGB latents (`ModelConfig.dream_target` "rgb" or "both"),
+
+    <stem>.rgb_world.npy   (T, 2, D)     float16   the RGB world model's mean patch token of the TPV and wrist frame
+
 into ``data/cache/tokens/<key>/``, each file written atomically (temporary file + rename), plus
 ``manifest.json`` last. The key is a SHA-256 over the encoders' fingerprint (every frozen weight,
 the input sizes) and the episode files (name, size, modification time), so another dataset or
@@ -33,6 +37,12 @@ from dtlib.models.batch import CAMERAS
 from dtlib.models.encoders import FULL_FRAME, torch_threads
 
 STREAMS = (*CAMERAS, "tactile_rgb")
+RGB_WORLD = "rgb_world"  # the RGB world model's latents, cached for the policies that dream them
+
+
+def streams_of(policy) -> tuple[str, ...]:
+    """The streams cached for `policy`: `STREAMS`, plus `RGB_WORLD` when it dreams RGB latents."""
+    return (*STREAMS, RGB_WORLD) if getattr(policy, "rgb_world", None) is not None else STREAMS
 
 
 def encoder_fingerprint(policy) -> str:
@@ -44,6 +54,8 @@ def encoder_fingerprint(policy) -> str:
     if any(c != FULL_FRAME for c in crops):  # whole frames keep the fingerprints of the caches made before crops
         h.update(repr(crops).encode())
     modules = [policy.rgb[cam].trunk for cam in CAMERAS] + [policy.tactile.vit]
+    if getattr(policy, "rgb_world", None) is not None:  # only then: the other caches keep their keys
+        modules.append(policy.rgb_world)
     for module in modules:
         for name, t in sorted(module.state_dict().items()):
             h.update(name.encode())
@@ -79,14 +91,17 @@ def episode_tokens(policy, path: str | os.PathLike, batch_size: int = 32) -> dic
     """Frozen features of every frame of one episode file: {stream: float16 array}."""
     from dtlib.data.episode import open_episode
 
-    out: dict[str, list[np.ndarray]] = {s: [] for s in STREAMS}
+    out: dict[str, list[np.ndarray]] = {s: [] for s in streams_of(policy)}
     with open_episode(path) as ep:
         T = ep.steps
         for t0 in range(0, T, batch_size):
             sl = slice(t0, min(T, t0 + batch_size))
-            for cam in CAMERAS:
-                out[cam].append(policy.rgb[cam].features(ep.read(f"obs/{cam}", sl), f"obs/{cam}").numpy())
+            frames = [ep.read(f"obs/{cam}", sl) for cam in CAMERAS]
+            for cam, x in zip(CAMERAS, frames, strict=True):
+                out[cam].append(policy.rgb[cam].features(x, f"obs/{cam}").numpy())
             out["tactile_rgb"].append(policy.tactile.patch_tokens(ep.read("obs/tactile_rgb", sl)).numpy())
+            if RGB_WORLD in out:
+                out[RGB_WORLD].append(policy.rgb_world_latents(frames).numpy())
     return {k: np.concatenate(v).astype(np.float16) for k, v in out.items()}
 
 
@@ -111,13 +126,14 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
     try:
         with torch_threads(threads):
             for f in tqdm(files, desc="token cache", disable=not progress):
-                if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in STREAMS):
+                if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in streams_of(policy)):
                     continue
                 for stream, arr in episode_tokens(policy, f, batch_size).items():
                     write_atomic(folder / f"{_stem(f)}.{stream}.npy", lambda tmp, a=arr: np.save(tmp, a), suffix=".npy")
     finally:
         policy.train(was_training)
-    manifest = {"files": [str(f) for f in files], "streams": list(STREAMS), "encoders": encoder_fingerprint(policy)}
+    manifest = {"files": [str(f) for f in files], "streams": list(streams_of(policy)),
+                "encoders": encoder_fingerprint(policy)}
     write_text_atomic(folder / "manifest.json", json.dumps(manifest, indent=1))
     return folder
 
@@ -148,13 +164,13 @@ class TokenCache:
         ts = torch.as_tensor(batch["t"]).tolist()
         out = {k: v for k, v in batch.items() if k not in ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb",
                                                              "future/tactile_rgb")}
-        for stream in STREAMS:
+        for stream in self.manifest.get("streams", STREAMS):
             arrs = [self.episode(files[e], stream) for e in eps]
             out[f"tokens/{stream}"] = torch.from_numpy(np.stack([a[t] for a, t in zip(arrs, ts, strict=True)])
                                                        .astype(np.float32))
-            if stream == "tactile_rgb" and dream_horizon is not None:
+            if stream in ("tactile_rgb", RGB_WORLD) and dream_horizon is not None:
                 fut = [a[min(t + dream_horizon, len(a) - 1)] for a, t in zip(arrs, ts, strict=True)]
-                out["tokens/future_tactile_rgb"] = torch.from_numpy(np.stack(fut).astype(np.float32))
+                out[f"tokens/future_{stream}"] = torch.from_numpy(np.stack(fut).astype(np.float32))
         return out
 
 

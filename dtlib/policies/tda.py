@@ -29,6 +29,7 @@ A checkpoint folder (`save`, written at once by `dtlib.core.io.atomic_folder`) h
 |---|---|
 | `policy.json` | registry name (= variant), `TDAPolicyConfig`, stage, preset, data digest, model / train configs |
 | `model.safetensors` | every weight but the frozen trunks (RGB ResNets: rebuilt from seeds / `rgb_weights`) and W_φ |
+|  | (the RGB world model's frozen ViT is in it where `dream_target` is "rgb" or "both") |
 | `world_model.safetensors` | the frozen tactile ViT W_φ (the world model's `encoder.pt`), for the variants with touch |
 | `processor.safetensors`, `processor.json` | the `Normalizer` (dataset statistics) |
 
@@ -143,6 +144,26 @@ def file_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def rgb_world_vit(path: str | Path | None, model_cfg: ModelConfig, preset: str) -> ViT:
+    """The frozen RGB world model of a `dream_target` other than "tactile": the ViT that
+    `pretrain-world-model --modality rgb` trains (the tactile ViT's width and depth at
+    `WorldModelConfig.rgb_image_hw`), with the weights of its ``encoder.pt`` (seeded when `path` is None: a checkpoint's
+    stored weights replace them); ValueError naming the file when it is missing or of another size."""
+    from dtlib.models.world_model import encoder_kwargs
+
+    vit = ViT(**encoder_kwargs(model_cfg, get_preset(preset).world_model, "rgb"))
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"RGB world model encoder {path} does not exist")
+        try:
+            vit.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        except (RuntimeError, OSError, ValueError) as err:
+            raise ValueError(f"RGB world model encoder {path} does not fit preset {preset!r}'s RGB world model "
+                             f"(image {vit.image_hw}, width {vit.dim}): {err}") from err
+    return vit.requires_grad_(False).eval()
+
+
 def world_model_vit(path: str | Path, model_cfg: ModelConfig) -> ViT:
     """The frozen W_φ: the tactile ViT of `model_cfg` with the weights of a world model's ``encoder.pt`` (or of a
     policy folder's ``world_model.safetensors``); ValueError naming the file when it is missing or of another size."""
@@ -178,7 +199,7 @@ class TDAPolicy(Policy):
     def __init__(self, config: TDAPolicyConfig, *, model_cfg: ModelConfig | None = None,
                  train_cfg: TrainConfig | None = None, box_image_hw: tuple[int, int] | None = None,
                  world_model: ViT | None = None, normalizer: Normalizer | None = None, stage: int = 1,
-                 baseline_cfg: BaselineConfig | None = None):
+                 baseline_cfg: BaselineConfig | None = None, world_model_rgb: ViT | None = None):
         if not isinstance(config, TDAPolicyConfig):
             raise ValueError(f"config must be a TDAPolicyConfig, got {type(config).__name__}")
         if self.name and config.variant != self.name:
@@ -192,12 +213,19 @@ class TDAPolicy(Policy):
         if self.model_cfg.oracle_fit and config.variant not in ORACLES:
             raise ValueError(f"model_cfg.oracle_fit needs a privileged variant ({', '.join(ORACLES)}): "
                              f"{config.variant!r} cannot read the object poses at deployment")
+        target = getattr(self.model_cfg, "dream_target", "tactile")
+        if target != "tactile" and config.variant in NO_TOUCH:
+            raise ValueError(f"model_cfg.dream_target={target!r} is for the variants that dream: {config.variant!r} "
+                             "has no touch and no Stage 2")
         self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))
         if config.n_action_steps > self.model_cfg.chunk:
             raise ValueError(f"n_action_steps must be ≤ the chunk length {self.model_cfg.chunk}, "
                              f"got {config.n_action_steps}")
+        if world_model_rgb is None and getattr(self.model_cfg, "dream_target", "tactile") != "tactile":
+            world_model_rgb = rgb_world_vit(None, self.model_cfg, config.preset)  # seeded; trained or loaded weights
+        self.world_model_rgb = world_model_rgb
         self.model = self.build_model(world_model)
         self.normalizer = normalizer
         self.provenance: dict[str, Any] = {}  # data digest, world-model digest, steps … (written into policy.json)
@@ -208,7 +236,7 @@ class TDAPolicy(Policy):
 
     def build_model(self, world_model: ViT | None) -> torch.nn.Module:
         """The trainable model (`self.model`): Think–Dream–Act here; the baselines build their own heads."""
-        return ThinkDreamAct(self.model_cfg, world_model)
+        return ThinkDreamAct(self.model_cfg, world_model, self.world_model_rgb)
 
     # ------------------------------------------------------------------ what the variant does
     @property
@@ -250,7 +278,7 @@ class TDAPolicy(Policy):
             raise ValueError(f"variant must be {cls.name!r} for {cls.__name__}, got {variant!r}")
         klass = variant_class(variant)
         kw = {k: overrides.pop(k) for k in ("model_cfg", "train_cfg", "box_image_hw", "world_model", "normalizer",
-                                            "stage", "baseline_cfg") if k in overrides}
+                                            "stage", "baseline_cfg", "world_model_rgb") if k in overrides}
         return klass(TDAPolicyConfig(preset=preset, variant=variant, **overrides), **kw)
 
     def frozen_prefixes(self) -> tuple[str, ...]:

@@ -93,6 +93,7 @@ from dtlib.policies.tda import (
     TDAPolicyConfig,
     check_variant,
     file_digest,
+    rgb_world_vit,
     stages,
     variant_class,
     world_model_vit,
@@ -183,6 +184,20 @@ def world_model_file(world_model: str | os.PathLike | None, preset: Preset, data
     return path
 
 
+def world_model_rgb_file(world_model_rgb: str | os.PathLike | None, preset: Preset, data: Any) -> Path:
+    """The `encoder.pt` of an RGB world-model run folder (default ``data/<preset>/world_model_rgb``) or file, which
+    a `dream_target` of "rgb" or "both" dreams; ValueError naming the command that makes it when it is missing."""
+    from dtlib.core.paths import data_dir
+
+    folder = Path(world_model_rgb) if world_model_rgb is not None else data_dir(preset.name) / "world_model_rgb"
+    path = folder if folder.suffix == ".pt" else folder / ENCODER
+    if not path.is_file():
+        raise ValueError(f"no RGB world model at {path}: dream_target={preset.model.dream_target!r} dreams its "
+                         f"latents; make it with `python -m dtlib pretrain-world-model --preset {preset.name} --data "
+                         f"{data} --out {path.parent} --modality rgb` (or pass --world-model-rgb DIR)")
+    return path
+
+
 def resolve_init(init: str | os.PathLike) -> Path:
     """The Stage-1 policy folder of `init`: a policy folder itself, or a run folder's ``stage1/best``."""
     init = Path(init)
@@ -204,7 +219,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 # fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
 # that the earlier runs still resume
-LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME}
+LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile"}
 LATER_TRAIN_FIELDS = {"first_action_weight": 1.0}
 
 
@@ -230,7 +245,7 @@ def _train_recipe(preset: Preset) -> dict:
 
 
 def recipe(variant: str, preset: Preset, stage: int, steps: int, options: TrainerOptions, digest: str,
-           world_digest: str | None, init_digest: str | None = None) -> dict:
+           world_digest: str | None, init_digest: str | None = None, world_rgb_digest: str | None = None) -> dict:
     """Everything a resumed run must share with the run that wrote its checkpoint (flat, JSON-compatible):
     variant, stage, preset, data digest, W_φ's digest (variants with touch), the Stage-1 weights' digest
     (Stage 2), the policy, model, training and trainer configs. Computed before any model is built."""
@@ -239,6 +254,7 @@ def recipe(variant: str, preset: Preset, stage: int, steps: int, options: Traine
                             "data_digest": digest,
                             "world_model_digest": world_digest if variant not in NO_TOUCH else None,
                             "init_digest": init_digest, "policy": config.to_json(),
+                            **({"world_model_rgb_digest": world_rgb_digest} if world_rgb_digest else {}),
                             **({"rgb_weights_digest": file_digest(preset.model.rgb_weights)} if preset.model.rgb_weights
                                else {}),
                             "model": _model_recipe(preset, variant),
@@ -405,13 +421,17 @@ def _validate(policy: TDAPolicy, dataset: EpisodeDataset, cache: TokenCache, ind
     return {k: v / len(indices) for k, v in sums.items()}
 
 
-def _stage1_policy(variant: str, preset: Preset, world_path: Path | None) -> TDAPolicy:
-    """A fresh Stage-1 policy, seeded by `TrainConfig.seed`, with W_φ from `world_path` (when given)."""
+def _stage1_policy(variant: str, preset: Preset, world_path: Path | None,
+                   world_rgb_path: Path | None = None) -> TDAPolicy:
+    """A fresh Stage-1 policy, seeded by `TrainConfig.seed`, with W_φ from `world_path` (when given) and the RGB
+    world model from `world_rgb_path` (a `dream_target` other than "tactile")."""
     vit = world_model_vit(world_path, preset.model) if world_path is not None else None
+    extra = ({"world_model_rgb": rgb_world_vit(world_rgb_path, preset.model, preset.name)}
+             if world_rgb_path is not None else {})
     torch.manual_seed(preset.train.seed)
     return variant_class(variant).build(preset.name, model_cfg=preset.model, train_cfg=preset.train,
                                         box_image_hw=preset.sim.image_hw, world_model=vit,
-                                        baseline_cfg=preset.baselines)
+                                        baseline_cfg=preset.baselines, **extra)
 
 
 def stage2_start(init: str | os.PathLike, variant: str) -> TDAPolicy:
@@ -444,7 +464,7 @@ def check_init(variant: str, init: Path, want: dict) -> None:
 
 def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out: Path, stage: int, steps: int,
                world_path: Path | None, init: Path | None, options: TrainerOptions, fresh: bool,
-               cache_root: Path | None, progress: bool, dist: _Dist) -> dict:
+               cache_root: Path | None, progress: bool, dist: _Dist, world_rgb_path: Path | None = None) -> dict:
     from tqdm.auto import tqdm
 
     tc = preset.train
@@ -453,11 +473,13 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     if steps < 1:
         raise ValueError(f"steps must be ≥ 1, got {steps}")
     world_digest = file_digest(world_path) if world_path is not None else None
+    rgb_digest = file_digest(world_rgb_path) if world_rgb_path is not None else None
     init_digest = None
     if stage == 2:
-        check_init(variant, init, recipe(variant, preset, 1, 0, options, digest, world_digest))
+        check_init(variant, init, recipe(variant, preset, 1, 0, options, digest, world_digest,
+                                         world_rgb_digest=rgb_digest))
         init_digest = file_digest(init / WEIGHTS)
-    now = recipe(variant, preset, stage, steps, options, digest, world_digest, init_digest)
+    now = recipe(variant, preset, stage, steps, options, digest, world_digest, init_digest, rgb_digest)
 
     # resume (or start over) before building anything
     last, best = out / "last", out / "best"
@@ -475,7 +497,7 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
             return {"stage": stage, "steps": state["step"], "history": state["history"], "best": best, "last": last,
                     "best_val": state["best_val"], "samples_per_s": float("nan"), "policy": TDAPolicy.load(best)}
     if stage == 1:
-        policy = _stage1_policy(variant, preset, world_path)
+        policy = _stage1_policy(variant, preset, world_path, world_rgb_path)
     else:  # the Stage-1 weights, statistics and W_φ, as this variant
         policy = stage2_start(init, variant)
 
@@ -614,13 +636,15 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
                  stage: int | None = None, steps: int | None = None, world_model: str | os.PathLike | None = None,
                  init: str | os.PathLike | None = None, fresh: bool = False, options: TrainerOptions | None = None,
                  cache_root: str | os.PathLike | None = None, progress: bool = True, threads: int | None = None,
-                 device: str | None = None) -> dict:
+                 device: str | None = None, world_model_rgb: str | os.PathLike | None = None) -> dict:
     """Train `variant` on the episodes of `data` (a folder, or a manifest ``.txt``) into the run folder `out`.
 
     `stage`: 1 or 2 (default: every stage of the variant; with `init`, Stage 2 only); `steps`: the steps of each
     stage run (default `TrainConfig.stage1_steps` / `stage2_steps`); `world_model`: the world-model run folder
     (or its ``encoder.pt``; default ``data/<preset>/world_model_tactile``), needed by the variants with touch;
-    `init`: Stage 2 starts from this run's (or policy folder's) Stage 1 instead of ``out/stage1/best``;
+    `world_model_rgb`: the RGB world model's run folder (default ``data/<preset>/world_model_rgb``), read only when
+    `ModelConfig.dream_target` is "rgb" or "both"; `init`: Stage 2 starts from this run's (or policy folder's)
+    Stage 1 instead of ``out/stage1/best``;
     `fresh`: delete the stages' folders first; `cache_root`: where the token cache lives (default
     ``data/cache/tokens``); `threads`: torch CPU threads. Returns ``{"stage<k>": summary, "policy": best folder}``.
     Run inside an initialised `torch.distributed` process group, it trains data-parallel (module docstring).
@@ -650,6 +674,8 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
         if variant not in NO_TOUCH:
             raise
         world_path = None  # act never reads touch: W_φ only lets it share the other variants' token cache
+    world_rgb_path = (world_model_rgb_file(world_model_rgb, preset, data)
+                      if preset.model.dream_target != "tactile" else None)
     digest = data_digest(files)
     out = Path(out)
     dist = _dist(device)
@@ -665,7 +691,8 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
                                      f"run `python -m dtlib train --variant {variant} --stage 1 ...` first, or pass "
                                      f"--init RUN of one of {STAGE1_TWINS[variant]}")
             summary = _run_stage(variant, preset, files, digest, out / f"stage{s}", s, n, world_path, start,
-                                 options, fresh, Path(cache_root) if cache_root else None, progress, dist)
+                                 options, fresh, Path(cache_root) if cache_root else None, progress, dist,
+                                 world_rgb_path)
             result[f"stage{s}"] = summary
             result["policy"] = summary["best"]
     return result
@@ -757,8 +784,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     joined = _init_distributed()
     try:
-        result = train_policy(args.variant, args.preset, args.data, args.out, stage=args.stage, steps=args.steps,
+        preset = get_preset(args.preset)
+        if args.dream_target is not None:
+            from dtlib.models.act import check_dream_target
+
+            preset = replace(preset, model=replace(preset.model, dream_target=check_dream_target(args.dream_target)))
+        result = train_policy(args.variant, preset, args.data, args.out, stage=args.stage, steps=args.steps,
                               world_model=args.world_model, init=args.init, fresh=args.fresh,
+                              world_model_rgb=args.world_model_rgb,
                               cache_root=args.cache, threads=args.threads,
                               options=TrainerOptions(val_every=args.val_every, val_batches=args.val_batches))
     except ValueError as err:
@@ -790,6 +823,10 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                                                  "act_tactile → dream_only)")
     p.add_argument("--world-model", default=None, help="world-model run folder (default data/<preset>/"
                                                        "world_model_tactile)")
+    p.add_argument("--dream-target", default=None, choices=("tactile", "rgb", "both"),
+                   help="what F_η dreams (default: the preset's ModelConfig.dream_target, tactile)")
+    p.add_argument("--world-model-rgb", default=None, help="RGB world-model run folder, for --dream-target rgb / both "
+                                                           "(default data/<preset>/world_model_rgb)")
     p.add_argument("--cache", default=None, help="token-cache root (default data/cache/tokens)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--val-every", type=int, default=TrainerOptions.val_every,
