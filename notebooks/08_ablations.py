@@ -25,14 +25,14 @@
 # 95 % interval; a cell "beats" full only where the exact McNemar test on the paired seeds says so, otherwise the
 # table says **no measurable difference**.
 #
-# Not here: the world-model *target* grid (tactile vs RGB vs both) needs an RGB-latent dream target in
-# Think–Dream–Act, which does not exist yet.
+# The grids: our design choices, the data size, the world-model target (what the dream predicts) and the
+# world-model size.
 
 # %% tags=["parameters"]
 PRESET = "cpu"
 TRIALS = 30  # MuJoCo trials per task per cell (the issue's minimum)
 TASKS = "peg_in_hole,usb_insert"  # the paper's size ablation used two tasks; "all" for the four
-GRIDS = "design,data,world_model_size"  # which grids of dtlib.eval.ablations.GRIDS to run
+GRIDS = "design,data,world_model_target,world_model_size"  # which grids of dtlib.eval.ablations.GRIDS to run
 ENVS = 4  # episodes side by side per evaluation process
 
 # %%
@@ -53,6 +53,7 @@ smoke = PRESET == "smoke"
 grids = [g for g in GRIDS.split(",") if g]
 data = ensure_hybrid(PRESET).with_suffix(".txt")
 world = ensure_world_model(PRESET, data)  # notebook 05's W_φ (pretrained here when this notebook runs alone)
+world_rgb = ensure_world_model(PRESET, data, modality="rgb") if "world_model_target" in grids else None  # 05's RGB
 cells = {g: (A.GRIDS[g][:2] if smoke else A.GRIDS[g]) for g in grids}  # smoke: two cells a grid, a few steps
 tasks, trials = ("peg_in_hole", 1) if smoke else (TASKS, TRIALS)
 print({g: [c.name for c in cs] for g, cs in cells.items()}, "tasks:", tasks, "trials:", trials)
@@ -68,7 +69,8 @@ print({g: [c.name for c in cs] for g, cs in cells.items()}, "tasks:", tasks, "tr
 tables = {}
 for g, cs in cells.items():
     root = data_dir(PRESET) / "ablations" / g
-    tables[g] = A.run_grid(cs, PRESET, data, root, tasks=tasks, trials=trials, envs=ENVS, world_model=world)
+    tables[g] = A.run_grid(cs, PRESET, data, root, tasks=tasks, trials=trials, envs=ENVS, world_model=world,
+                           world_model_rgb=world_rgb)
     tables[g].to_csv(FIG / f"08_{g}.csv", index=False)
 if "design" in tables:
     design = tables["design"]
@@ -92,6 +94,26 @@ if "data" in tables:
     F.plot_data_curve(curve).savefig(FIG / "08_data.png", dpi=120)
     plt.show()
     display(curve[curve.task == "average"])
+
+# %% [markdown]
+# ## World-model target
+#
+# The paper claims that dreaming future RGB latents alone (DreamVLA-like) gives a minor boost, tactile latents the
+# most, and tactile + RGB the best. Here `full` dreams one of three targets (`ModelConfig.dream_target`): the
+# tactile W_φ's latents (the paper's DreamTacVLA), the latents of notebook 05's RGB world model of the TPV and wrist
+# frames, or both concatenated; L_W is the same squared error on whichever target. Everything else is `full`'s.
+
+# %%
+if "world_model_target" in tables:
+    target = tables["world_model_target"]
+    paired_t = A.paired_to(data_dir(PRESET) / "ablations" / "world_model_target", "dream=tactile",
+                           list(target.cell.unique()))
+    paired_t.to_csv(FIG / "08_world_model_target_paired.csv", index=False)
+    F.plot_cells(target, "world-model target (pooled over the tasks)").savefig(FIG / "08_world_model_target.png",
+                                                                                dpi=120)
+    plt.show()
+    display(target[target.task == "average"])
+    display(paired_t)
 
 # %% [markdown]
 # ## World-model size

@@ -59,6 +59,10 @@ def test_bad_cells_are_named():
         A.run_grid([A.Cell("a"), A.Cell("a")], SMOKE, "data", "out")
     assert A.GRIDS["design"][1].preset(SMOKE).train.lambda_hsa == 0.1
     assert A.GRIDS["design"][1].preset(SMOKE).model == SMOKE.model
+    with pytest.raises(ValueError, match="dream_target must be one of"):
+        A.Cell("x", model={"dream_target": "depth"})
+    assert [c.preset(SMOKE).model.dream_target for c in A.GRIDS["world_model_target"]] == ["tactile", "rgb", "both"]
+    assert {c.variant for c in A.GRIDS["world_model_target"]} == {"full"}
 
 
 def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):

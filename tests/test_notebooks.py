@@ -38,7 +38,8 @@ OUTPUTS = {
            "07_success_pybullet.png", "07_failures_mujoco.png", "07_failures_pybullet.png", "07_chunk_vs_ensemble.csv",
            "07_success_vs_steps.csv", "07_success_vs_steps.png", "07_videos.csv"],
     "08": ["08_design.csv", "08_data.csv", "08_design_paired.csv", "08_design.png", "08_data.png", "08_times.csv",
-           "08_world_model_size.csv", "08_world_model_size.png"],
+           "08_world_model_size.csv", "08_world_model_size.png", "08_world_model_target.csv",
+           "08_world_model_target.png", "08_world_model_target_paired.csv"],
     "09": ["09_scene.png", "09_action_paths.png"],
 }
 # Written on the other presets only: the side-by-side with the taxim reference is skipped on smoke.

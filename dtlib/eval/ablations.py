@@ -22,8 +22,9 @@ The grids (`GRIDS`):
   ``ROOT/<cell>/world_model_tactile``; resumable like any pretraining). ``cell.json`` records the ViT's parameter
   count (`world_model_params`) and its pretraining seconds. The paper's 300M / 600M / 1B are out of reach here.
 
-The world-model target grid of the issue (tactile / RGB / both latents as the dream) is not here: it needs an
-RGB-latent dream target in Think–Dream–Act (docs/TRAINING.md).
+* `world_model_target`: full dreaming the tactile latents (the paper's DreamTacVLA), the RGB world model's latents
+  of the two cameras (DreamVLA-like) or both (`ModelConfig.dream_target`; `dtlib.models.tda`). The RGB cells read
+  notebook 05's RGB world model (`run_cell(world_model_rgb=...)`, default ``data/<preset>/world_model_rgb``).
 
     python -m dtlib ablations --grid design --preset cpu --trials 30 [--tasks peg_in_hole,usb_insert]
 """
@@ -73,6 +74,10 @@ class Cell:
             bad = sorted(set(values) - {f.name for f in fields(cls)})
             if bad:
                 raise ValueError(f"cell {self.name!r}: {what} has no fields {bad} ({cls.__name__})")
+        if "dream_target" in self.model:
+            from dtlib.models.act import check_dream_target
+
+            check_dream_target(self.model["dream_target"])
         if not 0.0 < self.data_fraction <= 1.0:
             raise ValueError(f"cell {self.name!r}: data_fraction must lie in (0, 1], got {self.data_fraction}")
         if self.episodes_per_task < 0:
@@ -97,6 +102,7 @@ GRIDS: dict[str, tuple[Cell, ...]] = {
     ),
     "data": tuple(Cell(f"{v}@{p}%", v, data_fraction=p / 100) for v in ("full", "act_tactile")
                   for p in (20, 40, 60, 80, 100)) + (Cell("full@50demos", "full", episodes_per_task=50),),
+    "world_model_target": tuple(Cell(f"dream={t}", model={"dream_target": t}) for t in ("tactile", "rgb", "both")),
     "world_model_size": tuple(Cell(f"vit_d{d}_L{n}", model={"tactile_dim": d, "tactile_depth": n, "tactile_heads": h},
                                    own_world_model=True) for d, n, h in ((64, 2, 2), (128, 4, 4), (192, 6, 6))),
 }
@@ -153,8 +159,9 @@ def _write_manifest(path: Path, files: Sequence[Path]) -> Path:
 def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: str | os.PathLike, *,
              tasks: Sequence[str] | str = "all", trials: int = 30, engine: str = "mujoco", world_model=None,
              envs: int = 4, workers: int = 1, progress: bool = False, threads: int | None = None,
-             gain: bool = False) -> dict[str, Any]:
-    """Train (or resume / skip) and evaluate (or resume / skip) one cell; returns its ``cell.json`` record. With
+             gain: bool = False, world_model_rgb=None) -> dict[str, Any]:
+    """Train (or resume / skip) and evaluate (or resume / skip) one cell; returns its ``cell.json`` record.
+    `world_model` / `world_model_rgb`: the tactile / RGB world-model run folders `train_policy` reads. With
     `gain`, the record also gets the trained policy's pooled correction gain on the held-out episodes of `data`
     (`dtlib.eval.correction.correction_gain`; computed once, kept on reruns)."""
     from dtlib.data.clips import episode_files
@@ -180,7 +187,7 @@ def run_cell(cell: Cell, preset: Preset | str, data: str | os.PathLike, root: st
         write_json_atomic(record_path, record)
     t0 = time.perf_counter()
     run = train_policy(cell.variant, cell.preset(base), manifest, folder / "run", world_model=world_model,
-                       progress=progress, threads=threads)
+                       world_model_rgb=world_model_rgb, progress=progress, threads=threads)
     train_s = round(sum(float(s["history"][-1]["wall_s"]) for k, s in run.items()
                         if k.startswith("stage") and s["history"]), 1)  # the stages' logged wall time
     if train_s != record.get("train_s") or "train_call_s" not in record:  # the calls that trained, summed over

@@ -726,16 +726,21 @@ def policy_runs(preset: Preset | str) -> Path:
 STAGE2_INIT = {"dream_only": "act_tactile", "full": "hsa_only"}  # whose Stage-1 run each Stage 2 starts from
 
 
-def ensure_world_model(preset: Preset | str, data: str | os.PathLike, *, progress: bool = False) -> Path:
-    """``data/<preset>/world_model_tactile``, pretrained on `data` (`pretrain_from_dataset`) when it has no
-    ``encoder.pt``: the frozen W_φ the variants with touch read."""
+def ensure_world_model(preset: Preset | str, data: str | os.PathLike, *, progress: bool = False,
+                       modality: str = "tactile") -> Path:
+    """``data/<preset>/world_model_<modality>``, pretrained on `data` (`pretrain_from_dataset`) when it has no
+    ``encoder.pt``: the frozen W_φ the variants with touch read ("tactile"), or the RGB world model whose latents
+    a `dream_target` of "rgb" / "both" dreams ("rgb"; notebook 05 pretrains both)."""
     from dtlib.core.paths import data_dir
+    from dtlib.data.clips import MODALITIES
     from dtlib.train.world_model import pretrain_from_dataset
 
+    if modality not in MODALITIES:
+        raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
     preset = get_preset(preset) if isinstance(preset, str) else preset
-    world = data_dir(preset.name) / "world_model_tactile"
+    world = data_dir(preset.name) / f"world_model_{modality}"
     if not (world / ENCODER).is_file():
-        pretrain_from_dataset(preset, data, world, "tactile", progress=progress)
+        pretrain_from_dataset(preset, data, world, modality, progress=progress)
     return world
 
 
