@@ -19,7 +19,7 @@ modality by which key is present (the tactile ViT is always frozen; RGB only whe
 | `action_is_pad` | (B, chunk) bool | True where the chunk ran past the episode end |
 | `future/tactile_rgb` / `tokens/future_tactile_rgb` | like the t versions | frame t+N for L_W (Stage 2) |
 | `future/is_pad` | (B,) bool | optional: t+N ran past the episode end (masked out of L_W) |
-| `tokens/rgb_world`, `tokens/future_rgb_world` | (B, 2, D) | RGB world-model latents at t, t+N (dream_target rgb, both) |
+| `tokens/rgb_world`, `tokens/future_rgb_world` | (B, 2, D) | RGB world-model latents at t / t+N (rgb, both) |
 | `cvae_noise` | (B, latent) | optional: the CVAE's N(0, I) draw while training (else drawn by the model) |
 
 These are the keys of `dtlib.data.dataset.EpisodeDataset` (plus the cached-token keys). A model without
