@@ -2,7 +2,8 @@
 
 A step is what `dtlib.train.policy` runs per batch once the frozen encoders' tokens are cached: the loss terms
 of `TDAPolicy.compute_loss` (Stage 1: L_action + β_KL KL + λ_HSA L_HSA; Stage 2: + draft → F_η → final and L_W),
-backward, gradient clipping and the AdamW update. The batch is synthetic, with the shapes of a cached
+backward, gradient clipping and the AdamW update, in float32 and with the forward pass under bfloat16 autocast
+(`TrainConfig.precision = "bf16"`, `dtlib.train.precision`). The batch is synthetic, with the shapes of a cached
 `EpisodeDataset` batch (no dataset needed). The forward pass is `compute_loss` alone, under `torch.no_grad`.
 Figures are the minimum over the timed steps (timeit's convention on a machine whose cores are shared).
 
@@ -25,6 +26,7 @@ from dtlib.core.config import get_preset
 from dtlib.core.throughput import Report
 from dtlib.policies import make_policy
 from dtlib.train.policy import make_optimizer
+from dtlib.train.precision import autocast
 
 
 def cached_batch(policy, preset, b: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -94,15 +96,16 @@ def main() -> None:
     trainable = sum(p.numel() for p in policy.model.parameters() if p.requires_grad)
     print(f"cpu preset, {args.threads} threads, batch {b}, best of {args.steps} steps; "
           f"{trainable / 1e6:.2f} M trainable parameters (Stage 1)")
-    out = {}
+    out, mixed = {}, {}
     for stage in (1, 2):
         policy.set_stage(stage)
         policy.model.train()
         opt = make_optimizer(policy, preset.train)
         params = [p for g in opt.param_groups for p in g["params"]]
 
-        def train_step(opt=opt, params=params):
-            loss = policy.compute_loss(batch)["loss"]
+        def train_step(opt=opt, params=params, precision="fp32"):
+            with autocast(precision):  # TrainConfig.precision
+                loss = policy.compute_loss(batch)["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0, foreach=True)
@@ -114,12 +117,16 @@ def main() -> None:
 
         step_ms, fwd_ms = best_ms(train_step, args.steps), best_ms(forward, args.steps)
         out[stage] = (step_ms, fwd_ms)
-        print(f"  stage {stage}: train step {step_ms:7.1f} ms, forward {fwd_ms:7.1f} ms")
+        mixed[stage] = best_ms(lambda step=train_step: step(precision="bf16"), args.steps)
+        print(f"  stage {stage}: train step {step_ms:7.1f} ms, forward {fwd_ms:7.1f} ms; "
+              f"bf16 autocast step {mixed[stage]:7.1f} ms")
     report = Report("train")
     for stage, (step_ms, fwd_ms) in out.items():
         report(f"stage{stage}_samples_per_s", b / step_ms * 1000, 1)
         report(f"stage{stage}_step_ms", step_ms, 1)
         report(f"stage{stage}_train_over_forward_ratio", step_ms / fwd_ms, 2)
+        report(f"stage{stage}_bf16_step_ms", mixed[stage], 1)
+        report(f"stage{stage}_fp32_over_bf16_step_ratio", step_ms / mixed[stage], 2)
     if args.data:
         ms = batch_ms(args.data, policy, b, args.steps)
         for k, v in ms.items():

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from conftest import first_observation
 
 from dtlib.core.config import get_preset
@@ -432,3 +433,49 @@ def test_snapshots_are_loadable_policies_and_not_part_of_the_recipe(env):
     run(env, "act", "act_snap", steps=4, options=replace(opts, snapshot_every=0))  # no recipe refusal
     with pytest.raises(ValueError, match="snapshot_every must be"):
         TrainerOptions(snapshot_every=-1)
+
+
+# ----- mixed precision ----------------------------------------------------------------------------------
+def test_bf16_autocast_runs_the_products_in_bfloat16_and_follows_fp32(env, runs):
+    from dtlib.train.precision import autocast
+
+    policy = load_policy(runs["hsa_only"]["policy"])
+    files = list_episodes(env["data"])
+    ds = EpisodeDataset(files, SMOKE, split="all", stats=policy.normalizer.stats, images=False)
+    cache = TokenCache(cache_dir_for(files, policy.model.policy, env["cache"]))
+    batch = make_batch(ds, cache, np.arange(0, 40, 5), policy.model_cfg.dream_horizon)
+    batch["cvae_noise"] = torch.zeros(8, policy.model_cfg.latent_dim)
+    seen = []
+    hook = policy.model.policy.action_head.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    grads = {}
+    for precision in ("fp32", "bf16"):
+        policy.model.zero_grad(set_to_none=True)
+        with autocast(precision):
+            terms = policy.compute_loss(batch)
+        terms["loss"].backward()
+        grads[precision] = (torch.cat([p.grad.flatten() for p in policy.model.parameters() if p.grad is not None]),
+                            {k: float(v.detach()) for k, v in terms.items()})
+    hook.remove()
+    assert seen == [torch.float32, torch.bfloat16]
+    assert all(p.dtype == torch.float32 for p in policy.model.parameters())  # the weights stay float32
+    fp32, bf16 = grads["fp32"], grads["bf16"]
+    assert bf16[1] == pytest.approx(fp32[1], rel=3e-2, abs=1e-3)
+    assert float(F.cosine_similarity(fp32[0], bf16[0], dim=0)) > 0.98
+
+
+def test_a_bf16_run_trains_and_is_another_recipe(env, act_run):
+    bf16 = replace(SMOKE, train=replace(SMOKE.train, precision="bf16"))
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], "progress": False, "threads": 1,
+          "options": TrainerOptions(val_every=2, val_batches=1), "steps": 4}
+    with pytest.raises(ValueError, match=r"train.precision: None → 'bf16'"):
+        train_policy("act", bf16, env["data"], env["root"] / "act4", **kw)
+    result = train_policy("act", bf16, env["data"], env["root"] / "act4_bf16", **kw)
+    rows = read_log(result["stage1"]["best"].parent / "log.csv")
+    reference = read_log(act_run["stage1"]["best"].parent / "log.csv")
+    assert [r["step"] for r in rows] == [r["step"] for r in reference]
+    for mine, ref in zip(rows, reference, strict=True):  # same batches, same draws: close, not equal
+        assert float(mine["l1"]) == pytest.approx(float(ref["l1"]), rel=5e-2)
+    assert load_policy(result["policy"]).train_cfg.precision == "bf16"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        train_policy("act", replace(SMOKE, train=replace(SMOKE.train, precision="fp16")), env["data"],
+                     env["root"] / "x", **kw)

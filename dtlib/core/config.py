@@ -110,6 +110,7 @@ class TrainConfig:
     # a torchrun shard's share of the global loss is exact, otherwise approximate where padding differs)
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
+    precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision)
     seed: int = 0  # seed of every trainer
 
 

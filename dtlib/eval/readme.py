@@ -178,6 +178,8 @@ THROUGHPUT = (  # (bench, metric, what it measures, the issues' target) of the R
     ("train", "stage1_samples_per_s", "Stage-1 training, samples/s (`full`, cached tokens)", ""),
     ("train", "stage1_train_over_forward_ratio", "… a training step over a forward pass", ""),
     ("train", "stage2_samples_per_s", "Stage-2 training, samples/s", ""),
+    ("train", "stage1_fp32_over_bf16_step_ratio", "Stage-1 step, float32 over bfloat16 autocast (`precision`)", ""),
+    ("train", "stage2_fp32_over_bf16_step_ratio", "… the same for Stage 2", ""),
     ("evaluate", "full_chunk_mujoco_w2_envs4_episodes_per_min_at_expert_length",
      "closed loop, `full` (TDA every query), MuJoCo, chunks, 2 processes × 4 episodes batched, episodes/min "
      "at the expert's episode length", "≥ 60"),

@@ -25,6 +25,8 @@
   it helps (ControlNet's zero-initialised layers do the same). On the cpu preset the random projection at the
   full rate cost `dream_only` 0.19 of held-out ℓ1 within 80 steps (1.81 against its Stage-1 weights' 1.62 on
   the same samples), the zeroed one at 10 % cost 0.02 (docs/TRAINING.md).
+* Precision: `TrainConfig.precision` "bf16" runs each step's forward pass under bfloat16 autocast
+  (`dtlib.train.precision`: weights, gradients and AdamW state stay float32); validation is float32 either way.
 * Validation: every `val_every` steps (and at the end) the total loss of a fixed, seeded subset of held-out
   episodes' samples in eval mode; the lowest gives `best/`, every validation rewrites `last/`. Both stages score
   the same subset. It used to be drawn per stage, and the Stage-1 weights of `act_tactile` scored 1.30 on Stage
@@ -46,7 +48,8 @@
   samples of a batch (HSA's in-batch negatives are per rank) or dropout is on (masks are drawn per rank).
 
 CLI: ``python -m dtlib train --variant V --preset P --data MANIFEST --out RUN [--stage 1|2] [--steps N]
-[--fresh] [--init RUN] [--world-model DIR] [--val-every K]``. `ensure_policies(preset)` runs those commands for the
+[--fresh] [--init RUN] [--world-model DIR] [--dream-target T --world-model-rgb DIR] [--precision bf16]
+[--val-every K]``. `ensure_policies(preset)` runs those commands for the
 variants still missing (``data/<preset>/policies/<variant>``, the hybrid dataset, the tactile world model), and
 `initial_policy` rebuilds a run's Stage-1 starting point.
 """
@@ -99,6 +102,7 @@ from dtlib.policies.tda import (
     world_model_vit,
 )
 from dtlib.train.checkpoint import as_stored, changed_fields
+from dtlib.train.precision import autocast, check_precision
 from dtlib.train.schedules import adamw, warmup_cosine
 
 TRAINER_STATE = "trainer.pt"
@@ -220,7 +224,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 # fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
 # that the earlier runs still resume
 LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile"}
-LATER_TRAIN_FIELDS = {"first_action_weight": 1.0}
+LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32"}
 
 
 def without_defaults(config: dict, later: dict) -> dict:
@@ -406,7 +410,8 @@ def _terms_row(values: torch.Tensor, names: list[str]) -> dict:
 
 def _validate(policy: TDAPolicy, dataset: EpisodeDataset, cache: TokenCache, indices: np.ndarray,
               batch_size: int, device: torch.device) -> dict[str, float]:
-    """Mean loss terms over the validation samples (eval mode: no dropout, CVAE latent = μ)."""
+    """Mean loss terms over the validation samples (eval mode: no dropout, CVAE latent = μ; float32 whatever
+    `TrainConfig.precision`, so that runs of either precision compare and pick `best` alike)."""
     sums: dict[str, float] = {}
     policy.model.eval()
     try:
@@ -578,7 +583,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
                 share = (counts * dist.world / total.clamp_min(1)).tolist()
                 scale = {"l1": share[0], "world": share[1]}
             torch.manual_seed(step_seed(tc.seed, stage, step, dist.rank))
-            terms = policy.compute_loss(batch, module=module, scale=scale)
+            with autocast(tc.precision, dist.device):  # "bf16": mixed precision (dtlib.train.precision)
+                terms = policy.compute_loss(batch, module=module, scale=scale)
             names = list(terms)
             values = torch.stack([terms[k].detach().double() for k in names])
             if dist.on:
@@ -655,6 +661,7 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(preset, Preset):
         raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
+    check_precision(preset.train.precision)
     todo = stages(variant)
     if stage is not None:
         if stage not in todo:
@@ -794,6 +801,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             from dtlib.models.act import check_dream_target
 
             preset = replace(preset, model=replace(preset.model, dream_target=check_dream_target(args.dream_target)))
+        if args.precision is not None:
+            preset = replace(preset, train=replace(preset.train, precision=check_precision(args.precision)))
         result = train_policy(args.variant, preset, args.data, args.out, stage=args.stage, steps=args.steps,
                               world_model=args.world_model, init=args.init, fresh=args.fresh,
                               world_model_rgb=args.world_model_rgb,
@@ -832,6 +841,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="what F_η dreams (default: the preset's ModelConfig.dream_target, tactile)")
     p.add_argument("--world-model-rgb", default=None, help="RGB world-model run folder, for --dream-target rgb / both "
                                                            "(default data/<preset>/world_model_rgb)")
+    p.add_argument("--precision", default=None, choices=("fp32", "bf16"),
+                   help="the training step's forward pass (default: the preset's TrainConfig.precision, fp32)")
     p.add_argument("--cache", default=None, help="token-cache root (default data/cache/tokens)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--val-every", type=int, default=TrainerOptions.val_every,
