@@ -162,3 +162,40 @@ def test_a_cell_with_its_own_world_model_pretrains_it_once_and_trains_on_it(tmp_
         plot_size_curve(table.assign(world_model_params=None))
     assert [A.world_model_params(c.preset(get_preset("cpu"))) for c in A.GRIDS["world_model_size"]] == sorted(
         A.world_model_params(c.preset(get_preset("cpu"))) for c in A.GRIDS["world_model_size"])
+
+
+def _results(folder: Path, outcomes: dict[tuple[str, str, int], bool]) -> None:
+    """A results CSV of `python -m dtlib evaluate` holding these (engine, task, seed) → success trials."""
+    folder.mkdir(parents=True)
+    rows = [{"engine": e, "task": t, "policy": "full", "checkpoint": "c", "inference": "chunk", "preset": "smoke",
+             "base_seed": 0, "trial": i, "seed": s, "success": int(ok), "steps": 3,
+             "failure": "" if ok else "dropped", "wall_s": 0.1}
+            for i, ((e, t, s), ok) in enumerate(outcomes.items())]
+    pd.DataFrame(rows, columns=list(E.COLUMNS)).to_csv(folder / "results.csv", index=False)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.booleans()), min_size=1, max_size=40))
+def test_paired_tests_from_committed_trials_match_the_results_and_scipy(tmp_path_factory, pairs):
+    from scipy.stats import binomtest
+
+    root = tmp_path_factory.mktemp("paired")
+    keys = [("mujoco" if i % 3 else "pybullet", "peg_in_hole" if i % 2 else "usb_insert", i) for i in range(len(pairs))]
+    _results(root / "a", {k: a for k, (a, _) in zip(keys, pairs, strict=True)})
+    _results(root / "ref", {k: b for k, (_, b) in zip(keys, pairs, strict=True)})
+    trials = A.trials_table(root, ["ref", "a", "missing"])
+    assert list(trials.columns) == list(A.TRIAL_COLUMNS) and len(trials) == 2 * len(pairs)
+    assert (trials[trials.success == 0].failure == "dropped").all()
+    committed = tmp_path_factory.mktemp("csv") / "trials.csv"  # what a study commits, read back
+    trials.to_csv(committed, index=False)
+    table = A.paired_from_trials(pd.read_csv(committed, keep_default_na=False), "ref", ["a", "missing"])
+    assert table.equals(A.paired_to(root, "ref", ["a", "missing"]))
+    a_only = sum(a and not b for a, b in pairs)
+    b_only = sum(b and not a for a, b in pairs)
+    row = table.iloc[0]
+    assert (row.cell, row.paired_seeds, row.cell_only, row.reference_only) == ("a", len(pairs), a_only, b_only)
+    want = binomtest(a_only, a_only + b_only, 0.5).pvalue if a_only + b_only else 1.0
+    assert row.p == pytest.approx(min(1.0, want))
+    assert len(table) == 1  # a cell without results is left out
+    with pytest.raises(ValueError, match="missing \\['seed'"):
+        A.paired_from_trials(trials.drop(columns=["seed"]), "ref", ["a"])

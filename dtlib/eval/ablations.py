@@ -304,23 +304,39 @@ def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | 
     return pd.DataFrame(rows).reindex(columns=columns)
 
 
-def paired_to(root: str | os.PathLike, reference: str, names: Sequence[str], alpha: float = 0.05) -> pd.DataFrame:
-    """Each cell of `names` against the `reference` cell on the same seeds (exact McNemar, pooled over tasks):
-    ``verdict`` is "A beats B", "B beats A" or "no measurable difference" at `alpha`."""
+TRIAL_COLUMNS = ("cell", "engine", "task", "seed", "success", "failure")
+
+
+def trials_table(root: str | os.PathLike, names: Sequence[str]) -> pd.DataFrame:
+    """Every trial of the cells `names` under `root` that have results: one row per (cell, engine, task, seed) with
+    its success and failure cause. Small enough to commit beside a study (``figures/*_trials.csv``), so that its
+    paired tests (`paired_from_trials`) can be rerun without the trained policies."""
     from dtlib.eval.evaluate import read_results
+
+    rows = [{"cell": name, **{k: r[k] for k in TRIAL_COLUMNS[1:]}} for name in names
+            for r in read_results(Path(root) / name / "results.csv")]
+    return pd.DataFrame(rows, columns=list(TRIAL_COLUMNS))
+
+
+def paired_from_trials(trials: pd.DataFrame, reference: str, names: Sequence[str],
+                       alpha: float = 0.05) -> pd.DataFrame:
+    """Each cell of `names` against the `reference` cell on the seeds both ran (exact McNemar, pooled over engines
+    and tasks; `trials` as `trials_table` gives it): ``verdict`` is "A beats B", "B beats A" or "no measurable
+    difference" at `alpha`."""
     from dtlib.eval.stats import mcnemar_exact
 
-    root = Path(root)
+    missing = [c for c in TRIAL_COLUMNS[:5] if c not in trials.columns]
+    if missing:
+        raise ValueError(f"trials must have the columns {list(TRIAL_COLUMNS[:5])} (trials_table), missing {missing}")
 
-    def outcomes(name: str) -> dict[tuple[str, int], bool]:
-        return {(r["task"], int(r["seed"])): bool(r["success"]) for r in read_results(root / name / "results.csv")}
+    def outcomes(name: str) -> dict[tuple[str, str, int], bool]:
+        g = trials[trials.cell == name]
+        return {(e, t, int(s)): bool(v) for e, t, s, v in zip(g.engine, g.task, g.seed, g.success, strict=True)}
 
     ref = outcomes(reference)
     rows = []
     for name in names:
-        if name == reference or not (root / name / "results.csv").is_file():
-            continue
-        got = outcomes(name)
+        got = outcomes(name) if name != reference else {}
         seeds = sorted(set(ref) & set(got))
         if not seeds:
             continue
@@ -332,6 +348,12 @@ def paired_to(root: str | os.PathLike, reference: str, names: Sequence[str], alp
                      "reference_only": test.b_only, "p": test.pvalue, "verdict": verdict})
     return pd.DataFrame(rows, columns=["cell", "reference", "paired_seeds", "cell_only", "reference_only", "p",
                                        "verdict"])
+
+
+def paired_to(root: str | os.PathLike, reference: str, names: Sequence[str], alpha: float = 0.05) -> pd.DataFrame:
+    """Each cell of `names` against the `reference` cell on the same seeds (exact McNemar, pooled over tasks):
+    `paired_from_trials` of the cells' results under `root`."""
+    return paired_from_trials(trials_table(root, [reference, *names]), reference, names, alpha)
 
 
 def _cmd_ablations(args: argparse.Namespace) -> int:
