@@ -337,9 +337,11 @@ def test_dart_episodes_and_exact_ones_never_share_a_folder(tmp_path):
         G.generate("mujoco", ["peg_in_hole"], 3, 0, "smoke", tmp_path, rollout=_dart_rollout, progress=False)
 
 
-@pytest.mark.parametrize("bad", ["-1", "nan", "inf"])
-def test_cli_refuses_a_bad_dart_sigma_before_work(tmp_path, bad):
+def test_a_bad_dart_sigma_is_refused_before_work(tmp_path):
+    for bad in (-1.0, float("nan"), float("inf"), "5"):
+        with pytest.raises(ValueError, match="dart_sigma_mm must be a finite number >= 0"):
+            G.with_dart("smoke", bad)
     proc = subprocess.run([sys.executable, "-m", "dtlib", "generate", "--episodes", "1", "--preset", "smoke",
-                           "--dart-sigma-mm", bad, "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
+                           "--dart-sigma-mm", "-1", "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
     assert proc.returncode == 2 and b"dart_sigma_mm must be a finite number >= 0" in proc.stderr
     assert not (tmp_path / "o").exists()
