@@ -74,9 +74,8 @@ for g, cs in cells.items():
     tables[g].to_csv(FIG / f"08_{g}.csv", index=False)
 if "design" in tables:
     design = tables["design"]
-    paired = A.paired_to(data_dir(PRESET) / "ablations" / "design", "full", list(design.cell.unique()))
-    paired.to_csv(FIG / "08_design_paired.csv", index=False)
-    F.plot_cells(design, "design choices (pooled over the tasks)").savefig(FIG / "08_design.png", dpi=120)
+    paired = F.write_bars_and_paired(design, data_dir(PRESET) / "ablations" / "design", "full",
+                                     "design choices (pooled over the tasks)", FIG, "08_design")
     plt.show()
     display(design[design.task == "average"])
     display(paired)
@@ -106,11 +105,8 @@ if "data" in tables:
 # %%
 if "world_model_target" in tables:
     target = tables["world_model_target"]
-    paired_t = A.paired_to(data_dir(PRESET) / "ablations" / "world_model_target", "dream=tactile",
-                           list(target.cell.unique()))
-    paired_t.to_csv(FIG / "08_world_model_target_paired.csv", index=False)
-    F.plot_cells(target, "world-model target (pooled over the tasks)").savefig(FIG / "08_world_model_target.png",
-                                                                                dpi=120)
+    paired_t = F.write_bars_and_paired(target, data_dir(PRESET) / "ablations" / "world_model_target", "dream=tactile",
+                                       "world-model target (pooled over the tasks)", FIG, "08_world_model_target")
     plt.show()
     display(target[target.task == "average"])
     display(paired_t)

@@ -199,3 +199,19 @@ def test_paired_tests_from_committed_trials_match_the_results_and_scipy(tmp_path
     assert len(table) == 1  # a cell without results is left out
     with pytest.raises(ValueError, match="missing \\['seed'"):
         A.paired_from_trials(trials.drop(columns=["seed"]), "ref", ["a"])
+
+
+def test_a_bar_grid_writes_its_figure_and_its_paired_table(tmp_path):
+    from dataclasses import asdict
+
+    from dtlib.figures.ablations import write_bars_and_paired
+
+    for name, wins in (("full", (True, False, False)), ("other", (True, True, True))):
+        _results(tmp_path / name, {("mujoco", "peg_in_hole", s): ok for s, ok in enumerate(wins)})
+        (tmp_path / name / A.CELL_JSON).write_text(json.dumps({"cell": asdict(A.Cell(name))}))
+    table = A.grid_table(tmp_path, ["full", "other"])
+    paired = write_bars_and_paired(table, tmp_path, "full", "t", tmp_path, "08_x")
+    assert (tmp_path / "08_x.png").stat().st_size > 0
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "08_x_paired.csv"), paired)
+    assert paired.equals(A.paired_to(tmp_path, "full", ["full", "other"]))
+    assert (paired.cell_only.iloc[0], paired.reference_only.iloc[0]) == (2, 0)

@@ -82,3 +82,18 @@ def plot_success_vs_steps(tables: dict[str, pd.DataFrame], title: str = "success
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return fig
+
+
+def write_bars_and_paired(table: pd.DataFrame, root, reference: str, title: str, fig_dir, name: str) -> pd.DataFrame:
+    """A bar grid's outputs: ``<name>.png`` (`plot_cells`) and ``<name>_paired.csv`` (each cell against `reference`
+    on the same seeds, `dtlib.eval.ablations.paired_to` over the cells under `root`) in `fig_dir`; returns the
+    paired table."""
+    from pathlib import Path
+
+    from dtlib.eval.ablations import paired_to
+
+    fig_dir = Path(fig_dir)
+    paired = paired_to(root, reference, list(table.cell.unique()))
+    paired.to_csv(fig_dir / f"{name}_paired.csv", index=False)
+    plot_cells(table, title).savefig(fig_dir / f"{name}.png", dpi=120)
+    return paired

@@ -290,8 +290,9 @@ class ACTPolicy(ObservationInputs):
         memory = self.encoder_norm(x)
         z_tac = (tac_tokens.mean(2).flatten(1) if cfg.tactile
                  else torch.zeros(b, SENSORS * cfg.tactile_dim, device=x.device))
-        z_tau = {"tactile": lambda: z_tac, "rgb": lambda: self.rgb_latent(batch),
-                 "both": lambda: torch.cat([z_tac, self.rgb_latent(batch)], 1)}[self.dream_target]()
+        z_tau = z_tac if self.dream_target == "tactile" else self.rgb_latent(batch)
+        if self.dream_target == "both":
+            z_tau = torch.cat([z_tac, z_tau], 1)
         return Encoded(memory=memory, tap_tpv=tap[:, 3:3 + g], tap_wrist=tap[:, 3 + g:3 + 2 * g],
                        tap_tactile=tap[:, 3 + 2 * g:], z_tau=z_tau, mu=mu, logvar=logvar)
 
