@@ -199,6 +199,9 @@ def test_paired_tests_from_committed_trials_match_the_results_and_scipy(tmp_path
     assert len(table) == 1  # a cell without results is left out
     with pytest.raises(ValueError, match="missing \\['seed'"):
         A.paired_from_trials(trials.drop(columns=["seed"]), "ref", ["a"])
+    (root / "a" / "results.csv").rename(root / "a" / "results_pybullet.csv")  # a second engine's file
+    both = A.trials_table(root, ["a"], results=("results.csv", "results_pybullet.csv"))
+    assert both.drop(columns="cell").equals(trials[trials.cell == "a"].drop(columns="cell").reset_index(drop=True))
 
 
 def test_a_bar_grid_writes_its_figure_and_its_paired_table(tmp_path):

@@ -307,6 +307,13 @@ def test_language_encoder_offline_and_cached(tmp_path):
     again = LanguageEncoder("minilm", cache_dir=tmp_path)  # from the disk cache: no model load
     torch.testing.assert_close(again.embed(["stabilise the tool"]), e[2:])
     assert again._model is None
+    # `known` instructions ride along with the first load, so a later process never loads the model for them
+    alone = LanguageEncoder("minilm").embed(["put the large gear onto the shaft"])
+    primed = LanguageEncoder("minilm", cache_dir=tmp_path / "k", known=("put the large gear onto the shaft",))
+    primed.embed(["stabilise the tool"])
+    later = LanguageEncoder("minilm", cache_dir=tmp_path / "k")
+    torch.testing.assert_close(later.embed(["put the large gear onto the shaft"]), alone, atol=1e-5, rtol=0)
+    assert later._model is None and len(list((tmp_path / "k").glob("lang-*.npy"))) == 2
     with pytest.raises(ValueError, match="clip_text_path"):
         LanguageEncoder("clip", clip_path=str(tmp_path / "missing"))
 

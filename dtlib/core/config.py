@@ -211,8 +211,10 @@ class Preset:
 def _smoke() -> Preset:
     return Preset(
         name="smoke",
+        # max_steps: the expert's smoke episodes take at most 144 steps; the tests' learned policies fail and
+        # would otherwise run all 300
         sim=SimConfig(image_hw=(36, 64), tactile_hw=(60, 80), episodes_per_task=2, pybullet_episodes_per_task=2,
-                      workers=1),
+                      workers=1, max_steps=180),
         model=ModelConfig(
             hidden_dim=32, ff_dim=64, enc_layers=2, dec_layers=2, heads=2, chunk=8,
             rgb_image_hw=(36, 64), tactile_image_hw=(48, 64), tactile_dim=32, tactile_depth=2,

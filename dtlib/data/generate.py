@@ -48,12 +48,13 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
+from dtlib.core.workers import spawn_pool
 from dtlib.data.episode import (
     ENGINES,
     TASK_NAMES,
@@ -484,10 +485,7 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
     bar = tqdm(total=needed, desc=f"generate {engine}/{preset.name}", unit="ep", disable=not progress)
     pool = None
     if workers > 1 and needed:
-        import multiprocessing
-
-        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init)
+        pool = spawn_pool(workers, _worker_init)
     pending: dict[Future, tuple[str, int]] = {}
     reasons: dict[str, dict[str, int]] = {t: {} for t in tasks}
 

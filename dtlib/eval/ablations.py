@@ -307,14 +307,16 @@ def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | 
 TRIAL_COLUMNS = ("cell", "engine", "task", "seed", "success", "failure")
 
 
-def trials_table(root: str | os.PathLike, names: Sequence[str]) -> pd.DataFrame:
+def trials_table(root: str | os.PathLike, names: Sequence[str],
+                 results: Sequence[str] = ("results.csv",)) -> pd.DataFrame:
     """Every trial of the cells `names` under `root` that have results: one row per (cell, engine, task, seed) with
     its success and failure cause. Small enough to commit beside a study (``figures/*_trials.csv``), so that its
-    paired tests (`paired_from_trials`) can be rerun without the trained policies."""
+    paired tests (`paired_from_trials`) can be rerun without the trained policies. `results`: the CSVs of each
+    cell folder to read (add ``results_pybullet.csv`` for the PyBullet evaluations written beside the MuJoCo one)."""
     from dtlib.eval.evaluate import read_results
 
-    rows = [{"cell": name, **{k: r[k] for k in TRIAL_COLUMNS[1:]}} for name in names
-            for r in read_results(Path(root) / name / "results.csv")]
+    rows = [{"cell": name, **{k: r[k] for k in TRIAL_COLUMNS[1:]}} for name in names for csv in results
+            for r in read_results(Path(root) / name / csv)]
     return pd.DataFrame(rows, columns=list(TRIAL_COLUMNS))
 
 

@@ -61,7 +61,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,6 +70,7 @@ import pandas as pd
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
 from dtlib.core.io import write_text_atomic
+from dtlib.core.workers import spawn_pool
 from dtlib.data.generate import attempt_seed, read_attempts
 from dtlib.eval.closed_loop import FAILURES, run_trial, run_trials
 from dtlib.eval.stats import binomial_floor, wilson
@@ -419,10 +420,7 @@ def _run(policy: Policy, spec: PolicySpec, engine: str, todo: list[tuple[str, in
                 for task, i, s in todo:
                     record(task, i, _one_trial(policy, spec.preset, engine, task, s))
             return
-        import multiprocessing
-
-        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init, initargs=(spec, threads))
+        pool = spawn_pool(min(workers, len(todo)), _worker_init, (spec, threads))
         pending: dict[Future, list[tuple[str, int]]] = {}
         queue = list(todo)
         try:

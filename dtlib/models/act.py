@@ -108,9 +108,11 @@ class ObservationInputs(nn.Module):
         """The frozen instruction encoder of this config (loaded on first use)."""
         if self._language is None:
             from dtlib.core.paths import data_root
+            from dtlib.sim.tasks import all_variants
 
             self._language = LanguageEncoder(self.cfg.lang_encoder, self.cfg.clip_text_path,
-                                             data_root() / "cache" / "lang")
+                                             data_root() / "cache" / "lang",
+                                             known=tuple(v.instruction for v in all_variants()))
         return self._language
 
     def lang_embedding(self, batch: Mapping) -> torch.Tensor:
