@@ -45,6 +45,19 @@ SEARCH_INSIDE = 0.0012  # m below the fixture's face at which the object counts 
 SEARCH_PRESS = 0.0006  # m the object is commanded below the face while it sweeps (a light press)
 
 
+def spiral_advance(theta: float, hz: float) -> float:
+    """The search spiral's angle one control step later: `SEARCH_SPEED` along the Archimedean spiral
+    r = `SEARCH_PITCH` θ / 2π (at least one pitch of radius, so the start does not spin in place)."""
+    r = SEARCH_PITCH * theta / (2 * math.pi)
+    return theta + SEARCH_SPEED / hz / max(r, SEARCH_PITCH)
+
+
+def spiral_offset(theta: float) -> np.ndarray:
+    """The spiral's point (m, x and y about its centre) at angle `theta`, its radius capped at `SEARCH_RADIUS`."""
+    r = min(SEARCH_PITCH * theta / (2 * math.pi), SEARCH_RADIUS)
+    return r * np.array([math.cos(theta), math.sin(theta)])
+
+
 def solve_ik(backend: SimBackend, T_target: np.ndarray, q0: np.ndarray, iters: int = 40,
              damping: float = 0.02) -> tuple[np.ndarray, bool, tuple[float, float]]:
     """Damped-least-squares IK from `q0`; returns (q, within 2 mm / 2°, (position error m, angle rad))."""
@@ -306,14 +319,12 @@ class Expert:
                 offset = hold_xy
             else:
                 blocked = z_obj > -SEARCH_INSIDE and z_cmd < z_obj - 0.5 * SEARCH_PRESS
-                if blocked:  # on the face: advance along an Archimedean spiral r = pitch θ / 2π
+                if blocked:  # on the face: advance along the spiral
                     self.phase = "search"
                     if z_floor is None:
                         z_floor = z_obj - SEARCH_PRESS
-                    r = SEARCH_PITCH * theta / (2 * math.pi)
-                    theta += SEARCH_SPEED / self.hz / max(r, SEARCH_PITCH)
-                r = min(SEARCH_PITCH * theta / (2 * math.pi), SEARCH_RADIUS)
-                offset = r * np.array([math.cos(theta), math.sin(theta)])
+                    theta = spiral_advance(theta, self.hz)
+                offset = spiral_offset(theta)
             press = SEARCH_PRESS if not inside else 0.002
             z_cmd = max(min(z_cmd - speed, z_obj - 0.0002), z_obj - press, target_depth)
             if z_floor is not None and not inside:  # the object slid up in the grasp: do not chase it down

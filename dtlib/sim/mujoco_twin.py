@@ -268,16 +268,21 @@ class MujocoBackend:
         bid = e["bodies"][name]["body"]
         return transform(d.xmat[bid].reshape(3, 3), d.xpos[bid])
 
-    def _contact_normal_sum(self, geoms_a: set[int], geoms_b: set[int]) -> float:
+    def contacts_between(self, geoms_a: set[int], geoms_b: set[int]) -> list[tuple[float, np.ndarray]]:
+        """(normal force N, position in the base frame m) of each contact between a geom of `geoms_a` and one of
+        `geoms_b`."""
         mj, e = self._mj, self._e
         m, d = e["model"], e["data"]
-        total, f6 = 0.0, np.zeros(6)
+        out, f6 = [], np.zeros(6)
         for i in range(d.ncon):
             c = d.contact[i]
             if (c.geom1 in geoms_a and c.geom2 in geoms_b) or (c.geom2 in geoms_a and c.geom1 in geoms_b):
                 mj.mj_contactForce(m, d, i, f6)
-                total += abs(f6[0])
-        return total
+                out.append((abs(float(f6[0])), np.array(c.pos)))
+        return out
+
+    def _contact_normal_sum(self, geoms_a: set[int], geoms_b: set[int]) -> float:
+        return sum(f for f, _ in self.contacts_between(geoms_a, geoms_b))
 
     def pad_forces(self) -> np.ndarray:
         """Normal force (N) on each gel pad from anything it touches, (2,)."""

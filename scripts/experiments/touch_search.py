@@ -12,18 +12,19 @@ tactile shear of the tilt it causes would show.
 It prints, per task, successes on the seeds of the dataset's first `--trials` attempts for the spiral and for this
 search, paired (exact McNemar):
 
-    MUJOCO_GL=egl .venv/bin/python scripts/experiments/touch_search.py --sigma 2 --trials 20
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/touch_search.py --sigma 2 --trials 20 \\
+        --out figures/02_touch_search_paired.csv
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 
-import mujoco
 import numpy as np
+import pandas as pd
 
 from dtlib.core.config import get_preset
+from dtlib.core.io import write_table_atomic
 from dtlib.core.se3 import inv
 from dtlib.data.generate import attempt_seed
 from dtlib.eval.closed_loop import run_trial
@@ -38,18 +39,11 @@ INSIDE_NUDGE = 0.0001  # m per step away from a wall contact once inside the fit
 
 
 def support_centre(backend, held: str, fixture: str) -> np.ndarray | None:
-    """Force-weighted centre (base frame, m) of the contacts between the held object and the fixture."""
-    e = backend._e
-    m, d = e["model"], e["data"]
-    hg, fg = set(e["bodies"][held]["geoms"]), set(e["bodies"][fixture]["geoms"])
-    total, centre, f6 = 0.0, np.zeros(3), np.zeros(6)
-    for i in range(d.ncon):
-        c = d.contact[i]
-        if (c.geom1 in hg and c.geom2 in fg) or (c.geom2 in hg and c.geom1 in fg):
-            mujoco.mj_contactForce(m, d, i, f6)
-            total += abs(f6[0])
-            centre += abs(f6[0]) * c.pos
-    return centre / total if total > 0.05 else None
+    """Force-weighted centre (base frame, m) of the contacts between the held object and the fixture (MuJoCo)."""
+    bodies = backend._e["bodies"]
+    contacts = backend.contacts_between(set(bodies[held]["geoms"]), set(bodies[fixture]["geoms"]))
+    total = sum(f for f, _ in contacts)
+    return sum(f * p for f, p in contacts) / total if total > 0.05 else None
 
 
 def touch_search(self: X.Expert, target_depth: float):
@@ -83,10 +77,8 @@ def touch_search(self: X.Expert, target_depth: float):
             if not s.any():  # no overlap with the fit: spiral out around where the direction was lost
                 if theta == 0.0:
                     centre = offset.copy()
-                r = X.SEARCH_PITCH * theta / (2 * math.pi)
-                theta += X.SEARCH_SPEED / self.hz / max(r, X.SEARCH_PITCH)
-                r = min(X.SEARCH_PITCH * theta / (2 * math.pi), X.SEARCH_RADIUS)
-                offset = centre + r * np.array([math.cos(theta), math.sin(theta)])
+                theta = X.spiral_advance(theta, self.hz)
+                offset = centre + X.spiral_offset(theta)
             else:
                 theta = 0.0
                 step = np.where(s * last < 0, np.maximum(step * 0.5, 0.00005), step)
@@ -109,6 +101,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sigma", type=float, default=2.0, help="σ of the fixture estimate's error per axis, mm")
     ap.add_argument("--trials", type=int, default=20, help="seeds per task")
+    ap.add_argument("--out", default="", help="also write the table to this CSV")
     args = ap.parse_args()
     spiral_search = X.Expert._contact_search
     rows = []
@@ -119,10 +112,16 @@ def main() -> None:
         touch = outcomes(task, args.sigma, args.trials)
         rows.append((task, spiral, touch))
     X.Expert._contact_search = spiral_search
+    table = []
     for task, spiral, touch in rows + [("pooled", sum((r[1] for r in rows), []), sum((r[2] for r in rows), []))]:
         m = mcnemar_exact(touch, spiral)
-        print(f"{task:14s} spiral {sum(spiral):3d} / {len(spiral)}  touch {sum(touch):3d} / {len(touch)}  "
-              f"touch-only {m.a_only} spiral-only {m.b_only}  exact McNemar p = {m.pvalue:.3g}")
+        table.append({"sigma_mm": args.sigma, "task": task, "trials": len(spiral), "spiral_successes": sum(spiral),
+                      "touch_successes": sum(touch), "touch_only": m.a_only, "spiral_only": m.b_only,
+                      "mcnemar_exact_p": round(m.pvalue, 4)})
+    table = pd.DataFrame(table)
+    print(table.to_string(index=False))
+    if args.out:
+        write_table_atomic(table, args.out)
 
 
 if __name__ == "__main__":
