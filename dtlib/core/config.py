@@ -110,7 +110,8 @@ class TrainConfig:
     # a torchrun shard's share of the global loss is exact, otherwise approximate where padding differs)
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
-    precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision)
+    precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision;
+    # the cpu preset's)
     seed: int = 0  # seed of every trainer
 
 
@@ -235,7 +236,9 @@ def _smoke() -> Preset:
 
 
 def _cpu() -> Preset:
-    return Preset(name="cpu")
+    # bf16: the five variants train in ~1.2x less time, with no measurable change in closed loop (docs/TRAINING.md
+    # §24, §28); smoke stays fp32 (its tests compare runs to float tolerance), paper too (untested on a GPU here)
+    return Preset(name="cpu", train=TrainConfig(precision="bf16"))
 
 
 def _paper() -> Preset:

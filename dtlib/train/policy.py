@@ -774,11 +774,24 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
         raise ValueError(f"preset must be a Preset or one of the preset names, got {preset!r}")
     data = ensure_hybrid(preset).with_suffix(".txt")
     world = ensure_world_model(preset, data, progress=progress)
-    runs = policy_runs(preset)
+    return train_variants(preset, variants, data, world, policy_runs(preset), progress=progress, threads=threads)
+
+
+def train_variants(preset: Preset, variants: Sequence[str], data: str | os.PathLike, world_model: str | os.PathLike,
+                   runs: str | os.PathLike, *, progress: bool = False, threads: int | None = None,
+                   on_done: Any = None) -> dict[str, Path]:
+    """Train (or resume, or skip when finished) each of `variants` into ``runs/<variant>`` on `data` with the world
+    model `world_model`, in `TRAINABLE` order, the Stage-1 twin of a dream_only / full first (`STAGE2_INIT`): what
+    `ensure_policies` runs, for any data root (bench/train_variants.py times it). `on_done(variant, result)` is
+    called after each `train_policy`. Returns ``{variant: run folder}`` in the order of `variants`."""
+    runs = Path(runs)
     needed = set(variants) | {STAGE2_INIT[v] for v in variants if v in STAGE2_INIT}
     for v in (v for v in TRAINABLE if v in needed):
         init = runs / STAGE2_INIT[v] if v in STAGE2_INIT else None
-        train_policy(v, preset, data, runs / v, init=init, world_model=world, progress=progress, threads=threads)
+        result = train_policy(v, preset, data, runs / v, init=init, world_model=world_model, progress=progress,
+                              threads=threads)
+        if on_done is not None:
+            on_done(v, result)
     return {v: runs / v for v in variants}
 
 

@@ -1,11 +1,13 @@
 """Mixed precision for the policy's training step (ours; `TrainConfig.precision`).
 
-"fp32" trains in float32 throughout (the paper does not say; the presets' default). "bf16" runs each step's forward
-pass under `torch.autocast` with bfloat16: matrix products take bfloat16 inputs and accumulate in float32, while the
-weights, their gradients and AdamW's state stay float32 (the usual mixed-precision recipe; the backward pass follows
-the forward's casts). On a CPU with AVX-512 BF16 a bfloat16 matrix product is 4–5× faster than a float32 one
-(`bench/train.py`), and on the CPU the attention runs in PyTorch's math kernel: its flash kernel's bfloat16 backward
-is slower there than the float32 one. Evaluation and deployment stay float32.
+"fp32" trains in float32 throughout (the paper does not say; the smoke and paper presets'). "bf16" runs each step's
+forward pass under `torch.autocast` with bfloat16: matrix products take bfloat16 inputs and accumulate in float32,
+while the weights, their gradients and AdamW's state stay float32 (the usual mixed-precision recipe; the backward
+pass follows the forward's casts). On a CPU with AVX-512 BF16 a bfloat16 matrix product is 4–5× faster than a
+float32 one (`bench/train.py`), and on the CPU the attention runs in PyTorch's math kernel: its flash kernel's
+bfloat16 backward is slower there than the float32 one. The cpu preset trains in "bf16": paired on 200 MuJoCo seeds,
+a bf16 run of `act_tactile` could not be told from its float32 twin (docs/TRAINING.md §24). Evaluation and
+deployment stay float32.
 """
 
 from __future__ import annotations
