@@ -67,3 +67,16 @@ def test_bench_figures_are_recorded_per_bench_and_rendered(tmp_path):
     (tmp_path / T.FILE).write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="expected columns"):
         T.read(tmp_path / T.FILE)
+
+
+def test_the_reproduce_block_shows_each_stages_latest_run_and_their_sum(tmp_path):
+    rows = [("06_x.py", "cpu", "k1", "ran", "2026-12-16T22:39:00", 172.3),
+            ("02_y.py", "cpu", "k2", "ran", "2026-12-20T10:00:00", 600.0),
+            ("06_x.py", "cpu", "k3", "ran", "2026-12-21T17:00:00", 1500.0),  # a later run replaces the earlier
+            ("02_y.py", "cpu", "k2", "skipped", "2026-12-21T18:00:00", 0.0),  # a skip is no measurement
+            ("05_z.py", "cpu", "k4", "failed", "2026-12-21T18:00:00", 9.0)]
+    pd.DataFrame(rows, columns=["notebook", "preset", "key", "status", "started", "wall_s"]
+                 ).to_csv(tmp_path / "reproduce.csv", index=False)
+    assert R.block("reproduce", tmp_path).splitlines()[2:] == [
+        "| 02_y | 10.0 min (600 s) | 2026-12-20 |", "| 06_x | 25.0 min (1500 s) | 2026-12-21 |",
+        "| **sum** | **35.0 min** |  |"]

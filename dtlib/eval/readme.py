@@ -180,6 +180,8 @@ THROUGHPUT = (  # (bench, metric, what it measures, the issues' target) of the R
     ("train", "stage2_samples_per_s", "Stage-2 training, samples/s", ""),
     ("train", "stage1_fp32_over_bf16_step_ratio", "Stage-1 step, float32 over bfloat16 autocast (`precision`)", ""),
     ("train", "stage2_fp32_over_bf16_step_ratio", "… the same for Stage 2", ""),
+    ("train_variants", "five_variants_min", "The five variants trained end to end (`ensure_policies`' layout), min",
+     "≤ 25"),
     ("evaluate", "full_chunk_mujoco_w2_envs4_episodes_per_min_at_expert_length",
      "closed loop, `full` (TDA every query), MuJoCo, chunks, 2 processes × 4 episodes batched, episodes/min "
      "at the expert's episode length", "≥ 60"),
@@ -207,6 +209,18 @@ def _throughput(path: Path) -> str:
     return markdown(pd.DataFrame(rows, columns=["figure", "value", "target", "script", "run"]))
 
 
+def _reproduce(path: Path) -> str:
+    """`make reproduce`'s stages (`dtlib.notebooks`' log): each notebook's latest run that executed (not skipped),
+    its wall time and date, and their sum."""
+    df = pd.read_csv(path)
+    ran = df[df["status"] == "ran"].sort_values("started").groupby("notebook").tail(1).sort_values("notebook")
+    rows = [{"stage": Path(n).stem, "wall time": f"{w / 60:.1f} min ({w:.0f} s)", "run": str(d)[:10]}
+            for n, w, d in zip(ran["notebook"], ran["wall_s"], ran["started"], strict=True)]
+    total = float(ran["wall_s"].sum())
+    rows.append({"stage": "**sum**", "wall time": f"**{total / 60:.1f} min**", "run": ""})
+    return markdown(pd.DataFrame(rows, columns=["stage", "wall time", "run"]))
+
+
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "touch_probe": ("02_touch_probe.csv", _touch_probe),
     "probes": ("05_probe_gains.csv", _probes),
@@ -220,6 +234,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
     "throughput": ("throughput.csv", _throughput),
+    "reproduce": ("reproduce.csv", _reproduce),
 }
 
 
