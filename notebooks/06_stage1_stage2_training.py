@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -67,6 +69,7 @@ torch.set_num_threads(2)
 preset = get_preset(PRESET)
 FIG = figures_dir(PRESET)
 STRIDE = 4  # evaluate every STRIDE-th control step of the held-out episodes
+NEAR_MM = 20.0  # the second action-error table: only steps where the held object is this close to where it ends
 print(preset.train)
 
 # %% [markdown]
@@ -176,26 +179,34 @@ fig.savefig(FIG / "06_dream_retrieval.png", dpi=120)
 # episode's length $T$, i.e. when the expert finished, an oracle on timing) and at the same **absolute step** $t$
 # (`mean trajectory (absolute t)`: what a replay of the average demonstration gives). A policy that does not beat
 # the second has learned nothing an open-loop replay would not give.
+#
+# Over all steps the errors are dominated by the transport's large moves, which the expert times by the clock: a
+# time table replays them and a policy, which sees no clock, must read the phase from its inputs. The second table
+# scores only the steps where the held object is within `NEAR_MM` of where the episode leaves it (the approach, the
+# fit and what follows; `offline.near_fit_steps` reads the privileged poses): the phase closed loop fails in.
 
 # %%
-errors = pd.concat([offline.action_errors(p, data, PRESET, stride=STRIDE) for p in policies.values()]
+phases = (None, NEAR_MM)
+errors = pd.concat([offline.action_errors(p, data, PRESET, stride=STRIDE, near_mm=near)
+                    for near in phases for p in policies.values()]
                    + [offline.mean_trajectory_errors(data, PRESET, chunk=preset.model.chunk, stride=STRIDE,
-                                                     val_fraction=val_fraction, clock=clock)
-                      for clock in offline.CLOCKS], ignore_index=True)
+                                                     val_fraction=val_fraction, clock=clock, near_mm=near)
+                      for near in phases for clock in offline.CLOCKS], ignore_index=True)
 errors.to_csv(FIG / "06_action_errors.csv", index=False)
-fig = offline.plot_action_errors(errors)
-fig.savefig(FIG / "06_action_errors.png", dpi=120)
-errors.pivot(index="task", columns="model", values="pos_mm").round(3)
+for phase, name in zip(dict.fromkeys(errors.phase), ("06_action_errors.png", "06_action_errors_near.png"),
+                       strict=True):
+    offline.plot_action_errors(errors, phase).savefig(FIG / name, dpi=120)
+errors[errors.task == "all"].pivot(index="model", columns="phase", values="pos_mm").round(3)
 
 # %%
-overall = errors[errors.task == "all"].set_index("model")[list(offline.UNITS)]
-for name in offline.CLOCKS.values():
-    ratio = overall / overall.loc[name]
-    for model, row in ratio.drop(index=list(offline.CLOCKS.values())).iterrows():
-        verdict = "beats" if (row < 1).all() else "does NOT beat"
-        print(f"{model:12s} {verdict} {name}: error ÷ baseline "
-              + ", ".join(f"{c} {row[c]:.2f}" for c in offline.UNITS))
-overall.round(3)
+for phase, table in errors.groupby("phase", sort=False):
+    overall = table[table.task == "all"].set_index("model")[list(offline.UNITS)]
+    for name in offline.CLOCKS.values():
+        ratio = overall / overall.loc[name]
+        for model, row in ratio.drop(index=list(offline.CLOCKS.values())).iterrows():
+            verdict = "beats" if (row < 1).all() else "does NOT beat"
+            print(f"[{phase}] {model:12s} {verdict} {name}: error ÷ baseline "
+                  + ", ".join(f"{c} {row[c]:.2f}" for c in offline.UNITS))
 
 # %% [markdown]
 # ## The dream against "nothing changes", on every held-out episode

@@ -121,17 +121,45 @@ class HandMade:
         return {"q": torch.as_tensor(obs["obs/joint_pos"])[None], "g": torch.as_tensor([float(obs["obs/gripper"])])}
 
 
-def test_action_errors_match_a_direct_numpy_computation(env):
+def near_fit(path, near_mm):
+    """Direct reference of `near_fit_steps`: held − fixture position within near_mm of its last value, before the
+    first step whose commanded opening exceeds the first one's by more than 1 mm."""
+    p, grip = raw(path, "privileged/object_pose"), raw(path, "action")[:, 6]
+    rel = p[:, 0, :3] - p[:, 1, :3]
+    release = next((t for t in range(len(grip)) if grip[t] > grip[0] + 0.001), len(grip))
+    return (np.sqrt(((rel - rel[-1]) ** 2).sum(1)) <= near_mm / 1000) & (np.arange(len(grip)) < release)
+
+
+def test_near_fit_steps_are_the_steps_close_to_where_the_episode_ends(env):
+    path = env["files"][0]
+    for near in (1.0, 20.0, 1e6):
+        mask = O.near_fit_steps(path, near)
+        np.testing.assert_array_equal(mask, near_fit(path, near))
+        assert mask.shape == (len(raw(path, "action")),)
+    releases = [f for f in env["files"] if (raw(f, "action")[:, 6] > raw(f, "action")[0, 6] + 0.001).any()]
+    assert releases and all(not O.near_fit_steps(f, 1e6)[-1] for f in releases)  # the lift is left out
+    for bad in (0.0, -5.0, float("nan"), "20", True):
+        with pytest.raises(ValueError, match="near_mm must be a positive distance"):
+            O.near_fit_steps(path, bad)
+
+
+@pytest.mark.parametrize("near_mm", [None, 30.0])
+def test_action_errors_match_a_direct_numpy_computation(env, near_mm):
     stats = env["policies"]["full"].normalizer.stats
     chunk = SMOKE.model.chunk
-    got = O.action_errors(HandMade(stats, chunk), env["data"], "smoke", stride=STRIDE, batch_size=5)
+    got = O.action_errors(HandMade(stats, chunk), env["data"], "smoke", stride=STRIDE, batch_size=5, near_mm=near_mm)
+    assert set(got.phase) == {O.PHASE_ALL if near_mm is None else "within 30 mm of the fit, before the release"}
     want = {}
     for path in held_out(env["files"]):
         task = task_of(path)
         a, q, g = raw(path, "action"), raw(path, "obs/joint_pos"), raw(path, "obs/gripper")
+        keep = near_fit(path, near_mm) if near_mm is not None else np.ones(len(a), bool)
         for t in range(0, len(a), STRIDE):
+            if not keep[t]:
+                continue
+            inside = keep[t:t + chunk]  # the chunk's entries inside the phase
             pred = np.concatenate([q[t], [g[t]]])
-            err = np.abs(a[t:t + chunk] - pred)  # only the valid steps of the chunk
+            err = np.abs(a[t:t + chunk] - pred)[inside]  # only the valid steps of the chunk, inside the phase
             for key in (task, "all"):
                 w = want.setdefault(key, {"pos": [], "rot": [], "grip": [], "n": 0})
                 w["pos"] += list(err[:, :3].ravel() * 1000)
@@ -145,6 +173,11 @@ def test_action_errors_match_a_direct_numpy_computation(env):
         np.testing.assert_allclose([row.pos_mm, row.rot_deg, row.grip_mm],
                                    [np.mean(w["pos"]), np.mean(w["rot"]), np.mean(w["grip"])], rtol=1e-5)
     assert got.set_index("task").loc["all", "n_episodes"] == len(held_out(env["files"]))
+    if near_mm is not None:  # the baseline scores the same steps
+        base = O.mean_trajectory_errors(env["data"], "smoke", stride=STRIDE, near_mm=near_mm).set_index("task")
+        assert (base.n_samples == got.set_index("task").n_samples).all()
+        assert got.n_samples.iloc[-1] < O.action_errors(HandMade(stats, chunk), env["data"], "smoke",
+                                                        stride=STRIDE).n_samples.iloc[-1]
 
 
 def test_predictions_are_the_deployment_path(env):

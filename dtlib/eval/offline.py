@@ -15,6 +15,11 @@ did, or with what the frozen world model W_φ saw next.
   dataset's units converted for reading: position mm (dx dy dz), rotation deg (the rotation vector's
   components), gripper mm (target opening), each averaged over its components, the chunk's valid steps and
   the sampled observations. A row ``task="all"`` pools every task.
+* ``near_mm``: both error tables can score only the fit phase — the actions at the steps where the held object is
+  within `near_mm` of where the episode leaves it and the gripper has not been commanded open (`near_fit_steps`:
+  the privileged object poses, held − fixture, against their last step). Over all steps the tables are dominated
+  by the transport's large moves and by the release and lift, which the expert times by the clock (a time table
+  replays them; a policy sees no clock), so the phase the closed loop fails in needs its own rows.
 * `mean_trajectory_errors`: the reference a policy must beat. It ignores the observation: at step t of a held-out
   episode of T steps it predicts, per chunk position j, the mean over the task's TRAINING episodes (length T')
   of their action at ``⌊t / T · T' + ½⌋ + j`` (the same normalised time; episodes past their end are left out
@@ -56,7 +61,10 @@ from dtlib.models.batch import concat_batches
 # error columns: (action dimensions, factor from the dataset's units m / rad / m)
 UNITS: dict[str, tuple[slice, float]] = {"pos_mm": (slice(0, 3), 1000.0), "rot_deg": (slice(3, 6), 180.0 / math.pi),
                                          "grip_mm": (slice(6, 7), 1000.0)}
-ERROR_COLUMNS = ("model", "task", *UNITS, "n_episodes", "n_samples")
+ERROR_COLUMNS = ("model", "task", *UNITS, "n_episodes", "n_samples", "phase")
+PHASE_ALL = "all steps"  # the `phase` of a table over every sampled step (`near_mm` = None)
+FIT_FIELD = "privileged/object_pose"  # (T, 2, 7): held object, fixture (what `near_fit_steps` reads)
+RELEASE_M = 0.001  # the release: the commanded gripper opening exceeds the first step's by this (m)
 DREAM_COLUMNS = ("model", "task", "dream_l2", "copy_l2", "dream_mse", "copy_mse", "dream_better_fraction",
                  "n_episodes", "n_samples")
 BASELINE = "mean trajectory"
@@ -254,20 +262,24 @@ class _Errors:
             self.samples[key] = self.samples.get(key, 0) + 1
             self.episodes.setdefault(key, set()).add(str(episode))
 
-    def table(self, model: str) -> pd.DataFrame:
+    def table(self, model: str, phase: str = "all steps") -> pd.DataFrame:
         keys = sorted(k for k in self.sums if k != ALL) + ([ALL] if ALL in self.sums else [])
         rows = [{"model": model, "task": k, **{c: self.sums[k][c] / max(self.counts[k][c], 1) for c in UNITS},
-                 "n_episodes": len(self.episodes[k]), "n_samples": self.samples[k]} for k in keys]
+                 "n_episodes": len(self.episodes[k]), "n_samples": self.samples[k], "phase": phase} for k in keys]
         return pd.DataFrame(rows, columns=list(ERROR_COLUMNS))
 
 
-def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: int):
-    """(info, steps, episode data, batch of steps) over the held-out episodes, `batch_size` observations at a time."""
+def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: int, near_mm: float | None = None):
+    """(info, steps, episode data, batch of steps, phase mask) over the held-out episodes, `batch_size` observations
+    at a time (with `near_mm`, only the sampled steps of the fit phase, `near_fit_steps`; else the mask is None)."""
     for info in vals:
-        steps = sampled_steps(info.steps, stride)
+        mask = _phase_mask(info, near_mm)
+        steps = _keep(sampled_steps(info.steps, stride), mask)
+        if not len(steps):
+            continue
         data = _episode_samples(info, steps, policy.model_cfg.action_targets)
         for i in range(0, len(steps), batch_size):
-            yield info, steps[i:i + batch_size], data, observation_batch(policy, data["obs"][i:i + batch_size])
+            yield info, steps[i:i + batch_size], data, observation_batch(policy, data["obs"][i:i + batch_size]), mask
 
 
 def _setup(policy: Any, files, preset, stride, batch_size, val_fraction):
@@ -283,20 +295,58 @@ def _setup(policy: Any, files, preset, stride, batch_size, val_fraction):
     return preset, split
 
 
+def near_fit_steps(path: str | os.PathLike, near_mm: float) -> np.ndarray:
+    """(T,) bool: the fit phase of an episode — the steps where the held object lies within `near_mm` of its place at
+    the episode's last step, relative to the fixture (privileged object poses: held, fixture; base frame), and
+    before the expert commands the gripper open (a success ends at the fit, so these are the approach and the
+    insertion; the release and the lift after it are timed by the clock and left out)."""
+    if isinstance(near_mm, bool) or not (isinstance(near_mm, (int, float)) and math.isfinite(near_mm) and near_mm > 0):
+        raise ValueError(f"near_mm must be a positive distance in mm, got {near_mm!r}")
+    with open_episode(path) as ep:
+        poses = np.asarray(ep.read(FIT_FIELD), np.float64)
+        opening = np.asarray(ep.read("action")[:, 6], np.float64)
+    rel = poses[:, 0, :3] - poses[:, 1, :3]
+    opened = np.nonzero(opening > opening[0] + RELEASE_M)[0]
+    before = np.arange(len(rel)) < (opened[0] if len(opened) else len(rel))
+    return (np.linalg.norm(rel - rel[-1], axis=1) * 1000.0 <= near_mm) & before
+
+
+def _phase(near_mm: float | None) -> str:
+    return PHASE_ALL if near_mm is None else f"within {near_mm:g} mm of the fit, before the release"
+
+
+def _phase_mask(info: EpisodeInfo, near_mm: float | None) -> np.ndarray | None:
+    return None if near_mm is None else near_fit_steps(info.path, near_mm)
+
+
+def _keep(steps: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    return steps if mask is None else steps[mask[steps]]
+
+
+def _in_phase(valid: np.ndarray, t: int, mask: np.ndarray | None) -> np.ndarray:
+    """`valid` (H,) of the chunk at t, less the entries t + j outside the phase (`mask`)."""
+    if mask is None:
+        return valid
+    j = np.arange(len(valid))
+    return valid & mask[np.minimum(t + j, len(mask) - 1)] & (t + j < len(mask))
+
+
 def action_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
-                  stride: int = 4, batch_size: int = 32, val_fraction: float | None = None) -> pd.DataFrame:
+                  stride: int = 4, batch_size: int = 32, val_fraction: float | None = None,
+                  near_mm: float | None = None) -> pd.DataFrame:
     """Per task (and ``all``), the mean absolute error of `policy`'s action chunk against the expert's on the held-out
-    episodes of `files` (the trainer's split: `val_fraction`, default the policy's recipe), every `stride`-th step:
-    columns `ERROR_COLUMNS` (position mm, rotation deg, gripper mm; module docstring)."""
+    episodes of `files` (the trainer's split: `val_fraction`, default the policy's recipe), every `stride`-th step
+    (with `near_mm`, only those of them near the fit, `near_fit_steps`): columns `ERROR_COLUMNS` (position mm,
+    rotation deg, gripper mm, the phase; module docstring)."""
     preset, split = _setup(policy, files, preset, stride, batch_size, val_fraction)
     chunk = policy.model_cfg.chunk
     errors = _Errors()
-    for info, steps, data, batch in _batches(policy, split["val"], stride, batch_size):
+    for info, steps, data, batch, mask in _batches(policy, split["val"], stride, batch_size, near_mm):
         pred = predict_chunks(policy, batch)
         for t, p in zip(steps, pred, strict=True):
             target, valid = chunk_target(data["action"], int(t), chunk)
-            errors.add(info.task, info.path, p, target, valid)
-    return errors.table(policy.name)
+            errors.add(info.task, info.path, p, target, _in_phase(valid, int(t), mask))
+    return errors.table(policy.name, _phase(near_mm))
 
 
 def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float | None, chunk: int, *,
@@ -328,14 +378,14 @@ def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float | None, 
 
 def mean_trajectory_errors(files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
                            chunk: int | None = None, stride: int = 4, val_fraction: float = 0.1,
-                           clock: str = "normalised") -> pd.DataFrame:
+                           clock: str = "normalised", near_mm: float | None = None) -> pd.DataFrame:
     """The predict-the-mean-trajectory baseline scored like `action_errors` on the same held-out steps (`chunk`:
     default the preset's; `val_fraction`: the trainer's split, `TrainerOptions.val_fraction` by default).
 
     `clock`: ``"normalised"`` aligns episodes at t / T, which reads the held-out episode's length T — when it ends,
     i.e. when its insertion finished: an oracle on timing no policy has (model ``"mean trajectory"``);
     ``"absolute"`` aligns them at step t, what a policy that ignored its inputs could do (model
-    ``"mean trajectory (absolute t)"``)."""
+    ``"mean trajectory (absolute t)"``). `near_mm`: only the steps near the fit, as in `action_errors`."""
     if clock not in CLOCKS:
         raise ValueError(f"clock must be one of {tuple(CLOCKS)}, got {clock!r}")
     preset = _preset(preset)
@@ -357,12 +407,14 @@ def mean_trajectory_errors(files: str | os.PathLike | Sequence[str | os.PathLike
             raise ValueError(f"files hold no training episode of task {info.task!r} for the baseline")
         with open_episode(info.path) as ep:
             actions = np.asarray(ep.read("action"), np.float64)
-        for t in sampled_steps(info.steps, stride):
+        mask = _phase_mask(info, near_mm)
+        for t in _keep(sampled_steps(info.steps, stride), mask):
             target, valid = chunk_target(actions, int(t), chunk)
+            valid = _in_phase(valid, int(t), mask)
             pred = (mean_trajectory_chunk(train[info.task], t / info.steps, chunk) if clock == "normalised" else
                     mean_trajectory_chunk(train[info.task], None, chunk, step=int(t)))
             errors.add(info.task, info.path, pred, target, valid)
-    return errors.table(CLOCKS[clock])
+    return errors.table(CLOCKS[clock], _phase(near_mm))
 
 
 def dream_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
@@ -373,7 +425,7 @@ def dream_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathL
     preset, split = _setup(policy, files, preset, stride, batch_size, val_fraction)
     n = policy.model_cfg.dream_horizon
     acc: dict[str, dict[str, list]] = {}
-    for info, steps, data, batch in _batches(policy, split["val"], stride, batch_size):
+    for info, steps, data, batch, _ in _batches(policy, split["val"], stride, batch_size):
         keep = steps + n <= info.steps - 1
         if not keep.any():
             continue
@@ -677,10 +729,15 @@ def plot_retrieval(trace: DreamTrace, bank_latents: np.ndarray, bank_frames: np.
     return fig
 
 
-def plot_action_errors(table: pd.DataFrame):
-    """Bars of the three error columns per task, one bar per model (the baseline included)."""
+def plot_action_errors(table: pd.DataFrame, phase: str = PHASE_ALL):
+    """Bars of the three error columns per task, one bar per model (the baseline included), for the rows of `phase`
+    (tables written before the column existed hold all steps)."""
     import matplotlib.pyplot as plt
 
+    if "phase" in table:
+        if phase not in set(table.phase):
+            raise ValueError(f"phase must be one of {sorted(set(table.phase))}, got {phase!r}")
+        table = table[table.phase == phase]
     tasks = list(dict.fromkeys(table.task))
     models = list(dict.fromkeys(table.model))
     fig, axes = plt.subplots(1, len(UNITS), figsize=(4.5 * len(UNITS), 3.4))
@@ -691,7 +748,7 @@ def plot_action_errors(table: pd.DataFrame):
             ax.bar(np.arange(len(tasks)) + (m - (len(models) - 1) / 2) * width, sub[col], width, label=model,
                    color="0.6" if model == BASELINE else f"C{m}")
         ax.set_xticks(np.arange(len(tasks)), tasks, rotation=30, ha="right", fontsize=7)
-        ax.set_title(f"mean |chunk − expert|, {col.replace('_', ' ')}", fontsize=9)
+        ax.set_title(f"mean |chunk − expert|, {col.replace('_', ' ')}\n{phase}", fontsize=9)
     axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     return fig

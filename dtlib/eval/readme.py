@@ -44,7 +44,8 @@ def _success(path: Path) -> str:
 def _action_errors(path: Path) -> str:
     df = pd.read_csv(path)
     df = df[df.task == "all"] if "all" in set(df.task) else df
-    out = pd.DataFrame({"model": df.model, "position mm / step": df.pos_mm.map(lambda v: _fmt(v, 3)),
+    phase = df.phase if "phase" in df else pd.Series("all steps", index=df.index)  # older tables: every step
+    out = pd.DataFrame({"model": df.model, "steps": phase, "position mm / step": df.pos_mm.map(lambda v: _fmt(v, 3)),
                         "rotation ° / step": df.rot_deg.map(lambda v: _fmt(v, 3)),
                         "gripper mm": df.grip_mm.map(lambda v: _fmt(v, 2)), "episodes": df.n_episodes,
                         "samples": df.n_samples})
