@@ -258,3 +258,45 @@ def test_dart_chunks_take_later_actions_from_the_plan(tmp_path, targets):
                                ds[2]["action"].numpy(), atol=1e-5)
     with pytest.raises(ValueError, match="command_offset must be finite"):
         D.chunk_offsets(np.zeros((4, 3)), "delta")
+
+
+def test_fit_phase_is_near_the_final_relative_pose_and_before_the_release():
+    from dtlib.data.phase import fit_phase
+
+    T = 12
+    poses = np.zeros((T, 2, 7))
+    poses[:, :, 3] = 1.0
+    poses[:, 1, :3] = [0.4, 0.1, 0.2]  # the fixture
+    poses[:, 0, :3] = poses[:, 1, :3] + np.array([0.0, 0.0, 1.0]) * np.linspace(0.1, 0.0, T)[:, None]  # descends 1 cm
+    opening = np.zeros(T)
+    assert fit_phase(poses, opening, 20.0).tolist() == (np.linspace(0.1, 0.0, T) <= 0.02 + 1e-12).tolist()
+    opening[9:] = 0.024  # released at step 9: that step and the rest are out
+    got = fit_phase(poses, opening, 20.0)
+    assert not got[9:].any() and got[:9].tolist() == (np.linspace(0.1, 0.0, T)[:9] <= 0.02 + 1e-12).tolist()
+    poses[:, 1, :3] += np.linspace(0, 0.05, T)[:, None]  # a moving fixture: the relative pose is what counts
+    poses[:, 0, :3] += np.linspace(0, 0.05, T)[:, None]
+    np.testing.assert_array_equal(fit_phase(poses, opening, 20.0), got)
+    with pytest.raises(ValueError, match="near_mm must be a positive distance"):
+        fit_phase(poses, opening, 0.0)
+    with pytest.raises(ValueError, match=r"object_pose must be \(T, 2, 7\)"):
+        fit_phase(poses[:, :1], opening)
+
+
+def test_samples_mark_the_chunk_entries_in_the_fit_phase(folder):
+    from dtlib.data.phase import fit_phase
+
+    ds = _ds(folder, split="all", fit_phase_mm=30.0)
+    assert D.FIT_PHASE_KEY not in _ds(folder, split="all")[0]  # only when asked for
+    seen = 0
+    for i in range(len(ds)):
+        s = ds[i]
+        e, t = int(s["episode"]), int(s["t"])
+        with h5py.File(ds.files[e], "r") as f:
+            mask = fit_phase(f["privileged/object_pose"][:], f["action"][:, 6], 30.0)
+        want = np.zeros(CHUNK, bool)
+        want[: min(CHUNK, len(mask) - t)] = mask[t:t + CHUNK]
+        assert s[D.FIT_PHASE_KEY].tolist() == want.tolist()
+        seen += int(want.any())
+    assert 0 < seen
+    with pytest.raises(ValueError, match="near_mm"):
+        _ds(folder, fit_phase_mm=-1.0)

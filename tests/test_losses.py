@@ -186,3 +186,21 @@ def test_the_first_action_weight_is_a_weighted_mean_of_the_steps():
     assert torch.allclose(action_l1(pred, target, pad, 1e6), step[:, 0].mean(), rtol=1e-4)
     with pytest.raises(ValueError, match="first_weight"):
         action_l1(pred, target, pad, 0.0)
+
+
+def test_per_step_weights_multiply_the_first_step_weight():
+    from dtlib.models.losses import action_l1
+
+    g = torch.Generator().manual_seed(1)
+    pred, target = torch.randn(3, 5, 7, generator=g), torch.randn(3, 5, 7, generator=g)
+    pad = torch.zeros(3, 5, dtype=torch.bool)
+    pad[1, 4:] = True
+    weight = torch.rand(3, 5, generator=g) * 3
+    step = (pred - target).abs().sum(-1)
+    w = (~pad).float() * weight
+    w[:, 0] *= 2.0
+    assert torch.allclose(action_l1(pred, target, pad, 2.0, weight), (step * w).sum() / w.sum())
+    assert torch.allclose(action_l1(pred, target, pad, 1.0, torch.ones(3, 5)), action_l1(pred, target, pad))
+    for bad in (torch.ones(3, 4), -torch.ones(3, 5), torch.full((3, 5), float("nan"))):
+        with pytest.raises(ValueError, match="weight must be finite"):
+            action_l1(pred, target, pad, 1.0, bad)

@@ -479,3 +479,24 @@ def test_a_bf16_run_trains_and_is_another_recipe(env, act_run):
     with pytest.raises(ValueError, match="precision must be one of"):
         train_policy("act", replace(SMOKE, train=replace(SMOKE.train, precision="fp16")), env["data"],
                      env["root"] / "x", **kw)
+
+
+def test_a_fit_phase_weight_weighs_those_chunk_entries_and_is_another_recipe(env, act_run):
+    from dtlib.data.dataset import FIT_PHASE_KEY
+    from dtlib.policies.tda import fit_phase_weights
+
+    heavy = replace(SMOKE, train=replace(SMOKE.train, fit_phase_weight=5.0))
+    inside = torch.tensor([[True, False, True], [False, False, False]])
+    assert fit_phase_weights({FIT_PHASE_KEY: inside}, heavy.train).tolist() == [[5.0, 1.0, 5.0], [1.0, 1.0, 1.0]]
+    assert fit_phase_weights({}, SMOKE.train) is None
+    with pytest.raises(ValueError, match="needs the batch's 'action_in_fit'"):
+        fit_phase_weights({}, heavy.train)
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], "progress": False, "threads": 1,
+          "options": TrainerOptions(val_every=2, val_batches=1), "steps": 4}
+    with pytest.raises(ValueError, match=r"train.fit_phase_weight: None → 5.0"):
+        train_policy("act", heavy, env["data"], env["root"] / "act4", **kw)
+    result = train_policy("act", heavy, env["data"], env["root"] / "act4_fit", **kw)
+    rows = read_log(result["stage1"]["best"].parent / "log.csv")
+    reference = read_log(act_run["stage1"]["best"].parent / "log.csv")
+    assert [r["l1"] for r in rows] != [r["l1"] for r in reference]  # the same batches, weighed otherwise
+    assert load_policy(result["policy"]).train_cfg.fit_phase_weight == 5.0

@@ -108,6 +108,8 @@ class TrainConfig:
     lambda_action: float = 1.0  # λ_a
     first_action_weight: float = 1.0  # weight of the first chunk step in L_action (1: the paper's plain mean; at 1
     # a torchrun shard's share of the global loss is exact, otherwise approximate where padding differs)
+    fit_phase_weight: float = 1.0  # weight of the chunk entries in the fit phase in L_action (1: plain mean; ≠ 1 reads
+    # the privileged poses at training time only, `dtlib.data.phase`; docs/TRAINING.md §28)
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
     precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision;

@@ -23,6 +23,7 @@ a batch holds:
 | `task_id` | (B,) | int64 | index of the task in `dtlib.data.generate.task_names()` |
 | `episode`, `t` | (B,) | int64 | index of the episode in `dataset.files`, step t |
 | any `extra_keys` | (B, …) | as stored | further schema fields at t (e.g. `privileged/in_hand_offset`) |
+| `action_in_fit` | (B, H) | bool | with `fit_phase_mm`: the chunk entries t + j in the fit phase (`dtlib.data.phase`) |
 
 Normalization: per dimension, ``x ↦ (x − mean) / std`` for `action` and the proprioception
 (`obs/joint_pos`, `obs/ee_pose`, `obs/gripper`), with mean and std over every step of the
@@ -74,12 +75,14 @@ from torch.utils.data import Dataset
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import write_text_atomic
 from dtlib.data.episode import SCHEMA, list_episodes, open_episode
+from dtlib.data.phase import FIT_FIELD, check_near_mm, fit_phase
 
 IMAGE_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb")
 PROPRIO_KEYS = ("obs/joint_pos", "obs/ee_pose", "obs/gripper")
 NORM_KEYS = ("action", *PROPRIO_KEYS)
 BOX_KEYS = ("obs/box_wrist", "obs/box_tpv")
 SMALL_KEYS = (*NORM_KEYS, *BOX_KEYS)
+FIT_PHASE_KEY = "action_in_fit"  # (H,) bool: the chunk entries in the fit phase (with `fit_phase_mm`)
 OFFSET_KEY = "privileged/command_offset"  # DART's executed offset (`chunk_offsets`)
 SPLITS = ("train", "val", "all")
 ACTION_TARGETS = ("delta", "absolute")  # `ModelConfig.action_targets` (module docstring)
@@ -262,7 +265,8 @@ class EpisodeDataset(Dataset):
     def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str = "cpu",
                  split: str = "train", val_fraction: float = 0.1, stats: NormStats | str | os.PathLike | None = None,
                  normalize: bool = True, extra_keys: Sequence[str] = (), chunk: int | None = None,
-                 dream_horizon: int | None = None, images: bool = True, action_targets: str | None = None) -> None:
+                 dream_horizon: int | None = None, images: bool = True, action_targets: str | None = None,
+                 fit_phase_mm: float | None = None) -> None:
         from dtlib.data.generate import task_names
 
         if isinstance(preset, str):
@@ -284,9 +288,10 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"images must be True or False (read the frames, or leave them to a token cache), "
                              f"got {images!r}")
         self.images = images
+        self.fit_phase_mm = None if fit_phase_mm is None else check_near_mm(fit_phase_mm)
         self.task_names = task_names()
         all_files = resolve_files(source)
-        small, extra, attrs, shifts, dims = [], [], [], [], None
+        small, extra, attrs, shifts, phases, dims = [], [], [], [], [], None
         for path in all_files:
             with open_episode(path) as ep:  # validates attributes and layout; names the file
                 if dims is None:
@@ -300,6 +305,8 @@ class EpisodeDataset(Dataset):
                 small.append(arrays)
                 shifts.append(chunk_offsets(ep.read(OFFSET_KEY), self.action_targets))
                 extra.append({k: np.asarray(ep.read(k)) for k in self.extra_keys})  # small fields: read once
+                if self.fit_phase_mm is not None:  # the chunk entries L_action weighs (`TrainConfig.fit_phase_weight`)
+                    phases.append(fit_phase(ep.read(FIT_FIELD), ep.read("action")[:, 6], self.fit_phase_mm))
                 attrs.append(dict(ep.attrs))
         parts = split_indices([a["task"] for a in attrs], [a["seed"] for a in attrs], val_fraction)
         if stats is None:
@@ -316,6 +323,7 @@ class EpisodeDataset(Dataset):
         scale = np.asarray(self.stats.std["action"][:2], np.float32) if normalize else np.ones(2, np.float32)
         self._shift = [shifts[i] / scale for i in keep]  # `chunk_offsets` in the labels' units
         self._extra = [extra[i] for i in keep]
+        self._phase = [phases[i] for i in keep] if phases else None
         self._index = np.array([(e, t) for e, s in enumerate(self._small) for t in range(len(s["action"]))],
                                dtype=np.int64).reshape(-1, 2)
         self._handles: dict[int, Any] = {}
@@ -383,6 +391,10 @@ class EpisodeDataset(Dataset):
         pad[: end - t] = False
         sample["action"] = torch.from_numpy(action)
         sample["action_is_pad"] = torch.from_numpy(pad)
+        if self._phase is not None:  # which chunk entries t + j lie in the fit phase (`dtlib.data.phase`)
+            inside = np.zeros(self.chunk, bool)
+            inside[: end - t] = self._phase[e][t:end]
+            sample[FIT_PHASE_KEY] = torch.from_numpy(inside)
         tf = t + self.dream_horizon
         if self.images:
             sample["future/tactile_rgb"] = torch.from_numpy(ep.read("obs/tactile_rgb", min(tf, T - 1), check=False))

@@ -56,6 +56,7 @@ import torch
 from dtlib.core.config import Preset, get_preset
 from dtlib.data.dataset import resolve_files, split_indices, to_action_targets
 from dtlib.data.episode import open_episode
+from dtlib.data.phase import FIT_FIELD, check_near_mm, fit_phase
 from dtlib.models.batch import concat_batches
 
 # error columns: (action dimensions, factor from the dataset's units m / rad / m)
@@ -63,8 +64,6 @@ UNITS: dict[str, tuple[slice, float]] = {"pos_mm": (slice(0, 3), 1000.0), "rot_d
                                          "grip_mm": (slice(6, 7), 1000.0)}
 ERROR_COLUMNS = ("model", "task", *UNITS, "n_episodes", "n_samples", "phase")
 PHASE_ALL = "all steps"  # the `phase` of a table over every sampled step (`near_mm` = None)
-FIT_FIELD = "privileged/object_pose"  # (T, 2, 7): held object, fixture (what `near_fit_steps` reads)
-RELEASE_M = 0.001  # the release: the commanded gripper opening exceeds the first step's by this (m)
 DREAM_COLUMNS = ("model", "task", "dream_l2", "copy_l2", "dream_mse", "copy_mse", "dream_better_fraction",
                  "n_episodes", "n_samples")
 BASELINE = "mean trajectory"
@@ -296,19 +295,12 @@ def _setup(policy: Any, files, preset, stride, batch_size, val_fraction):
 
 
 def near_fit_steps(path: str | os.PathLike, near_mm: float) -> np.ndarray:
-    """(T,) bool: the fit phase of an episode — the steps where the held object lies within `near_mm` of its place at
-    the episode's last step, relative to the fixture (privileged object poses: held, fixture; base frame), and
-    before the expert commands the gripper open (a success ends at the fit, so these are the approach and the
-    insertion; the release and the lift after it are timed by the clock and left out)."""
-    if isinstance(near_mm, bool) or not (isinstance(near_mm, (int, float)) and math.isfinite(near_mm) and near_mm > 0):
-        raise ValueError(f"near_mm must be a positive distance in mm, got {near_mm!r}")
+    """(T,) bool: the fit phase of an episode (`dtlib.data.phase.fit_phase`): the steps where the held object lies
+    within `near_mm` of its place at the episode's last step, relative to the fixture, before the expert commands the
+    gripper open (the approach and the insertion; the release and the lift after it are left out)."""
+    check_near_mm(near_mm)
     with open_episode(path) as ep:
-        poses = np.asarray(ep.read(FIT_FIELD), np.float64)
-        opening = np.asarray(ep.read("action")[:, 6], np.float64)
-    rel = poses[:, 0, :3] - poses[:, 1, :3]
-    opened = np.nonzero(opening > opening[0] + RELEASE_M)[0]
-    before = np.arange(len(rel)) < (opened[0] if len(opened) else len(rel))
-    return (np.linalg.norm(rel - rel[-1], axis=1) * 1000.0 <= near_mm) & before
+        return fit_phase(ep.read(FIT_FIELD), ep.read("action")[:, 6], near_mm)
 
 
 def _phase(near_mm: float | None) -> str:

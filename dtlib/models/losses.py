@@ -119,10 +119,11 @@ def hsa_loss(tactile: torch.Tensor, wrist_tokens: torch.Tensor, tpv_tokens: torc
 
 
 def action_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None = None,
-              first_weight: float = 1.0) -> torch.Tensor:
+              first_weight: float = 1.0, weight: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. (action_loss): per-step ℓ1 norm over action dims, mean over non-padded steps. `first_weight` ≠ 1 weighs
     the chunk's first step that much more (a weighted mean; docs/TRAINING.md §18: the one step whose DART label
-    depends on the offset)."""
+    depends on the offset); `weight` (B, H) ≥ 0 multiplies each step's weight as well (the fit phase's,
+    `TrainConfig.fit_phase_weight`)."""
     if not (math.isfinite(first_weight) and first_weight > 0):
         raise ValueError(f"first_weight must be a finite number > 0, got {first_weight!r}")
     if pred.shape != target.shape or pred.ndim != 3:
@@ -134,6 +135,11 @@ def action_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | N
     if first_weight != 1.0:
         keep = keep.clone()
         keep[:, 0] *= first_weight
+    if weight is not None:
+        weight = torch.as_tensor(weight).to(step.dtype)
+        if weight.shape != step.shape or not bool((torch.isfinite(weight) & (weight >= 0)).all()):
+            raise ValueError(f"weight must be finite, ≥ 0 and (B, H) = {tuple(step.shape)}, got {tuple(weight.shape)}")
+        keep = keep * weight
     return (step * keep).sum() / keep.sum().clamp_min(1.0)
 
 

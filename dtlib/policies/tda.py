@@ -54,7 +54,7 @@ import torch
 
 from dtlib.core.config import BaselineConfig, ModelConfig, TrainConfig, get_preset
 from dtlib.core.io import atomic_folder
-from dtlib.data.dataset import to_command
+from dtlib.data.dataset import FIT_PHASE_KEY, to_command
 from dtlib.models import losses
 from dtlib.models.batch import CAMERAS, concat_batches
 from dtlib.models.ensembling import TemporalEnsembler
@@ -78,6 +78,20 @@ WEIGHTS = "model.safetensors"
 WORLD_MODEL = "world_model.safetensors"
 TERMS = ("loss", "l1", "kl", "hsa", "world")  # what compute_loss may return (hsa / world where the stage has them)
 DEPLOYMENT_FIELDS = ("inference", "n_action_steps", "temporal_k", "ensemble_order")  # `load(..., **overrides)`
+
+
+def fit_phase_weights(batch: Mapping[str, Any], train_cfg: TrainConfig) -> torch.Tensor | None:
+    """The (B, H) weights of L_action's chunk entries when `TrainConfig.fit_phase_weight` ≠ 1: that weight on the
+    entries in the fit phase (``batch["action_in_fit"]``, `dtlib.data.phase`), 1 elsewhere; None at 1."""
+    w = train_cfg.fit_phase_weight
+    if w == 1.0:
+        return None
+    if not (math.isfinite(w) and w > 0):
+        raise ValueError(f"fit_phase_weight must be a finite number > 0, got {w!r}")
+    if FIT_PHASE_KEY not in batch:
+        raise ValueError(f"fit_phase_weight {w} needs the batch's {FIT_PHASE_KEY!r} (EpisodeDataset(fit_phase_mm=...))")
+    inside = torch.as_tensor(batch[FIT_PHASE_KEY]).bool()
+    return 1.0 + (w - 1.0) * inside.float()
 
 
 def stages(variant: str) -> tuple[int, ...]:
@@ -390,7 +404,8 @@ class TDAPolicy(Policy):
         s = dict(scale or {})
         terms = {"l1": losses.action_l1(out.actions, torch.as_tensor(batch["action"]).float(),
                                         torch.as_tensor(batch["action_is_pad"]),
-                                        self.train_cfg.first_action_weight) * s.get("l1", 1.0),
+                                        self.train_cfg.first_action_weight, fit_phase_weights(batch, self.train_cfg))
+                 * s.get("l1", 1.0),
                  "kl": losses.kl_divergence(enc.mu, enc.logvar) * s.get("kl", 1.0)}
         tc = self.train_cfg
         hsa = torch.zeros((), device=terms["l1"].device)

@@ -76,6 +76,7 @@ from torch.utils.data import default_collate
 from dtlib.core.config import Preset, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
+from dtlib.data.phase import FIT_PHASE_MM
 from dtlib.models.batch import CAMERAS, FIT_KEY, IN_HAND_KEY
 from dtlib.models.diffusion import as_previous
 from dtlib.models.encoders import FULL_FRAME, feature_stats, torch_threads
@@ -224,7 +225,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 # fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
 # that the earlier runs still resume
 LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile"}
-LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32"}
+LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32", "fit_phase_weight": 1.0}
 
 
 def without_defaults(config: dict, later: dict) -> dict:
@@ -511,10 +512,11 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     extra = (IN_HAND_KEY,) if variant in ORACLES else ()  # the oracle reads the privileged in-hand offset
     if policy.model_cfg.oracle_fit:  # … and, as the perception oracle, the object poses
         extra = (*extra, FIT_KEY)
+    phase = FIT_PHASE_MM if tc.fit_phase_weight != 1.0 else None  # L_action weighs the fit phase's entries
     train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats,
-                              images=False, extra_keys=extra)  # the token cache stands in for every frame
+                              images=False, extra_keys=extra, fit_phase_mm=phase)  # the token cache: no frames
     val_ds = EpisodeDataset(files, preset, split="val", val_fraction=options.val_fraction, stats=train_ds.stats,
-                            images=False, extra_keys=extra)
+                            images=False, extra_keys=extra, fit_phase_mm=phase)
     if policy.normalizer is None:
         policy.normalizer = Normalizer(train_ds.stats)
     encoders = policy.model.policy
