@@ -13,6 +13,7 @@ import csv
 import hashlib
 import json
 import os
+import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -142,6 +143,29 @@ def stage_key(py_path: Path, preset: str) -> str:
 
 
 REPRODUCE_LOG_COLUMNS = ("notebook", "preset", "key", "status", "started", "wall_s")
+HEARTBEAT_S = 60.0  # seconds between `reproduce`'s "still running" lines
+
+
+@contextmanager
+def heartbeat(label: str, every: float = HEARTBEAT_S, out=None):
+    """While the body runs, print ``"  … <label>: still running, <m> min"`` every `every` seconds from a thread (a
+    long cell — pretraining, training — prints nothing of its own through papermill; `out`: the print function)."""
+    if not (isinstance(every, (int, float)) and every > 0):
+        raise ValueError(f"every must be a positive number of seconds, got {every!r}")
+    out = out or (lambda msg: print(msg, flush=True))
+    stop, t0 = threading.Event(), time.time()
+
+    def beat() -> None:
+        while not stop.wait(every):
+            out(f"  … {label}: still running, {(time.time() - t0) / 60:.1f} min")
+
+    thread = threading.Thread(target=beat, name="reproduce-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _append_log(path: Path, row: dict) -> None:
@@ -179,7 +203,8 @@ def reproduce(preset: str, only: Sequence[str] = (), force: bool = False, log_ou
             print(f"running {py.name} on preset {preset} ...", flush=True)
             t0 = time.time()
             try:
-                run_notebook(py, preset, log_output=log_output)
+                with heartbeat(py.stem):
+                    run_notebook(py, preset, log_output=log_output)
             except BaseException:
                 row.update(status="failed", wall_s=round(time.time() - t0, 1))
                 _append_log(log, row)

@@ -70,3 +70,23 @@ def test_the_key_covers_the_notebook_the_preset_and_the_library(fake):
     before = nb.stage_key(py, "cpu")
     py.write_text(py.read_text() + "\n")
     assert nb.stage_key(py, "cpu") != before
+
+
+def test_a_long_stage_prints_a_heartbeat_until_it_ends():
+    import threading
+
+    said, beat = [], threading.Event()
+
+    def out(msg):
+        said.append(msg)
+        beat.set()
+
+    with nb.heartbeat("05_jepa_pretraining", every=0.01, out=out):
+        assert beat.wait(10.0)  # the body outlives a beat (no timing is measured: we wait for the line)
+    n = len(said)
+    assert said[0].startswith("  … 05_jepa_pretraining: still running, ") and said[0].endswith(" min")
+    threading.Event().wait(0.05)
+    assert len(said) == n  # nothing after the body ended
+    with pytest.raises(ValueError, match="every must be a positive number"):
+        with nb.heartbeat("x", every=0):
+            pass
