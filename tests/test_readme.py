@@ -80,3 +80,14 @@ def test_the_reproduce_block_shows_each_stages_latest_run_and_their_sum(tmp_path
     assert R.block("reproduce", tmp_path).splitlines()[2:] == [
         "| 02_y | 10.0 min (600 s) | 2026-12-20 |", "| 06_x | 25.0 min (1500 s) | 2026-12-21 |",
         "| **sum** | **35.0 min** |  |"]
+
+
+def test_the_training_block_shows_each_runs_time_and_best_validation(tmp_path):
+    cols = ["run", "stage", "step", "split", "lr", "loss", "l1", "kl", "hsa", "world", "grad_norm", "wall_s"]
+    rows = [("act", 1, 1, "train", 0, 9.0, 3.0, 0, None, None, 1, 0.5), ("act", 1, 2, "val", 0, 2.0, 1.5, 0, None, None,
+            None, 60.0), ("act", 1, 4, "val", 0, 2.5, 1.2, 0, None, None, None, 120.0),  # best = lowest loss
+            ("full", 2, 3, "val", 0, 1.0, 0.9, 0, 0.1, 0.2, None, 180.0)]
+    pd.DataFrame(rows, columns=cols).to_csv(tmp_path / "06_loss_curves.csv", index=False)
+    assert R.block("training", tmp_path).splitlines()[2:] == [
+        "| `act` | 1 | 4 | 120 s | 1.500 |", "| `full` | 2 | 3 | 180 s | 0.900 |",
+        "| **the five** |  |  | **5.0 min** |  |"]

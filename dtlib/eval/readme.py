@@ -210,6 +210,24 @@ def _throughput(path: Path) -> str:
     return markdown(pd.DataFrame(rows, columns=["figure", "value", "target", "script", "run"]))
 
 
+def _training(path: Path) -> str:
+    """Notebook 06's runs (`offline.loss_curves`): per variant and stage its steps, logged wall time and the
+    held-out ℓ1 of the validation `best` kept (the lowest total loss); and the sum of the wall times."""
+    df = pd.read_csv(path)
+    rows, total = [], 0.0
+    for (run, stage), g in df.groupby(["run", "stage"], sort=False):
+        val = g[g["split"] == "val"]
+        best = val.loc[val["loss"].idxmin()] if len(val) else None
+        wall = float(g["wall_s"].max())
+        total += wall
+        rows.append({"variant": f"`{run}`", "stage": int(stage), "steps": int(g["step"].max()),
+                     "wall time": f"{wall:.0f} s",
+                     "validation ℓ1 (best)": "—" if best is None else _fmt(float(best["l1"]), 3)})
+    rows.append({"variant": "**the five**", "stage": "", "steps": "", "wall time": f"**{total / 60:.1f} min**",
+                 "validation ℓ1 (best)": ""})
+    return markdown(pd.DataFrame(rows))
+
+
 def _reproduce(path: Path) -> str:
     """`make reproduce`'s stages (`dtlib.notebooks`' log): each notebook's latest run that executed (not skipped),
     its wall time and date, and their sum."""
@@ -226,6 +244,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "touch_probe": ("02_touch_probe.csv", _touch_probe),
     "probes": ("05_probe_gains.csv", _probes),
     "forecast": ("05_forecast.csv", _forecast),
+    "training": ("06_loss_curves.csv", _training),
     "action_errors": ("06_action_errors.csv", _action_errors),
     "dream_errors": ("06_dream_errors.csv", _dream_errors),
     "table_mujoco": ("07_table_mujoco.csv", _success),
