@@ -463,15 +463,24 @@ def test_bf16_autocast_runs_the_products_in_bfloat16_and_follows_fp32(env, runs)
     assert float(F.cosine_similarity(fp32[0], bf16[0], dim=0)) > 0.98
 
 
+SHORT = {"progress": False, "threads": 1, "options": TrainerOptions(val_every=2, val_batches=1), "steps": 4}
+
+
+def another_recipe_run(env, act_run, preset, refusal, out):
+    """`preset`'s 4-step act run: refused over act4 (`refusal`: the differing field, as named), then trained into
+    `out`; returns (its log rows, act4's log rows) and the run's result."""
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], **SHORT}
+    with pytest.raises(ValueError, match=refusal):
+        train_policy("act", preset, env["data"], env["root"] / "act4", **kw)
+    result = train_policy("act", preset, env["data"], env["root"] / out, **kw)
+    rows = read_log(result["stage1"]["best"].parent / "log.csv")
+    return rows, read_log(act_run["stage1"]["best"].parent / "log.csv"), result
+
+
 def test_a_bf16_run_trains_and_is_another_recipe(env, act_run):
     bf16 = replace(SMOKE, train=replace(SMOKE.train, precision="bf16"))
-    kw = {"world_model": env["wm"], "cache_root": env["cache"], "progress": False, "threads": 1,
-          "options": TrainerOptions(val_every=2, val_batches=1), "steps": 4}
-    with pytest.raises(ValueError, match=r"train.precision: None → 'bf16'"):
-        train_policy("act", bf16, env["data"], env["root"] / "act4", **kw)
-    result = train_policy("act", bf16, env["data"], env["root"] / "act4_bf16", **kw)
-    rows = read_log(result["stage1"]["best"].parent / "log.csv")
-    reference = read_log(act_run["stage1"]["best"].parent / "log.csv")
+    rows, reference, result = another_recipe_run(env, act_run, bf16, r"train.precision: None → 'bf16'", "act4_bf16")
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], **SHORT}
     assert [r["step"] for r in rows] == [r["step"] for r in reference]
     for mine, ref in zip(rows, reference, strict=True):  # same batches, same draws: close, not equal
         assert float(mine["l1"]) == pytest.approx(float(ref["l1"]), rel=5e-2)
@@ -491,12 +500,7 @@ def test_a_fit_phase_weight_weighs_those_chunk_entries_and_is_another_recipe(env
     assert fit_phase_weights({}, SMOKE.train) is None
     with pytest.raises(ValueError, match="needs the batch's 'action_in_fit'"):
         fit_phase_weights({}, heavy.train)
-    kw = {"world_model": env["wm"], "cache_root": env["cache"], "progress": False, "threads": 1,
-          "options": TrainerOptions(val_every=2, val_batches=1), "steps": 4}
-    with pytest.raises(ValueError, match=r"train.fit_phase_weight: None → 5.0"):
-        train_policy("act", heavy, env["data"], env["root"] / "act4", **kw)
-    result = train_policy("act", heavy, env["data"], env["root"] / "act4_fit", **kw)
-    rows = read_log(result["stage1"]["best"].parent / "log.csv")
-    reference = read_log(act_run["stage1"]["best"].parent / "log.csv")
+    rows, reference, result = another_recipe_run(env, act_run, heavy, r"train.fit_phase_weight: None → 5.0",
+                                                 "act4_fit")
     assert [r["l1"] for r in rows] != [r["l1"] for r in reference]  # the same batches, weighed otherwise
     assert load_policy(result["policy"]).train_cfg.fit_phase_weight == 5.0
