@@ -306,7 +306,7 @@ class EpisodeDataset(Dataset):
                 shifts.append(chunk_offsets(ep.read(OFFSET_KEY), self.action_targets))
                 extra.append({k: np.asarray(ep.read(k)) for k in self.extra_keys})  # small fields: read once
                 if self.fit_phase_mm is not None:  # the chunk entries L_action weighs (`TrainConfig.fit_phase_weight`)
-                    phases.append(fit_phase(ep.read(FIT_FIELD), ep.read("action")[:, 6], self.fit_phase_mm))
+                    phases.append(fit_phase(ep.read(FIT_FIELD), arrays["action"][:, 6], self.fit_phase_mm))  # opening
                 attrs.append(dict(ep.attrs))
         parts = split_indices([a["task"] for a in attrs], [a["seed"] for a in attrs], val_fraction)
         if stats is None:

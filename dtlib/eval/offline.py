@@ -261,7 +261,7 @@ class _Errors:
             self.samples[key] = self.samples.get(key, 0) + 1
             self.episodes.setdefault(key, set()).add(str(episode))
 
-    def table(self, model: str, phase: str = "all steps") -> pd.DataFrame:
+    def table(self, model: str, phase: str = PHASE_ALL) -> pd.DataFrame:
         keys = sorted(k for k in self.sums if k != ALL) + ([ALL] if ALL in self.sums else [])
         rows = [{"model": model, "task": k, **{c: self.sums[k][c] / max(self.counts[k][c], 1) for c in UNITS},
                  "n_episodes": len(self.episodes[k]), "n_samples": self.samples[k], "phase": phase} for k in keys]
@@ -320,7 +320,7 @@ def _in_phase(valid: np.ndarray, t: int, mask: np.ndarray | None) -> np.ndarray:
     if mask is None:
         return valid
     j = np.arange(len(valid))
-    return valid & mask[np.minimum(t + j, len(mask) - 1)] & (t + j < len(mask))
+    return valid & mask[np.minimum(t + j, len(mask) - 1)]  # entries past the episode's end are already invalid
 
 
 def action_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,

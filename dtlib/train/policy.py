@@ -64,7 +64,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -781,7 +781,7 @@ def ensure_policies(preset: Preset | str, variants: Sequence[str] = VARIANTS, *,
 
 def train_variants(preset: Preset, variants: Sequence[str], data: str | os.PathLike, world_model: str | os.PathLike,
                    runs: str | os.PathLike, *, progress: bool = False, threads: int | None = None,
-                   on_done: Any = None) -> dict[str, Path]:
+                   on_done: Callable[[str, dict], None] | None = None) -> dict[str, Path]:
     """Train (or resume, or skip when finished) each of `variants` into ``runs/<variant>`` on `data` with the world
     model `world_model`, in `TRAINABLE` order, the Stage-1 twin of a dream_only / full first (`STAGE2_INIT`): what
     `ensure_policies` runs, for any data root (bench/train_variants.py times it). `on_done(variant, result)` is
