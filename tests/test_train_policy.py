@@ -504,3 +504,33 @@ def test_a_fit_phase_weight_weighs_those_chunk_entries_and_is_another_recipe(env
                                                  "act4_fit")
     assert [r["l1"] for r in rows] != [r["l1"] for r in reference]  # the same batches, weighed otherwise
     assert load_policy(result["policy"]).train_cfg.fit_phase_weight == 5.0
+
+
+def test_a_clock_run_reads_the_control_step_in_training_and_at_deployment(env, act_run, observation):
+    from dtlib.models.batch import CLOCK_KEY, clock
+    from dtlib.policies.tda import TDAPolicy, TDAPolicyConfig
+
+    clocked = replace(SMOKE, model=replace(SMOKE.model, clock=True))
+    rows, reference, result = another_recipe_run(env, act_run, clocked, r"model.clock: None → True", "act4_clock")
+    assert [r["l1"] for r in rows] != [r["l1"] for r in reference]  # the same batches, read with their steps
+    policy = load_policy(result["policy"], inference="chunk")
+    assert policy.model_cfg.clock and policy.model.policy.clock is not None
+    policy.reset()
+    first = policy.observation_batch(observation)
+    assert first[CLOCK_KEY].tolist() == [0]
+    for _ in range(3):
+        policy.select_action(observation)  # each control step advances the clock
+    assert policy.steps == 3 and policy.fork().steps == 0
+    policy.steps = 40
+    later = policy.observation_batch(observation)
+    assert later[CLOCK_KEY].tolist() == [40]
+    assert not np.allclose(policy.chunks_of_batch(first), policy.chunks_of_batch(later))  # the model reads it
+    policy.reset()
+    assert policy.steps == 0
+    assert policy.observation_batch({**observation, CLOCK_KEY: 7})[CLOCK_KEY].tolist() == [7]  # a stored step's own
+    with pytest.raises(ValueError, match="batch has no 't'"):
+        clock({})
+    with pytest.raises(ValueError, match="integers ≥ 0"):
+        clock({CLOCK_KEY: torch.tensor([-1])})
+    with pytest.raises(ValueError, match="ACT-family models only"):
+        TDAPolicy(TDAPolicyConfig(variant="diffusion", preset="smoke"), model_cfg=clocked.model)

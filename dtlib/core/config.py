@@ -93,6 +93,8 @@ class ModelConfig:
     tactile: bool = True  # feed the two tactile token streams (False: the vision-only ACT baseline, no touch)
     oracle_in_hand: bool = False  # add the privileged in-hand offset to the proprio token (the "oracle" row)
     oracle_fit: bool = False  # also add the privileged fit offset (fixture − held object, base frame): perfect vision
+    clock: bool = False  # ACT reads the control step since the episode began (sin-cos code into the proprio token):
+    # the clock the expert times its transport and lift by, and what any controller knows (TRAINING §30)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from dtlib.data.dataset import to_action_targets
 from dtlib.data.episode import open_episode
 from dtlib.eval.offline import ALL, OBS_KEYS, _setup, observation_batch, predict_chunks
 from dtlib.eval.trace import INSERTIONS, held_in_fixture
+from dtlib.models.batch import CLOCK_KEY
 
 PRIVILEGED = ("privileged/in_hand_offset", "privileged/object_pose")  # read by the oracle rows
 GAIN_COLUMNS = ("model", "task", "gain", "residual_mm", "label_mm", "n_episodes", "n_samples")
@@ -68,7 +69,8 @@ def correction_gain(policy: Any, files: str | os.PathLike | Sequence[str | os.Pa
         if not len(steps):
             continue
         label = to_action_targets(data["action"], data["obs/ee_pose"], policy.model_cfg.action_targets)
-        obs = [{**{k: data[k][t] for k in (*OBS_KEYS, *PRIVILEGED)}, "instruction": info.instruction} for t in steps]
+        obs = [{**{k: data[k][t] for k in (*OBS_KEYS, *PRIVILEGED)}, "instruction": info.instruction,
+                CLOCK_KEY: int(t)} for t in steps]
         for i in range(0, len(obs), batch_size):
             chunk = predict_chunks(policy, observation_batch(policy, obs[i:i + batch_size]))
             for key in (info.task, ALL):

@@ -57,7 +57,7 @@ from dtlib.core.config import Preset, get_preset
 from dtlib.data.dataset import resolve_files, split_indices, to_action_targets
 from dtlib.data.episode import open_episode
 from dtlib.data.phase import FIT_FIELD, check_near_mm, fit_phase
-from dtlib.models.batch import concat_batches
+from dtlib.models.batch import CLOCK_KEY, concat_batches
 
 # error columns: (action dimensions, factor from the dataset's units m / rad / m)
 UNITS: dict[str, tuple[slice, float]] = {"pos_mm": (slice(0, 3), 1000.0), "rot_deg": (slice(3, 6), 180.0 / math.pi),
@@ -236,7 +236,7 @@ def _episode_samples(info: EpisodeInfo, steps: np.ndarray, action_targets: str =
     error of an absolute target is that of the Δ-pose it stands for, measured from the same pose)."""
     with open_episode(info.path) as ep:
         data = {k: ep.read(k) for k in (*OBS_KEYS, "action")}
-    obs = [{**{k: data[k][t] for k in OBS_KEYS}, "instruction": info.instruction} for t in steps]
+    obs = [{**{k: data[k][t] for k in OBS_KEYS}, "instruction": info.instruction, CLOCK_KEY: int(t)} for t in steps]
     action = to_action_targets(data["action"], data["obs/ee_pose"], action_targets)
     return {"obs": obs, "action": np.asarray(action, np.float64), "tactile": data["obs/tactile_rgb"]}
 

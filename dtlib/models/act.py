@@ -16,7 +16,9 @@ carry the standard-normal draw itself (`cvae_noise`, (B, latent)), so that a tra
 With `ModelConfig.tactile = False` (the vision-only ACT baseline) the tactile tokens are left out of the
 sequence, tactile inputs are neither required nor read, and the unused tactile adapter / projection are frozen.
 RGB tokens carry fixed 2-D sin-cos positions of ACT's width-wise concatenation of the two cameras;
-latent, proprio, language and tactile tokens carry learned positions (App. B). The action expert is
+latent, proprio, language and tactile tokens carry learned positions (App. B). With `ModelConfig.clock` the proprio
+token also gets a linear map of the sin-cos code of the control step since the episode began (``batch["t"]``; not in
+the paper: docs/TRAINING.md §30). The action expert is
 a real `dec_layers`-deep decoder whose LAST layer feeds the action head — the original ACT returned
 the first layer's output (tonyzhaozh/act#25, docs/ARCHITECTURE.md §4). Its cross-attention memory is the encoder
 output plus one dream token, so Think–Dream–Act re-runs only this decoder (`dtlib.models.tda`).
@@ -240,6 +242,8 @@ class ACTPolicy(ObservationInputs):
         self.in_hand = nn.Linear(3, d) if getattr(cfg, "oracle_in_hand", False) else None
         # the perception-oracle diagnostic: the privileged fit offset joins it too (perfect vision)
         self.fit = nn.Linear(6, d) if getattr(cfg, "oracle_fit", False) else None
+        # the clock: a fixed sin-cos code of the control step through a linear layer, into the proprio token too
+        self.clock = nn.Linear(d, d) if getattr(cfg, "clock", False) else None
         if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
             self.tactile.heads.requires_grad_(False)
             self.tactile_proj.requires_grad_(False)
@@ -277,6 +281,8 @@ class ACTPolicy(ObservationInputs):
             prop_token = prop_token + self.in_hand(B_.in_hand(batch).to(prop.device))
         if self.fit is not None:
             prop_token = prop_token + self.fit(B_.fit_offset(batch).to(prop.device))
+        if self.clock is not None:
+            prop_token = prop_token + self.clock(sincos_1d(prop_token.shape[1], B_.clock(batch)).to(prop.device))
         head = torch.stack([self.latent_proj(latent), prop_token,
                             self.lang_proj(self.lang_embedding(batch).to(prop.device))], dim=1)
         parts = [head + self.extra_pos[:3], rgb + self.rgb_pos]

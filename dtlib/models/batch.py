@@ -121,6 +121,20 @@ def proprio(batch: Mapping) -> torch.Tensor:
     return torch.cat([q, g], dim=1)
 
 
+CLOCK_KEY = "t"  # (B,) int: the control step since the episode began (EpisodeDataset's "t"; the policy's counter)
+
+
+def clock(batch: Mapping) -> torch.Tensor:
+    """The control step since the episode began (B,) float32; ValueError naming the key when absent or negative."""
+    if CLOCK_KEY not in batch:
+        raise ValueError(f"batch has no {CLOCK_KEY!r}: a model with ModelConfig.clock reads the control step since "
+                         "the episode began")
+    t = torch.as_tensor(batch[CLOCK_KEY]).reshape(-1)
+    if t.is_floating_point() or (t < 0).any():
+        raise ValueError(f"batch[{CLOCK_KEY!r}] must hold control steps (integers ≥ 0), got {t.tolist()[:4]}")
+    return t.float()
+
+
 IN_HAND_KEY = "privileged/in_hand_offset"  # (B, 3): along m, across m, tilt rad (the oracle row only)
 IN_HAND_SCALE = (200.0, 200.0, 20.0)  # → about unit size: 5 mm along / across, 0.05 rad tilt
 

@@ -69,6 +69,7 @@ class GenerativeHeadPolicy(TDAPolicy):
 
     def observe(self, obs: Mapping[str, Any]) -> None:
         """Remember this control step's observation for the next query (Diffusion Policy's t−1)."""
+        super().observe(obs)
         if self.history_steps:
             self._prev = obs
 

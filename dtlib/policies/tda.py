@@ -56,7 +56,7 @@ from dtlib.core.config import BaselineConfig, ModelConfig, TrainConfig, get_pres
 from dtlib.core.io import atomic_folder
 from dtlib.data.dataset import FIT_PHASE_KEY, to_command
 from dtlib.models import losses
-from dtlib.models.batch import CAMERAS, concat_batches
+from dtlib.models.batch import CAMERAS, CLOCK_KEY, concat_batches
 from dtlib.models.ensembling import TemporalEnsembler
 from dtlib.models.tda import ThinkDreamAct
 from dtlib.models.vit import ViT, from_config
@@ -231,6 +231,9 @@ class TDAPolicy(Policy):
         if target != "tactile" and config.variant in NO_TOUCH:
             raise ValueError(f"model_cfg.dream_target={target!r} is for the variants that dream: {config.variant!r} "
                              "has no touch and no Stage 2")
+        if getattr(self.model_cfg, "clock", False) and config.variant in BASELINES:
+            raise ValueError(f"model_cfg.clock is read by the ACT-family models only: {config.variant!r} has no "
+                             "proprio token to add it to")
         self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))
@@ -247,6 +250,7 @@ class TDAPolicy(Policy):
         k = self.model_cfg.temporal_k if config.temporal_k is None else config.temporal_k
         self.ensembler = TemporalEnsembler(k, self.model_cfg.chunk, ACTION_DIM, config.ensemble_order)
         self.queue: collections.deque[np.ndarray] = collections.deque()
+        self.steps = 0  # control steps observed since `reset`: the clock `ModelConfig.clock` reads
 
     def build_model(self, world_model: ViT | None) -> torch.nn.Module:
         """The trainable model (`self.model`): Think–Dream–Act here; the baselines build their own heads."""
@@ -421,9 +425,11 @@ class TDAPolicy(Policy):
 
     # ------------------------------------------------------------------ deployment
     def reset(self, context: Any | None = None) -> None:
-        """New episode: empty the chunk queue and the ensembler (the privileged `context` is not read)."""
+        """New episode: empty the chunk queue and the ensembler, restart the clock (the privileged `context` is not
+        read)."""
         self.queue.clear()
         self.ensembler.reset()
+        self.steps = 0
 
     def observation_batch(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """The observer's dict (one step, raw) → the model's batch of one (proprioception normalised)."""
@@ -442,6 +448,9 @@ class TDAPolicy(Policy):
         if not isinstance(obs["instruction"], str):
             raise ValueError(f"obs['instruction'] must be a string, got {type(obs['instruction']).__name__}")
         batch["instruction"] = [obs["instruction"]]
+        if getattr(self.model_cfg, "clock", False):  # a stored step's own index (offline), else the policy's clock
+            t = int(obs[CLOCK_KEY]) if CLOCK_KEY in obs else self.steps
+            batch[CLOCK_KEY] = torch.tensor([t], dtype=torch.int64, device=device)
         return batch
 
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -507,7 +516,9 @@ class TDAPolicy(Policy):
         return concat_batches([f.observation_batch(o) for f, o in zip(forks, observations, strict=True)])
 
     def observe(self, obs: Mapping[str, Any]) -> None:
-        """Called with every control step's observation after its action (a model with memory keeps it)."""
+        """Called with every control step's observation after its action (a model with memory keeps it); the
+        clock advances."""
+        self.steps += 1
 
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
         action = self.act_on_chunk(self.predict_chunk(obs) if self.needs_chunk() else None, obs)
@@ -518,6 +529,7 @@ class TDAPolicy(Policy):
         """The same policy (shared model, normaliser and config) with its own chunk queue and ensembler."""
         twin = copy.copy(self)
         twin.queue = collections.deque()
+        twin.steps = 0
         twin.ensembler = copy.deepcopy(self.ensembler)
         twin.ensembler.reset()
         return twin

@@ -224,7 +224,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 # fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
 # that the earlier runs still resume
-LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile"}
+LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile", "clock": False}
 LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32", "fit_phase_weight": 1.0}
 
 
