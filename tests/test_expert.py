@@ -156,3 +156,51 @@ def test_a_relocalising_expert_corrects_its_far_estimate_during_the_approach():
     assert exact["expert_far_sigma_mm"] == 0.0
     with pytest.raises(ValueError, match="sigma_mm must be a finite number"):
         fixture_offset(0, -1.0)
+
+
+def test_the_centre_of_pressure_is_the_force_weighted_mean_of_the_contacts():
+    from dtlib.sim.tasks import SUPPORT_MIN_N, pressure_centre
+
+    contacts = [(1.0, (0.0, 0.0, 0.0)), (3.0, (0.004, -0.002, 0.0))]
+    np.testing.assert_allclose(pressure_centre(contacts), [0.003, -0.0015, 0.0])
+    assert pressure_centre([]) is None and pressure_centre([(SUPPORT_MIN_N, (0.0, 0.0, 0.0))]) is None
+
+
+@pytest.mark.parametrize("task, toward", [("peg_in_hole", -1.0), ("gear_assembly", 1.0)])
+def test_touch_points_away_from_the_centre_of_pressure_on_a_hole_and_towards_it_on_a_shaft(task, toward, monkeypatch):
+    """A face carries the object where it does not overlap the hole; a shaft's top carries it where the shaft is."""
+    from dtlib.core.se3 import inv
+    from dtlib.sim.expert import TOUCH_DEAD, Expert
+    from dtlib.sim.rollout import get_backend
+    from dtlib.sim.tasks import sample_episode
+
+    backend = get_backend("mujoco", get_preset("smoke"))
+    spec = sample_episode(task, 2)
+    backend.reset(spec)
+    expert = Expert(backend, spec, search=True, touch=True, fixture_offset=(0.0015, -0.001))
+    rel = inv(expert.fixture_pose()) @ backend.object_pose(spec.variant.held.name)
+    T_fix = expert.fixture_pose()
+    for cop_xy, expected in (((0.004, -0.003), (1, -1)), ((-0.002, 0.5 * TOUCH_DEAD), (-1, 0))):
+        at = T_fix @ np.r_[rel[:2, 3] + np.asarray(cop_xy), 0.0, 1.0]  # the CoP, relative to the object's axis
+        monkeypatch.setattr(backend, "support_centre", lambda at=at: at[:3])  # the shared backend: restored after
+        np.testing.assert_array_equal(expert.touch_direction(rel), toward * np.asarray(expected, float))
+    monkeypatch.setattr(backend, "support_centre", lambda: None)
+    assert expert.touch_direction(rel) is None
+    with pytest.raises(ValueError, match="needs search=True"):
+        Expert(backend, spec, touch=True)
+
+
+def test_the_touch_guided_search_finds_a_fit_the_spiral_misses():
+    """Peg, seed 9: re-localised 2.6 / 1.3 mm off the hole, the touch-guided search inserts it within the smoke
+    preset's 180 steps; the spiral, from the same estimate, does not."""
+    from dataclasses import replace
+
+    smoke = get_preset("smoke")
+    touch = replace(smoke, sim=replace(smoke.sim, expert_far_sigma_mm=2.0, expert_near_sigma_mm=2.0,
+                                       expert_search=True, expert_touch=True))
+    _, meta = run_expert_episode("peg_in_hole", 9, touch, render=False)
+    assert meta["success"], meta["failure_reason"]
+    assert meta["expert_touch"] is True
+    _, spiral = run_expert_episode("peg_in_hole", 9, replace(touch, sim=replace(touch.sim, expert_touch=False)),
+                                   render=False)
+    assert not spiral["success"] and spiral["expert_touch"] is False

@@ -345,3 +345,30 @@ def test_a_bad_dart_sigma_is_refused_before_work(tmp_path):
                            "--dart-sigma-mm", "-1", "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
     assert proc.returncode == 2 and b"dart_sigma_mm must be a finite number >= 0" in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def _expert_rollout(task, seed, preset, engine="mujoco"):
+    """The fake expert, recording the expert's estimate and search as the real rollout does."""
+    arrays, meta = fake_rollout(task, seed, preset, engine)
+    return arrays, {**meta, **{k: getattr(preset.sim, k) for k in G.EXPERT_ATTRS}}
+
+
+def test_a_touch_experts_episodes_and_the_exact_experts_never_share_a_folder(tmp_path):
+    touch = G.with_expert("smoke", 5, 2, "touch")
+    assert (touch.sim.expert_far_sigma_mm, touch.sim.expert_near_sigma_mm) == (5.0, 2.0)
+    assert touch.sim.expert_search and touch.sim.expert_touch
+    spiral = G.with_expert("smoke", 5, 2, "spiral")
+    assert spiral.sim.expert_search and not spiral.sim.expert_touch
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, touch, tmp_path, rollout=_expert_rollout, progress=False)
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, touch, tmp_path, rollout=_exploding, progress=False)  # resumes
+    for other in ("smoke", spiral):
+        with pytest.raises(ValueError, match="was made by the expert .* use another --out"):
+            G.generate("mujoco", ["peg_in_hole"], 3, 0, other, tmp_path, rollout=_expert_rollout, progress=False)
+    with pytest.raises(ValueError, match="expert search must be one of"):
+        G.with_expert("smoke", 5, 2, "grid")
+    with pytest.raises(ValueError, match="expert_near_sigma_mm must be a finite number >= 0"):
+        G.with_expert("smoke", 5, -2, "touch")
+    proc = subprocess.run([sys.executable, "-m", "dtlib", "generate", "--episodes", "1", "--preset", "smoke",
+                           "--expert-sigma-mm", "5", "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 2 and b"--expert-sigma-mm must be FAR,NEAR" in proc.stderr
+    assert not (tmp_path / "o").exists()

@@ -40,6 +40,7 @@ class SimConfig:
     expert_far_sigma_mm: float = 0.0  # σ (mm per axis) of the expert's fixture estimate until the approach; 0 = exact
     expert_near_sigma_mm: float = 0.0  # σ (mm per axis) after it re-localises the fit 30 mm above it; 0 = exact
     expert_search: bool = False  # the expert inserts by contact search around its estimate (`Expert(search=True)`)
+    expert_touch: bool = False  # with expert_search: the search follows the support's centre of pressure (touch)
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
@@ -336,10 +337,24 @@ def _present_files(folder: Path, task: str, seed: int) -> dict[int, Path]:
     return present
 
 
+EXPERT_ATTRS = {"expert_far_sigma_mm": 0.0, "expert_near_sigma_mm": 0.0, "expert_search": False,
+                "expert_touch": False}  # the expert's episode attributes, with their values where a file lacks them
+
+
+def _expert_attrs(sim: Any) -> dict[str, Any]:
+    return {k: type(v)(getattr(sim, k)) for k, v in EXPERT_ATTRS.items()}
+
+
 def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int,
-                dart_sigma_mm: float = 0.0) -> int:
-    """Open an episode file (a bad one raises ValueError naming it), check its attributes; return its steps."""
+                dart_sigma_mm: float = 0.0, expert: dict[str, Any] | None = None) -> int:
+    """Open an episode file (a bad one raises ValueError naming it), check its attributes (with `expert`, also the
+    expert's, `EXPERT_ATTRS`); return its steps."""
     with open_episode(path) as ep:
+        if expert is not None:
+            got_expert = {k: type(v)(ep.attrs.get(k, v)) for k, v in EXPERT_ATTRS.items()}
+            if got_expert != expert:
+                raise ValueError(f"episode file {path} was made by the expert {got_expert}, expected {expert}: "
+                                 "use another --out")
         want = {"task": task, "engine": engine, "preset": preset, "seed": attempt_seed(seed, task, attempt),
                 "dart_sigma_mm": float(dart_sigma_mm)}
         got = {k: ep.attrs[k] for k in want if k != "dart_sigma_mm"}
@@ -362,8 +377,8 @@ def _scan(out: Path, engine: str, task: str, preset: Preset, seed: int, rows: li
     present = _present_files(folder, task, seed)
     logged = {r.attempt for r in mine if r.success}
     for attempt, path in sorted(present.items()):
-        steps = _check_file(path, engine, task, preset.name, seed, attempt,
-                            preset.sim.dart_sigma_mm)  # a bad file is reported, never skipped
+        steps = _check_file(path, engine, task, preset.name, seed, attempt, preset.sim.dart_sigma_mm,
+                            _expert_attrs(preset.sim))  # a bad file is reported, never skipped
         if attempt not in logged:  # killed between writing the file and logging it
             _append_attempt(csv_path, Attempt(engine, task, preset.name, seed, attempt,
                                               attempt_seed(seed, task, attempt), True, "", steps, 0.0,
@@ -812,11 +827,44 @@ def with_dart(preset: Preset | str, sigma_mm: float) -> Preset:
     return replace(preset, sim=replace(preset.sim, dart_sigma_mm=float(sigma_mm)))
 
 
+EXPERT_SEARCHES = ("none", "spiral", "touch")  # the expert's insertion: servo on its estimate, spiral or touch search
+
+
+def _sigmas(text: str | None) -> tuple[float, float]:
+    """``"FAR,NEAR"`` → (far, near) mm; None → (0, 0)."""
+    if text is None:
+        return 0.0, 0.0
+    parts = text.split(",")
+    try:
+        far, near = (float(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"--expert-sigma-mm must be FAR,NEAR in mm (e.g. 5,2), got {text!r}") from None
+    return far, near
+
+
+def with_expert(preset: Preset | str, far_sigma_mm: float, near_sigma_mm: float, search: str) -> Preset:
+    """`preset` whose expert acts on an inexact fixture estimate (`SimConfig.expert_far_sigma_mm`,
+    `expert_near_sigma_mm`) and inserts by `search` (one of `EXPERT_SEARCHES`; TRAINING §10, §30)."""
+    if isinstance(preset, str):
+        preset = get_preset(preset)
+    for name, value in (("expert_far_sigma_mm", far_sigma_mm), ("expert_near_sigma_mm", near_sigma_mm)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (mm), got {value!r}")
+    if search not in EXPERT_SEARCHES:
+        raise ValueError(f"expert search must be one of {EXPERT_SEARCHES}, got {search!r}")
+    return replace(preset, sim=replace(preset.sim, expert_far_sigma_mm=float(far_sigma_mm),
+                                       expert_near_sigma_mm=float(near_sigma_mm),
+                                       expert_search=search != "none", expert_touch=search == "touch"))
+
+
 def _cmd_generate(args: argparse.Namespace) -> int:
     preset = get_preset(args.preset)
     try:
         if args.dart_sigma_mm is not None:
             preset = with_dart(preset, args.dart_sigma_mm)
+        if args.expert_search is not None or args.expert_sigma_mm is not None:
+            far, near = _sigmas(args.expert_sigma_mm)
+            preset = with_expert(preset, far, near, args.expert_search or "none")
         shard = parse_shard(args.shard) if args.shard is not None else None
         counts = generate(args.engine, args.task, args.episodes, args.seed, preset, args.out,
                           workers=args.workers or preset.sim.workers, shard=shard,
@@ -865,6 +913,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dart-sigma-mm", type=float, default=None, metavar="S",
                    help="DART: perturb the executed command by S mm (σ, base x and y) while the expert's clean "
                         "command is recorded (default: the preset's SimConfig.dart_sigma_mm)")
+    p.add_argument("--expert-sigma-mm", default=None, metavar="FAR,NEAR",
+                   help="the expert's fixture estimate: σ (mm per axis) of its error until the approach and after it "
+                        "re-localises the fit 30 mm above it (default: the preset's, exact)")
+    p.add_argument("--expert-search", default=None, choices=list(EXPERT_SEARCHES),
+                   help="how the expert inserts from its estimate: its servo (none), the spiral or the touch-guided "
+                        "search (default: the preset's)")
     p.set_defaults(func=_cmd_generate)
     m = sub.add_parser("merge-shards", help="merge the folders of generate --shard i/n into one dataset folder")
     m.add_argument("--out", required=True, help="dataset folder to write (may already hold other episodes)")

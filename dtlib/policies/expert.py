@@ -33,6 +33,7 @@ class ExpertConfig(PolicyConfig):
     in_hand_aware: bool = True  # correct the in-hand offset from the true object pose (False: the blind expert)
     fixture_sigma_mm: float = 0.0  # σ of the per-episode error of its fixture-position estimate (0: exact)
     search: bool = False  # insert by contact search around the estimate (dtlib.sim.expert.Expert._contact_search)
+    touch: bool = False  # with search: follow the centre of pressure (dtlib.sim.expert.Expert._touch_search)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -72,7 +73,7 @@ class ExpertPolicy(Policy):
         self.expert = Expert(context.backend, context.spec, context.preset.sim.control_hz,
                              in_hand_aware=self.config.in_hand_aware,
                              fixture_offset=fixture_offset(context.seed, self.config.fixture_sigma_mm),
-                             search=self.config.search)
+                             search=self.config.search, touch=self.config.touch)
         self._plan = self.expert.plan()
         self._last = None
         self.episode_done = False

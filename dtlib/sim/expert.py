@@ -43,6 +43,10 @@ SEARCH_SPEED = 0.02  # m/s along the spiral (faster drags the object out of the 
 SEARCH_RADIUS = 0.006  # m, the spiral's largest radius (3σ of a 2 mm estimate)
 SEARCH_INSIDE = 0.0012  # m below the fixture's face at which the object counts as in the fit
 SEARCH_PRESS = 0.0006  # m the object is commanded below the face while it sweeps (a light press)
+TOUCH_SPEED = 0.004  # m/s: each axis's first lateral speed towards the fit when touch gives its direction
+TOUCH_DEAD = 0.0005  # m: a centre of pressure closer than this to the object's axis (per axis) gives no direction
+TOUCH_NUDGE = 0.0001  # m per control step away from a wall contact once in the fit
+TOUCH_RETREAT_S = 1.0  # s of the retreat after the touch search's release (0.4 s tilted released gears: TRAINING §30)
 
 
 def spiral_advance(theta: float, hz: float) -> float:
@@ -140,14 +144,15 @@ class Expert:
 
     def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
                  in_hand_aware: bool = True, fixture_offset: tuple[float, float] = (0.0, 0.0),
-                 search: bool = False, approach_offset: tuple[float, float] | None = None):
+                 search: bool = False, approach_offset: tuple[float, float] | None = None, touch: bool = False):
         """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
         offset): what a policy without touch would do if it only knew where the object should be.
         `fixture_offset` (m, base x and y) is the error of the expert's estimate of the fixture's position
         (0: the true pose); insertion plans and servos act on the estimate (`fixture_pose`).
         `approach_offset` (m): the estimate's error after re-localising the fit at the start of the approach,
         30 mm above it (a close view of the hole next to the object: a wrist camera's error rather than a far
-        view's); None keeps `fixture_offset` throughout."""
+        view's); None keeps `fixture_offset` throughout. `touch` (with `search`): the search follows the direction
+        the support's centre of pressure gives (`_touch_search`) instead of sweeping the spiral."""
         self.fixture_offset = np.asarray(fixture_offset, dtype=float)
         if self.fixture_offset.shape != (2,) or not np.isfinite(self.fixture_offset).all():
             raise ValueError(f"fixture_offset must be two finite numbers (m), got {fixture_offset!r}")
@@ -159,6 +164,9 @@ class Expert:
         self.hz = control_hz
         self.in_hand_aware = in_hand_aware
         self.search = bool(search)  # insert by contact search around the estimate (`_contact_search`)
+        self.touch = bool(touch)  # … guided by the centre of pressure (`_touch_search`)
+        if self.touch and not self.search:
+            raise ValueError("touch=True guides the contact search: it needs search=True")
         self.T_cmd = backend.flange_pose()
         self.opening = 0.0
         self.failure: str | None = None
@@ -251,8 +259,8 @@ class Expert:
         self.phase = "insert"
         target_depth = -(v.insert_depth + 0.003)
         if self.search:
-            yield from self._contact_search(target_depth)
-            yield from self._release_and_retreat()
+            yield from (self._touch_search if self.touch else self._contact_search)(target_depth)
+            yield from self._release_and_retreat(TOUCH_RETREAT_S if self.touch else 0.4)
             return
         z_cmd, correction = 0.003, np.zeros(2)
         best, stall, spiral = 0.003, 0, 0
@@ -280,12 +288,12 @@ class Expert:
             yield self.T_cmd, self.opening
         yield from self._release_and_retreat()
 
-    def _release_and_retreat(self) -> Iterator[tuple[np.ndarray, float]]:
+    def _release_and_retreat(self, retreat_s: float = 0.4) -> Iterator[tuple[np.ndarray, float]]:
         self.opening = min(self.v.grip_width + 0.012, kin.GRIPPER_MAX_OPENING)
         yield from self._hold(0.3, "release")
         up = self.T_cmd.copy()
         up[2, 3] += 0.04
-        yield from self._segment(up, 0.4, "retreat")
+        yield from self._segment(up, retreat_s, "retreat")
 
     def _contact_search(self, target_depth: float) -> Iterator[tuple[np.ndarray, float]]:
         """Find the fit by contact from an inexact estimate (`fixture_offset`): descend on the estimated axis;
@@ -330,6 +338,63 @@ class Expert:
             if z_floor is not None and not inside:  # the object slid up in the grasp: do not chase it down
                 z_cmd = max(z_cmd, z_floor)
             self.T_cmd = self.obj_goal(z_cmd, offset) @ inv(T_fo)
+            yield self.T_cmd, self.opening
+
+    def touch_direction(self, rel: np.ndarray) -> np.ndarray | None:
+        """Where the fit lies from the object, per lateral axis of the estimated fixture frame (−1, 0 or +1), read
+        from the centre of pressure (CoP) of the support (`SimBackend.support_centre`); None without support.
+
+        On a hole the face carries the object only where it does not overlap the hole, so the fit lies away
+        from the CoP; on a shaft its top carries the object where the fit is, so it lies towards it. Within
+        `TOUCH_DEAD` of the object's axis an axis gives no direction. `rel`: the object in the estimated fixture
+        frame (only the estimate is read: the CoP is relative to the object, the frame's error cancels)."""
+        c = self.b.support_centre()
+        if c is None:
+            return None
+        toward = 1.0 if self.v.task == "gear_assembly" else -1.0
+        cop = (inv(self.fixture_pose()) @ np.append(c, 1.0))[:2] - rel[:2, 3]
+        return toward * np.sign(np.where(np.abs(cop) > TOUCH_DEAD, cop, 0.0))
+
+    def _touch_search(self, target_depth: float) -> Iterator[tuple[np.ndarray, float]]:
+        """Find the fit by touch from an inexact estimate: descend on the estimated axis; while the face blocks
+        the object, move each lateral axis the way `touch_direction` says at `TOUCH_SPEED`, halving that axis's
+        step whenever its direction flips; where touch gives no direction (the object overlaps no part of the
+        fit) sweep the spiral around the point where it was lost. Once the object sinks below the face, follow it
+        sideways, nudged away from a wall it touches, and push it home; release once it is deep enough and free of
+        the walls. The grasp is read as touch measures it at each step (a tilt in the grasp is corrected).
+
+        The CoP is read from the twin's contacts, standing in for what the tactile images show of it (the tilt
+        and shear it causes, TRAINING §26). Measured against the spiral in TRAINING §30."""
+        v = self.v
+        z_cmd, speed = 0.003, SEARCH_DESCENT / self.hz
+        inside, offset, centre, theta = False, np.zeros(2), np.zeros(2), 0.0
+        step, last = np.full(2, TOUCH_SPEED / self.hz), np.zeros(2)
+        for _ in range(self.steps(SEARCH_SECONDS)):
+            T_obj = self.b.object_pose(v.held.name)
+            z_obj = float((inv(self.b.object_pose(v.fixture.name)) @ T_obj)[2, 3])  # touch + proprioception
+            rel = inv(self.fixture_pose()) @ T_obj
+            s = self.touch_direction(rel)
+            if z_obj <= target_depth + 0.0005 and s is None:
+                break  # deep enough and free of the walls: release
+            if not inside and z_obj < -SEARCH_INSIDE:
+                inside, self.phase = True, "insert"
+            if inside:
+                offset = rel[:2, 3] + (TOUCH_NUDGE * s if s is not None else 0.0)
+            elif z_obj > -SEARCH_INSIDE and z_cmd < z_obj - 0.5 * SEARCH_PRESS and s is not None:
+                self.phase = "search"
+                if not s.any():  # no overlap with the fit: spiral out around where the direction was lost
+                    if theta == 0.0:
+                        centre = offset.copy()
+                    theta = spiral_advance(theta, self.hz)
+                    offset = centre + spiral_offset(theta)
+                else:
+                    theta = 0.0
+                    step = np.where(s * last < 0, np.maximum(step * 0.5, 0.00005), step)
+                    last = np.where(s != 0, s, last)
+                    offset = offset + s * step
+            press, sp = (0.002, 2 * speed) if inside else (SEARCH_PRESS, speed)
+            z_cmd = max(min(z_cmd - sp, z_obj - 0.0002), z_obj - press, target_depth)
+            self.T_cmd = self.obj_goal(z_cmd, offset) @ inv(self.T_flange_obj())
             yield self.T_cmd, self.opening
 
     def vertex_in_flange(self) -> np.ndarray:

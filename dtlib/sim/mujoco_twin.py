@@ -46,6 +46,7 @@ from dtlib.sim.tasks import (
     grasp_transform,
     observe_twin,
     occluder_pose,
+    pressure_centre,
 )
 
 egl.preload()  # before any GL context: see dtlib.core.egl
@@ -294,6 +295,11 @@ class MujocoBackend:
         e, v = self._e, self.spec.variant
         held, fixture = e["bodies"][v.held.name]["geoms"], e["bodies"][v.fixture.name]["geoms"]
         return self._contact_normal_sum(set(held), set(fixture))
+
+    def support_centre(self) -> np.ndarray | None:
+        e, v = self._e, self.spec.variant
+        held, fixture = e["bodies"][v.held.name]["geoms"], e["bodies"][v.fixture.name]["geoms"]
+        return pressure_centre(self.contacts_between(set(held), set(fixture)))
 
     def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
         mj, e = self._mj, self._e

@@ -58,6 +58,7 @@ from dtlib.sim.tasks import (
     grasp_transform,
     observe_twin,
     occluder_pose,
+    pressure_centre,
 )
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object (as the MuJoCo twin)
@@ -303,6 +304,12 @@ class PybulletBackend:
         pts = self._p.getContactPoints(bodyA=self.bodies[v.held.name], bodyB=self.bodies[v.fixture.name],
                                        physicsClientId=self._sim)
         return float(sum(pt[9] for pt in pts))
+
+    def support_centre(self) -> np.ndarray | None:
+        v = self.spec.variant
+        pts = self._p.getContactPoints(bodyA=self.bodies[v.held.name], bodyB=self.bodies[v.fixture.name],
+                                       physicsClientId=self._sim)
+        return pressure_centre([(float(pt[9]), pt[6]) for pt in pts])  # pt[6]: the point on the fixture
 
     def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
         p, c = self._p, self._sim

@@ -77,7 +77,7 @@ def expert_estimate(preset: Preset, seed: int) -> dict[str, Any]:
         return {}
     return {"fixture_offset": fixture_offset(seed, sim.expert_far_sigma_mm),
             "approach_offset": fixture_offset(seed, sim.expert_near_sigma_mm, APPROACH_SALT),
-            "search": bool(sim.expert_search)}
+            "search": bool(sim.expert_search), "touch": bool(sim.expert_touch)}
 
 
 def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str = "mujoco",
@@ -103,6 +103,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         "failure_reason": "", "steps": 0, "dart_sigma_mm": float(preset.sim.dart_sigma_mm),
         "expert_far_sigma_mm": float(preset.sim.expert_far_sigma_mm),
         "expert_near_sigma_mm": float(preset.sim.expert_near_sigma_mm), "expert_search": bool(preset.sim.expert_search),
+        "expert_touch": bool(preset.sim.expert_touch),
     }
     t0 = time.perf_counter()
     try:

@@ -346,6 +346,17 @@ def step_ok(spec: EpisodeSpec, T_held: np.ndarray, T_fix: np.ndarray, support: f
     return bool(rel[2, 3] <= -v.insert_depth and lateral <= v.clearance / 2 + 0.001 and tilt_of(rel) <= math.radians(5))
 
 
+SUPPORT_MIN_N = 0.05  # N of support under which `SimBackend.support_centre` gives no centre of pressure
+
+
+def pressure_centre(contacts) -> np.ndarray | None:
+    """Force-weighted mean position (3,) of ``(normal force N, position (3,))`` contacts; None under `SUPPORT_MIN_N`."""
+    total = sum(f for f, _ in contacts)
+    if total <= SUPPORT_MIN_N:
+        return None
+    return sum(f * np.asarray(p, float) for f, p in contacts) / total
+
+
 SUCCESS_WINDOW = {"peg_in_hole": 10, "usb_insert": 10, "gear_assembly": 10, "tool_stabilization": 30}
 # control steps over which `step_ok` must hold at the end of an episode (stabilization: one second)
 
@@ -389,6 +400,10 @@ class SimBackend(Protocol):
 
     def support_force(self) -> float:
         """Normal force (N) between the held object and the fixture (used by the stabilization expert)."""
+
+    def support_centre(self) -> np.ndarray | None:
+        """Force-weighted centre (base frame, m) of the contacts between the held object and the fixture, None
+        under `SUPPORT_MIN_N` of support (the touch-guided search of `dtlib.sim.expert`)."""
 
     def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
         """Advance one control step (1 / control_hz) towards joint and gripper targets, applying pushes."""
