@@ -204,3 +204,34 @@ def test_the_touch_guided_search_finds_a_fit_the_spiral_misses():
     _, spiral = run_expert_episode("peg_in_hole", 9, replace(touch, sim=replace(touch.sim, expert_touch=False)),
                                    render=False)
     assert not spiral["success"] and spiral["expert_touch"] is False
+
+
+@pytest.mark.parametrize("engine", ["mujoco", "pybullet"])
+def test_the_centre_of_pressure_points_to_the_true_fit_in_both_twins(engine, monkeypatch):
+    """Peg, seed 3, re-localised 2.2 / 2.6 mm off: at the steps of the touch search, each lateral axis's direction from
+    the centre of pressure (`SimBackend.support_centre`) is the true one wherever the object is over 0.5 mm off it."""
+    from dataclasses import replace
+
+    from dtlib.core.se3 import inv
+    from dtlib.sim import expert as X
+
+    seen = []
+    direction = X.Expert.touch_direction
+
+    def spy(self, rel):
+        s = direction(self, rel)
+        true = (inv(self.b.object_pose(self.v.fixture.name)) @ self.b.object_pose(self.v.held.name))[:2, 3]
+        if s is not None and self.phase == "search":
+            seen.append((s, -true))  # the fit lies opposite the object's offset from the true axis
+        return s
+
+    monkeypatch.setattr(X.Expert, "touch_direction", spy)
+    smoke = get_preset("smoke")
+    touch = replace(smoke, sim=replace(smoke.sim, expert_far_sigma_mm=2.0, expert_near_sigma_mm=2.0,
+                                       expert_search=True, expert_touch=True))
+    _, meta = run_expert_episode("peg_in_hole", 3, touch, engine=engine, render=False)
+    assert meta["success"], meta["failure_reason"]
+    s, fit = (np.array(v) for v in zip(*seen, strict=True))
+    judged = (np.abs(fit) > 0.0005) & (s != 0)
+    assert judged.sum() >= 20
+    assert (np.sign(fit) == s)[judged].mean() >= 0.9
