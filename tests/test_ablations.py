@@ -118,6 +118,7 @@ def test_a_smoke_grid_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     assert study.loc["act_tactile", "peg_in_hole"] == avg.loc["act_tactile", "successes"]
     assert study.loc["act_tactile", "changes"] == '{"train.lr": 0.001}'
     assert (study.dart_sigma_mm == SMOKE.sim.dart_sigma_mm).all() and (study.chunk == SMOKE.model.chunk).all()
+    assert (study.expert == "exact").all()  # the smoke dataset's expert reads the true poses
     for _, row in study.iterrows():
         causes = [int(part.rsplit(" ", 1)[1]) for part in row.failures.split("; ") if part]
         assert sum(causes) == row.trials - row.successes
@@ -218,3 +219,11 @@ def test_a_bar_grid_writes_its_figure_and_its_paired_table(tmp_path):
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "08_x_paired.csv"), paired)
     assert paired.equals(A.paired_to(tmp_path, "full", ["full", "other"]))
     assert (paired.cell_only.iloc[0], paired.reference_only.iloc[0]) == (2, 0)
+
+
+def test_the_experts_label_names_its_search_and_estimate():
+    assert A.expert_label({}) == "exact"
+    assert A.expert_label({"expert_far_sigma_mm": 5.0, "expert_near_sigma_mm": 1.0}) == "servo, 5 / 1 mm"
+    spiral = {"expert_search": True, "expert_far_sigma_mm": 5.0, "expert_near_sigma_mm": 2.0}
+    assert A.expert_label(spiral) == "spiral, 5 / 2 mm"
+    assert A.expert_label({**spiral, "expert_touch": True}) == "touch, 5 / 2 mm"

@@ -36,7 +36,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -263,8 +263,30 @@ def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None) -> p
     return pd.DataFrame(rows)
 
 
-STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "chunk", "stage1_steps", "correction_gain")
+STUDY_COLUMNS = ("cell", "variant", "changes", "data", "dart_sigma_mm", "expert", "chunk", "stage1_steps",
+                 "correction_gain")
 STUDY_TOTALS = ("successes", "trials", "failures", "train_s", "eval_wall_s")  # after one column per task
+
+
+def expert_label(attrs: Mapping[str, Any]) -> str:
+    """How an episode's expert inserted (its attributes, `dtlib.sim.rollout`): ``"exact"``, or the search
+    (``"spiral"`` / ``"touch"``) and its estimate's far / near σ, e.g. ``"touch, 5 / 2 mm"``."""
+    if not bool(attrs.get("expert_search", False)):
+        far, near = float(attrs.get("expert_far_sigma_mm", 0.0)), float(attrs.get("expert_near_sigma_mm", 0.0))
+        return "exact" if not (far or near) else f"servo, {far:g} / {near:g} mm"
+    kind = "touch" if bool(attrs.get("expert_touch", False)) else "spiral"
+    return f"{kind}, {float(attrs['expert_far_sigma_mm']):g} / {float(attrs['expert_near_sigma_mm']):g} mm"
+
+
+def _data_expert(data: str | None) -> str | None:
+    """`expert_label` of the first episode of a cell's data manifest (None when the data is not here)."""
+    from dtlib.data.clips import episode_files
+    from dtlib.data.episode import open_episode
+
+    if not data or not Path(data).exists():
+        return None
+    with open_episode(episode_files(Path(data))[0]) as ep:
+        return expert_label(ep.attrs)
 
 
 def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | str,
@@ -290,7 +312,8 @@ def study_table(root: str | os.PathLike, names: Sequence[str], preset: Preset | 
         failures = trials.loc[~trials["success"].astype(bool), "failure"].value_counts()
         changes = {**cell.model, **{f"train.{k}": v for k, v in cell.train.items()}}
         row = {"cell": name, "variant": cell.variant, "changes": json.dumps(changes, sort_keys=True),
-               "data": record.get("data"), "dart_sigma_mm": record.get("dart_sigma_mm"), "chunk": cfg.model.chunk,
+               "data": record.get("data"), "dart_sigma_mm": record.get("dart_sigma_mm"),
+               "expert": _data_expert(record.get("data")), "chunk": cfg.model.chunk,
                "stage1_steps": cfg.train.stage1_steps,
                "correction_gain": record.get("correction_gain"), "successes": int(trials["success"].sum()),
                "trials": len(trials), "failures": "; ".join(f"{k} {v}" for k, v in failures.items()),

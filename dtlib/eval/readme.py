@@ -112,7 +112,9 @@ def _correction_study(path: Path) -> str:
     for k, n in zip(df.successes, df.trials, strict=True):
         lo, hi = wilson(int(k), int(n))
         pooled.append(f"{k} / {n} [{100 * lo:.0f}–{100 * hi:.0f} %]")
-    data = [f"DART {s:g} mm" if s else "exact" for s in df.dart_sigma_mm.fillna(0.0)]
+    experts = df["expert"] if "expert" in df else pd.Series([None] * len(df))
+    data = [(f"DART {s:g} mm" if s else "exact") + (f", {e} expert" if isinstance(e, str) and e != "exact" else "")
+            for s, e in zip(df.dart_sigma_mm.fillna(0.0), experts, strict=True)]
     out = pd.DataFrame({"cell": df.cell, "variant": df.variant, "changes": df.changes.map(_changes),
                         "data": data, "gain": df.correction_gain.map(lambda v: "" if pd.isna(v) else _fmt(v, 2)),
                         **{t.split("_")[0]: df[t] for t in tasks}, "pooled [Wilson 95 %]": pooled,
