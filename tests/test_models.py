@@ -1,5 +1,7 @@
 """dtlib.models: shapes, gradient isolation, one pass of the encoder, bad batches, ensembling, paper preset."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -453,3 +455,52 @@ def test_a_wrist_crop_feeds_the_trunk_the_cut_out_pixels(smoke):
     for bad in [(0.0, 0.5, 1.0, 0.6), (0.0, 0.0, 0.0, 1.0), (-0.1, 0.0, 0.5, 0.5), (0.0, 0.0, 1.0)]:
         with pytest.raises(ValueError, match="wrist_crop"):
             ThinkDreamAct(replace(preset.model, wrist_crop=bad))
+
+
+def test_the_token_cache_keeps_a_hybrid_manifests_namesakes_apart(tmp_path, smoke, monkeypatch):
+    """A hybrid manifest holds ``mujoco/<task>/<name>.h5`` and the PyBullet episode of the same name: each gets its
+    own tokens (before TRAINING §30 the PyBullet one was given its MuJoCo namesake's), and two files that would still
+    share a name are refused."""
+    import dtlib.data.episode
+
+    preset, model = smoke
+    H, W = preset.sim.image_hw
+    h, w = preset.sim.tactile_hw
+    rng = np.random.default_rng(1)
+    paths = [tmp_path / engine / "peg_in_hole" / "peg_in_hole_s0_00000.h5" for engine in ("mujoco", "pybullet")]
+    frames = {}
+    for path, steps in zip(paths, (4, 3), strict=True):
+        path.parent.mkdir(parents=True)
+        path.touch()
+        frames[path] = {"obs/tpv_rgb": rng.integers(0, 255, (steps, H, W, 3), dtype=np.uint8),
+                        "obs/wrist_rgb": rng.integers(0, 255, (steps, H, W, 3), dtype=np.uint8),
+                        "obs/tactile_rgb": rng.integers(0, 255, (steps, 2, h, w, 3), dtype=np.uint8)}
+
+    class FakeEpisode:  # the cache only reads the three image streams
+        def __init__(self, path):
+            self.data = frames[Path(path)]
+            self.steps = len(self.data["obs/tpv_rgb"])
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def read(self, key, index=slice(None), check=True):
+            return self.data[key][index]
+
+    monkeypatch.setattr(dtlib.data.episode, "open_episode", FakeEpisode)
+    folder = build_token_cache(paths, model.policy, root=tmp_path / "cache", batch_size=2, progress=False)
+    cache = TokenCache(folder)
+    for path in paths:
+        tokens = cache.episode(path, "tpv_rgb")
+        rgb, _ = model.policy.frozen_features({k: v for k, v in frames[path].items()})
+        assert len(tokens) == len(frames[path]["obs/tpv_rgb"])
+        torch.testing.assert_close(torch.from_numpy(np.asarray(tokens, np.float32)), rgb[0], atol=2e-2, rtol=2e-3)
+    twin = tmp_path / "other" / "mujoco" / "peg_in_hole" / "peg_in_hole_s0_00000.h5"
+    twin.parent.mkdir(parents=True)
+    twin.touch()
+    frames[twin] = frames[paths[0]]
+    with pytest.raises(ValueError, match="would share the token cache's name"):
+        build_token_cache([paths[0], twin], model.policy, root=tmp_path / "cache", progress=False)

@@ -77,13 +77,20 @@ def cache_dir_for(files: Sequence[str | os.PathLike], policy, root: Path | None 
     from dtlib.core.paths import data_root
 
     root = Path(root) if root is not None else data_root() / "cache" / "tokens"
-    key = hashlib.sha256((encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()).hexdigest()[:24]
+    key = hashlib.sha256((CACHE_LAYOUT + encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()
+                         ).hexdigest()[:24]
     return root / key
 
 
+CACHE_LAYOUT = "engine-task-stem"  # enters every key: caches named by task and stem alone (before it) are not reused
+
+
 def _stem(path: str | os.PathLike) -> str:
+    """An episode's name in the cache: engine, task and file stem (``<engine>/<task>/<stem>.h5``). The engine is
+    part of it: a hybrid manifest holds ``mujoco/peg_in_hole/peg_in_hole_s0_00000.h5`` and the PyBullet episode of
+    the same name (TRAINING §30: without it the PyBullet episodes were given their MuJoCo namesakes' tokens)."""
     p = Path(path)
-    return f"{p.parent.name}__{p.stem}"
+    return f"{p.parent.parent.name}__{p.parent.name}__{p.stem}"
 
 
 @torch.no_grad()
@@ -117,6 +124,11 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         raise ValueError(f"episode files not found: {missing[:3]}")
+    names: dict[str, Path] = {}
+    for f in files:
+        if names.setdefault(_stem(f), f) != f:
+            raise ValueError(f"episode files {names[_stem(f)]} and {f} would share the token cache's name "
+                             f"{_stem(f)!r}: keep each episode as <engine>/<task>/<name>.h5 under distinct names")
     folder = cache_dir_for(files, policy, root)
     if (folder / "manifest.json").is_file():
         return folder
