@@ -2,7 +2,8 @@
 
 The `cpu` preset cannot afford to run the RGB trunks and the tactile ViT at every training step, and
 does not need to: they are frozen (App. B freezes the ResNets and the V-JEPA ViT). `build_token_cache`
-runs them over every frame of a list of episode files and writes, per episode,
+runs them over every frame of a list of episode files and writes, per episode (``<stem>`` =
+``<engine>__<task>__<file stem>``, `_stem`),
 
     <stem>.tpv_rgb.npy     (T, G, C)     float16   ResNet trunk features (before the trainable 1×1 projection)
     <stem>.wrist_rgb.npy   (T, G, C)     float16
