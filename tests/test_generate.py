@@ -19,6 +19,7 @@ from conftest import fake_episode
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from dtlib.core.config import expert_record
 from dtlib.core.paths import ROOT
 from dtlib.data import generate as G
 from dtlib.data.episode import list_episodes, read_episode
@@ -350,7 +351,7 @@ def test_a_bad_dart_sigma_is_refused_before_work(tmp_path):
 def _expert_rollout(task, seed, preset, engine="mujoco"):
     """The fake expert, recording the expert's estimate and search as the real rollout does."""
     arrays, meta = fake_rollout(task, seed, preset, engine)
-    return arrays, {**meta, **{k: getattr(preset.sim, k) for k in G.EXPERT_ATTRS}}
+    return arrays, {**meta, **expert_record(preset.sim)}
 
 
 def test_a_touch_experts_episodes_and_the_exact_experts_never_share_a_folder(tmp_path):

@@ -43,6 +43,17 @@ class SimConfig:
     expert_touch: bool = False  # with expert_search: the search follows the support's centre of pressure (touch)
 
 
+EXPERT_FIELDS = ("expert_far_sigma_mm", "expert_near_sigma_mm", "expert_search", "expert_touch")  # the SimConfig
+# fields every episode records as attributes (`dtlib.sim.rollout`); a file without one was made with its default
+
+
+def expert_record(sim: SimConfig | None = None) -> dict[str, float | bool]:
+    """The `EXPERT_FIELDS` of `sim` (default: SimConfig's defaults), each of its default's type."""
+    default = SimConfig()
+    sim = sim if sim is not None else default
+    return {k: type(getattr(default, k))(getattr(sim, k)) for k in EXPERT_FIELDS}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Encoders, ACT policy and Think–Dream–Act (§3, App. B)."""

@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from dtlib.core.config import PRESET_NAMES, Preset, get_preset
+from dtlib.core.config import PRESET_NAMES, Preset, expert_record, get_preset
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
 from dtlib.core.workers import spawn_pool
 from dtlib.data.episode import (
@@ -337,21 +337,13 @@ def _present_files(folder: Path, task: str, seed: int) -> dict[int, Path]:
     return present
 
 
-EXPERT_ATTRS = {"expert_far_sigma_mm": 0.0, "expert_near_sigma_mm": 0.0, "expert_search": False,
-                "expert_touch": False}  # the expert's episode attributes, with their values where a file lacks them
-
-
-def _expert_attrs(sim: Any) -> dict[str, Any]:
-    return {k: type(v)(getattr(sim, k)) for k, v in EXPERT_ATTRS.items()}
-
-
 def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int,
                 dart_sigma_mm: float = 0.0, expert: dict[str, Any] | None = None) -> int:
     """Open an episode file (a bad one raises ValueError naming it), check its attributes (with `expert`, also the
-    expert's, `EXPERT_ATTRS`); return its steps."""
+    expert's, `dtlib.core.config.EXPERT_FIELDS`); return its steps."""
     with open_episode(path) as ep:
         if expert is not None:
-            got_expert = {k: type(v)(ep.attrs.get(k, v)) for k, v in EXPERT_ATTRS.items()}
+            got_expert = {k: type(v)(ep.attrs.get(k, v)) for k, v in expert_record().items()}
             if got_expert != expert:
                 raise ValueError(f"episode file {path} was made by the expert {got_expert}, expected {expert}: "
                                  "use another --out")
@@ -378,7 +370,7 @@ def _scan(out: Path, engine: str, task: str, preset: Preset, seed: int, rows: li
     logged = {r.attempt for r in mine if r.success}
     for attempt, path in sorted(present.items()):
         steps = _check_file(path, engine, task, preset.name, seed, attempt, preset.sim.dart_sigma_mm,
-                            _expert_attrs(preset.sim))  # a bad file is reported, never skipped
+                            expert_record(preset.sim))  # a bad file is reported, never skipped
         if attempt not in logged:  # killed between writing the file and logging it
             _append_attempt(csv_path, Attempt(engine, task, preset.name, seed, attempt,
                                               attempt_seed(seed, task, attempt), True, "", steps, 0.0,

@@ -231,7 +231,7 @@ class TDAPolicy(Policy):
         if target != "tactile" and config.variant in NO_TOUCH:
             raise ValueError(f"model_cfg.dream_target={target!r} is for the variants that dream: {config.variant!r} "
                              "has no touch and no Stage 2")
-        if getattr(self.model_cfg, "clock", False) and config.variant in BASELINES:
+        if self.model_cfg.clock and config.variant in BASELINES:
             raise ValueError(f"model_cfg.clock is read by the ACT-family models only: {config.variant!r} has no "
                              "proprio token to add it to")
         self.baseline_cfg = baseline_cfg or preset.baselines
@@ -448,7 +448,7 @@ class TDAPolicy(Policy):
         if not isinstance(obs["instruction"], str):
             raise ValueError(f"obs['instruction'] must be a string, got {type(obs['instruction']).__name__}")
         batch["instruction"] = [obs["instruction"]]
-        if getattr(self.model_cfg, "clock", False):  # a stored step's own index (offline), else the policy's clock
+        if self.model_cfg.clock:  # a stored step's own index (offline), else the policy's clock
             t = int(obs[CLOCK_KEY]) if CLOCK_KEY in obs else self.steps
             batch[CLOCK_KEY] = torch.tensor([t], dtype=torch.int64, device=device)
         return batch

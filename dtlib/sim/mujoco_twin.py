@@ -291,15 +291,17 @@ class MujocoBackend:
         others = set(range(e["model"].ngeom))
         return np.array([self._contact_normal_sum({g}, others - {g}) for g in e["pad_geoms"]])
 
-    def support_force(self) -> float:
+    def _support_contacts(self) -> list[tuple[float, np.ndarray]]:
+        """The contacts between the held object and the fixture (`contacts_between`)."""
         e, v = self._e, self.spec.variant
         held, fixture = e["bodies"][v.held.name]["geoms"], e["bodies"][v.fixture.name]["geoms"]
-        return self._contact_normal_sum(set(held), set(fixture))
+        return self.contacts_between(set(held), set(fixture))
+
+    def support_force(self) -> float:
+        return sum(f for f, _ in self._support_contacts())
 
     def support_centre(self) -> np.ndarray | None:
-        e, v = self._e, self.spec.variant
-        held, fixture = e["bodies"][v.held.name]["geoms"], e["bodies"][v.fixture.name]["geoms"]
-        return pressure_centre(self.contacts_between(set(held), set(fixture)))
+        return pressure_centre(self._support_contacts())
 
     def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
         mj, e = self._mj, self._e

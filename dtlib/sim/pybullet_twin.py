@@ -299,17 +299,18 @@ class PybulletBackend:
             out.append(sum(pt[9] for pt in pts if pt[2] != self.robot))
         return np.array(out, dtype=float)
 
-    def support_force(self) -> float:
+    def _support_contacts(self) -> list[tuple[float, tuple[float, float, float]]]:
+        """(normal force N, point on the fixture) of each contact between the held object and the fixture."""
         v = self.spec.variant
         pts = self._p.getContactPoints(bodyA=self.bodies[v.held.name], bodyB=self.bodies[v.fixture.name],
                                        physicsClientId=self._sim)
-        return float(sum(pt[9] for pt in pts))
+        return [(float(pt[9]), pt[6]) for pt in pts]
+
+    def support_force(self) -> float:
+        return float(sum(f for f, _ in self._support_contacts()))
 
     def support_centre(self) -> np.ndarray | None:
-        v = self.spec.variant
-        pts = self._p.getContactPoints(bodyA=self.bodies[v.held.name], bodyB=self.bodies[v.fixture.name],
-                                       physicsClientId=self._sim)
-        return pressure_centre([(float(pt[9]), pt[6]) for pt in pts])  # pt[6]: the point on the fixture
+        return pressure_centre(self._support_contacts())
 
     def step(self, q_target: np.ndarray, opening_target: float, step_index: int) -> None:
         p, c = self._p, self._sim

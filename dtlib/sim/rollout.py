@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.config import Preset, get_preset
+from dtlib.core.config import Preset, expert_record, get_preset
 from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
 from dtlib.sim.dart import DartNoise
@@ -101,9 +101,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         "instruction": spec.variant.instruction, "preset": preset.name, "variant": spec.variant.name,
         "control_hz": float(preset.sim.control_hz), "physics_dt": float(backend.physics_dt),
         "failure_reason": "", "steps": 0, "dart_sigma_mm": float(preset.sim.dart_sigma_mm),
-        "expert_far_sigma_mm": float(preset.sim.expert_far_sigma_mm),
-        "expert_near_sigma_mm": float(preset.sim.expert_near_sigma_mm), "expert_search": bool(preset.sim.expert_search),
-        "expert_touch": bool(preset.sim.expert_touch),
+        **expert_record(preset.sim),
     }
     t0 = time.perf_counter()
     try:
