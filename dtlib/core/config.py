@@ -54,6 +54,11 @@ def expert_record(sim: SimConfig | None = None) -> dict[str, float | bool]:
     return {k: type(getattr(default, k))(getattr(sim, k)) for k in EXPERT_FIELDS}
 
 
+def recorded_expert(attrs) -> dict[str, float | bool]:
+    """The `EXPERT_FIELDS` an episode's attributes record (a mapping; absent ones: SimConfig's defaults)."""
+    return {k: type(v)(attrs.get(k, v)) for k, v in expert_record().items()}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Encoders, ACT policy and Think–Dream–Act (§3, App. B)."""

@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from dtlib.core.config import PRESET_NAMES, Preset, expert_record, get_preset
+from dtlib.core.config import PRESET_NAMES, Preset, expert_record, get_preset, recorded_expert
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
 from dtlib.core.workers import spawn_pool
 from dtlib.data.episode import (
@@ -343,7 +343,7 @@ def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, atte
     expert's, `dtlib.core.config.EXPERT_FIELDS`); return its steps."""
     with open_episode(path) as ep:
         if expert is not None:
-            got_expert = {k: type(v)(ep.attrs.get(k, v)) for k, v in expert_record().items()}
+            got_expert = recorded_expert(ep.attrs)
             if got_expert != expert:
                 raise ValueError(f"episode file {path} was made by the expert {got_expert}, expected {expert}: "
                                  "use another --out")

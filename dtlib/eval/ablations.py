@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dtlib.core.config import PRESET_NAMES, ModelConfig, Preset, TrainConfig, get_preset
+from dtlib.core.config import PRESET_NAMES, ModelConfig, Preset, TrainConfig, get_preset, recorded_expert
 from dtlib.core.io import write_json_atomic, write_text_atomic
 from dtlib.eval.stats import wilson
 
@@ -271,11 +271,11 @@ STUDY_TOTALS = ("successes", "trials", "failures", "train_s", "eval_wall_s")  # 
 def expert_label(attrs: Mapping[str, Any]) -> str:
     """How an episode's expert inserted (its attributes, `dtlib.sim.rollout`): ``"exact"``, or the search
     (``"spiral"`` / ``"touch"``) and its estimate's far / near σ, e.g. ``"touch, 5 / 2 mm"``."""
-    if not bool(attrs.get("expert_search", False)):
-        far, near = float(attrs.get("expert_far_sigma_mm", 0.0)), float(attrs.get("expert_near_sigma_mm", 0.0))
+    e = recorded_expert(attrs)
+    far, near = e["expert_far_sigma_mm"], e["expert_near_sigma_mm"]
+    if not e["expert_search"]:
         return "exact" if not (far or near) else f"servo, {far:g} / {near:g} mm"
-    kind = "touch" if bool(attrs.get("expert_touch", False)) else "spiral"
-    return f"{kind}, {float(attrs['expert_far_sigma_mm']):g} / {float(attrs['expert_near_sigma_mm']):g} mm"
+    return f"{'touch' if e['expert_touch'] else 'spiral'}, {far:g} / {near:g} mm"
 
 
 def _data_expert(data: str | None) -> str | None:
