@@ -33,6 +33,7 @@ COMMANDS = {  # sub-command: the module whose add_cli registers it
     "ablations": "dtlib.eval.ablations",
     "success-vs-steps": "dtlib.eval.steps",
     "approach": "dtlib.eval.trace",
+    "contact-probe": "dtlib.eval.contact_probe",
     "readme": "dtlib.eval.readme",
 }
 COMMAND_MODULES = list(dict.fromkeys(COMMANDS.values()))  # each module once, in the help's order

@@ -52,3 +52,16 @@ def test_the_cli_names_bad_tasks_and_missing_checkpoints(tmp_path, capsys):
     assert "--task must name tasks of" in capsys.readouterr().err
     assert main(["approach", "--policy", str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2
     assert "policy checkpoint folder" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
+
+
+def test_resting_on_the_face_and_turning_in_the_grasp_are_counted():
+    # 2 steps above, 7 resting 1 mm above the face, 1 at the face's level, 2 inside the fit
+    heights = np.array([0.05, 0.03, 0.01, *[0.001] * 7, 0.0, -0.01, -0.02])
+    ep = _episode(0.7, (0.3, 0.1, 0.1), np.full((13, 2), 0.0015), heights)
+    tilt = np.array([0.0, 0.05, 0.01, 0.02, 0.1, 0.31, 0.2, 0.2, 0.2, 0.2, 0.2, -0.1, 0.0])
+    ep["privileged/in_hand_offset"] = np.stack([np.zeros(13), np.zeros(13), tilt], axis=1)
+    out = approach_offsets(ep)
+    assert out["face_steps"] == 8  # the seven resting steps and the one at the face's level
+    assert out["pivot"] == pytest.approx(0.30)  # from 0.01 at the first low step (0.01 m up) to 0.31
+    del ep["privileged/in_hand_offset"]
+    assert np.isnan(approach_offsets(ep)["pivot"])

@@ -13,8 +13,9 @@ its own queries, as in evaluation.
 
     python -m dtlib view --policy data/cpu/policies/full --task peg_in_hole --seed 100000
 
-`approach_offsets` reads such a trace (or a dataset episode) for docs/TRAINING.md §9–12: how far off the fit's
-axis the held object is when it first comes within a height above the fixture, and the closest it comes after.
+`approach_offsets` reads such a trace (or a dataset episode) for docs/TRAINING.md §9–12 and §32: how far off the
+fit's axis the held object is when it first comes within a height above the fixture, the closest it comes after,
+how long it rests at the fixture's face and how far the push turns it in the grasp.
 `approach_study` does it over evaluation seeds:
 
     python -m dtlib approach --policy RUN --trials 10 --out approach.csv   # the three insertion tasks
@@ -110,18 +111,33 @@ def held_in_fixture(object_pose: np.ndarray) -> np.ndarray:
     return np.stack([(inv(pose7_to_matrix(f)) @ pose7_to_matrix(h))[:3, 3] for h, f in poses])
 
 
+FACE_BAND = 0.002  # m: the held object's origin this close to the fixture's top (above or below) is "at the face"
+
+
 def approach_offsets(arrays: dict[str, np.ndarray], height: float = 0.025) -> dict[str, float]:
-    """The held object's lateral distance (m) from the fixture's axis at the first step its origin is at most
-    `height` (m) above the fixture's top (``at_height``) and the smallest from then on (``closest``), from an
-    episode's ``privileged/object_pose`` (T, 2, 7: held, fixture); NaN for both when it never gets that low."""
+    """How the held object meets the fit, from an episode's ``privileged/object_pose`` (T, 2, 7: held, fixture):
+
+    - ``at_height`` / ``closest``: its lateral distance (m) from the fixture's axis at the first step its origin is
+      at most `height` (m) above the fixture's top, and the smallest from then on (NaN when it never gets that low);
+    - ``face_steps``: the control steps its origin spends within `FACE_BAND` of the top. An insertion passes that
+      band in a few steps; an object resting on the face beside the fit stays in it;
+    - ``pivot``: with ``privileged/in_hand_offset`` (T, 3), the largest change (rad) of its tilt in the grasp
+      from the first low step on: how far the push turned it between the pads (NaN without the field or a low
+      step)."""
     if height <= 0:
         raise ValueError(f"height must be > 0 m, got {height}")
     rel = held_in_fixture(arrays["privileged/object_pose"])
     lateral = np.hypot(rel[:, 0], rel[:, 1])
     low = np.flatnonzero(rel[:, 2] <= height)
+    face_steps = float(np.count_nonzero(np.abs(rel[:, 2]) <= FACE_BAND))
     if not len(low):
-        return {"at_height": float("nan"), "closest": float("nan")}
-    return {"at_height": float(lateral[low[0]]), "closest": float(lateral[low[0]:].min())}
+        return {"at_height": float("nan"), "closest": float("nan"), "face_steps": face_steps, "pivot": float("nan")}
+    pivot = float("nan")
+    if "privileged/in_hand_offset" in arrays:
+        tilt = np.asarray(arrays["privileged/in_hand_offset"], np.float64)[:, 2]
+        pivot = float(np.abs(tilt[low[0]:] - tilt[low[0]]).max())
+    return {"at_height": float(lateral[low[0]]), "closest": float(lateral[low[0]:].min()), "face_steps": face_steps,
+            "pivot": pivot}
 
 
 def approach_study(policy: Policy, jobs: list[tuple[str, int]], preset: Preset | str = "cpu",
@@ -132,7 +148,8 @@ def approach_study(policy: Policy, jobs: list[tuple[str, int]], preset: Preset |
         arrays, attrs, _ = policy_episode(policy, task, seed, preset, engine)
         off = approach_offsets(arrays, height)
         rows.append({"task": task, "seed": int(seed), "success": attrs["success"], "failure": attrs["failure"],
-                     "at_height_mm": 1e3 * off["at_height"], "closest_mm": 1e3 * off["closest"]})
+                     "at_height_mm": 1e3 * off["at_height"], "closest_mm": 1e3 * off["closest"],
+                     "face_steps": off["face_steps"], "pivot_deg": np.degrees(off["pivot"])})
     return rows
 
 
@@ -161,7 +178,7 @@ def _cmd_approach(args: argparse.Namespace) -> int:
     jobs = [(t, s) for t in tasks for s in eval_seeds(args.seed, t, args.trials)]
     df = pd.DataFrame(approach_study(policy, jobs, args.preset, args.engine, args.height))
     df.to_csv(args.out, index=False)
-    print(df.groupby("task")[["at_height_mm", "closest_mm"]].describe().round(2).to_string())
+    print(df.groupby("task")[["at_height_mm", "closest_mm", "face_steps", "pivot_deg"]].describe().round(2).to_string())
     return 0
 
 
