@@ -48,6 +48,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
+from dtlib.tactile.elastic import elastic_shear, wrench_in_sensor
 
 egl.preload()  # before any GL context: see dtlib.core.egl
 
@@ -136,6 +137,8 @@ class MujocoBackend:
         self.control_hz = float(control_hz)
         self.substeps = max(1, int(round(1.0 / (self.control_hz * self.physics_dt))))
         self.render_enabled = render
+        self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`); off in
+        # every dataset so far (docs/TRAINING.md §32)
         self._cache: dict[tuple[str, str], dict] = {}
         self.spec: EpisodeSpec | None = None
         h, w = self.tactile_hw
@@ -334,6 +337,25 @@ class MujocoBackend:
         ind = np.minimum(np.maximum(np.float32(mjcf.TACTILE_CAM_BACK) - depth, 0.0), np.float32(kin.GEL_THICKNESS))
         return remove_spikes(ind * np.float32(1000.0))
 
+    def pad_loads(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per pad: the forces (n, 3) N, base frame, that the held object's contacts exert on it, and their points
+        (n, 3) m (`mj_contactForce` gives the force on geom2 from geom1 in the contact frame)."""
+        mj, e = self._mj, self._e
+        m, d = e["model"], e["data"]
+        held = set(e["bodies"][self.spec.variant.held.name]["geoms"])
+        out, f6 = [], np.zeros(6)
+        for g in e["pad_geoms"]:
+            forces, points = [], []
+            for i in range(d.ncon):
+                c = d.contact[i]
+                if (c.geom1 == g and c.geom2 in held) or (c.geom2 == g and c.geom1 in held):
+                    mj.mj_contactForce(m, d, i, f6)
+                    f = c.frame.reshape(3, 3).T @ f6[:3]
+                    forces.append(-f if c.geom1 == g else f)
+                    points.append(np.array(c.pos))
+            out.append((np.reshape(forces, (-1, 3)), np.reshape(points, (-1, 3))))
+        return out
+
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
         """Shear of both gels, (2, h, w, 2) float32, mm (see module docstring).
 
@@ -360,6 +382,11 @@ class MujocoBackend:
             for c in range(2):
                 field = A[c, 0] * gx + A[c, 1] * gy + b[c]
                 out[k, rows, cols, c] = np.where(inside, np.round(field, 3), 0.0)
+        if self.elastic_shear:
+            for k, (forces, points) in enumerate(self.pad_loads()):
+                if len(forces) and indentation[k].any():
+                    f_t, m_n = wrench_in_sensor(forces, points, sensors[k])
+                    out[k] += np.round(elastic_shear(indentation[k], self._grid, f_t, m_n), 3)
         self._init_shear = False
         return out
 

@@ -60,6 +60,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
+from dtlib.tactile.elastic import elastic_shear, wrench_in_sensor
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object (as the MuJoCo twin)
 TACTILE_CAM_DIST = 2.0  # m, distance of the tactile depth camera behind the gel surface (near-parallel rays)
@@ -129,6 +130,8 @@ class PybulletBackend:
         self.control_hz, self.physics_dt = float(control_hz), float(physics_dt)
         self.substeps = max(1, int(round(1.0 / (self.control_hz * self.physics_dt))))
         self.render_enabled = render
+        self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`; the MuJoCo
+        # twin's attribute of the same name)
         self.tactile_noise = real_sensor_noise()  # read by dtlib.sim.rollout.tactile_rgb (one per finger)
         self.spec: EpisodeSpec | None = None
         self._sim = pybullet.connect(pybullet.DIRECT)
@@ -299,6 +302,19 @@ class PybulletBackend:
             out.append(sum(pt[9] for pt in pts if pt[2] != self.robot))
         return np.array(out, dtype=float)
 
+    def pad_loads(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per pad: the forces (n, 3) N, base frame, that the held object's contacts exert on it, and their points
+        (n, 3) m (PyBullet's normal on B points towards A; the friction forces act on A along their directions)."""
+        p, c = self._p, self._sim
+        out = []
+        for link in self.pads:
+            pts = p.getContactPoints(bodyA=self.robot, bodyB=self.bodies[self.spec.variant.held.name],
+                                     linkIndexA=link, physicsClientId=c)
+            forces = [pt[9] * np.asarray(pt[7]) + pt[10] * np.asarray(pt[11]) + pt[12] * np.asarray(pt[13])
+                      for pt in pts]
+            out.append((np.reshape(forces, (-1, 3)), np.reshape([pt[5] for pt in pts], (-1, 3))))
+        return out
+
     def _support_contacts(self) -> list[tuple[float, tuple[float, float, float]]]:
         """(normal force N, point on the fixture) of each contact between the held object and the fixture."""
         v = self.spec.variant
@@ -389,6 +405,11 @@ class PybulletBackend:
             p0 = self._grid @ M.T
             disp = (self._grid[..., :2] - p0[..., :2]) * 1000.0
             out[k][contact] = disp[contact]
+        if self.elastic_shear:
+            for k, (forces, points) in enumerate(self.pad_loads()):
+                if len(forces) and indentation[k].any():
+                    f_t, m_n = wrench_in_sensor(forces, points, sensors[k])
+                    out[k] += np.round(elastic_shear(indentation[k], self._grid, f_t, m_n), 3)
         self._init_shear = False
         return out
 

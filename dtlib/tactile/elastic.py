@@ -1,0 +1,74 @@
+"""The gel's elastic shear under the load it carries: what a held object's contact forces do to the surface.
+
+The twins' shear field is kinematic (`dtlib.sim.mujoco_twin`): the gel surface moves with the object's material
+points since contact began, so it records slip and turning in the grasp, and nothing while the grasp holds. A
+real elastomer also deforms under a load it holds without slipping. Taxim's marker model (Si & Yuan, RA-L 2022,
+§III-C) superposes the gel's FEM response to the contact's shear load; GelSight's incipient-slip and torque
+sensing rest on the same effect. When the fixture's face blocks an inserted object beside the fit, the
+reaction pushes it up against the pads and twists it about their normal by an amount that depends on which side
+of the fit it rests (docs/TRAINING.md §32): the signal a touch-guided correction needs.
+
+This module gives that deformation in closed form, for a thin layer on a rigid backing (a Winkler layer: each
+point's tangential traction is carried by the gel column under it, displacement = traction × thickness /
+shear modulus). The tangential traction is spread in proportion to the local indentation (pressure ∝
+indentation for such a layer), so a tangential force ``F`` and a torque ``M`` about the gel's normal through
+the pressure centroid ``c`` give
+
+    τ(p) = δ(p) · ( F / Σδ dA  +  M · ẑ × (p − c) / Σδ |p − c|² dA ),      u(p) = τ(p) · h / G,
+
+which carries exactly ``F`` and ``M`` (the sums are over the contact, δ the indentation). ``h`` is the gel's
+thickness (`GEL_THICKNESS`), ``G`` its shear modulus (`GEL_SHEAR_MODULUS`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dtlib.core.kinematics import GEL_THICKNESS
+
+GEL_SHEAR_MODULUS = 1.0e5  # Pa: silicone gels of optical tactile sensors have E ≈ 0.1–0.6 MPa, G = E / 3
+
+
+def elastic_shear(indentation_mm: np.ndarray, grid_m: np.ndarray, force_n: np.ndarray, torque_nm: float,
+                  thickness_m: float = GEL_THICKNESS, modulus_pa: float = GEL_SHEAR_MODULUS) -> np.ndarray:
+    """Shear (h, w, 2), mm in sensor x and y, of a gel carrying the tangential force `force_n` (2,) N and the
+    torque `torque_nm` N·m about its normal through the sensor's origin (`wrench_in_sensor`; module docstring);
+    zero outside the contact (indentation > 0). `grid_m` (h, w, ≥ 2) holds each pixel's sensor-frame x and y in
+    metres."""
+    ind = np.asarray(indentation_mm, np.float64)
+    grid = np.asarray(grid_m, np.float64)
+    if ind.ndim != 2 or grid.shape[:2] != ind.shape or grid.shape[-1] < 2:
+        raise ValueError(f"indentation_mm must be (h, w) and grid_m (h, w, ≥2), got {ind.shape} and {grid.shape}")
+    force = np.asarray(force_n, np.float64)
+    if force.shape != (2,) or not np.isfinite(force).all() or not np.isfinite(torque_nm):
+        raise ValueError(f"force_n must be 2 finite numbers and torque_nm finite, got {force_n!r}, {torque_nm!r}")
+    if not (thickness_m > 0 and modulus_pa > 0):
+        raise ValueError(f"thickness_m and modulus_pa must be > 0, got {thickness_m}, {modulus_pa}")
+    out = np.zeros(ind.shape + (2,), np.float32)
+    total = ind.sum()
+    if total <= 0:
+        return out
+    xy = grid[..., :2]
+    area = abs((grid[0, 1, 0] - grid[0, 0, 0]) * (grid[1, 0, 1] - grid[0, 0, 1])) if min(ind.shape) > 1 else 1.0
+    centre = (ind[..., None] * xy).sum((0, 1)) / total
+    r = xy - centre
+    torque_nm = float(torque_nm) - (centre[0] * force[1] - centre[1] * force[0])  # about the pressure centroid
+    polar = (ind * (r**2).sum(-1)).sum() * area
+    traction = force / (total * area) * ind[..., None]
+    if polar > 0:
+        traction = traction + torque_nm / polar * ind[..., None] * np.stack([-r[..., 1], r[..., 0]], -1)
+    out[:] = traction * (thickness_m / modulus_pa) * 1000.0
+    return out
+
+
+def wrench_in_sensor(forces: np.ndarray, points: np.ndarray, T_sensor: np.ndarray) -> tuple[np.ndarray, float]:
+    """The tangential force (2,) N and the torque (N·m) about the normal through the sensor's origin that point
+    forces `forces` (n, 3) N, base frame, applied at `points` (n, 3) m, exert on a gel whose pose is `T_sensor`
+    (4, 4; z = its outward normal)."""
+    f = np.asarray(forces, np.float64).reshape(-1, 3)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    R, o = np.asarray(T_sensor)[:3, :3], np.asarray(T_sensor)[:3, 3]
+    f_s = f @ R  # rows: each force in the sensor frame
+    p_s = (p - o) @ R
+    torque = float((p_s[:, 0] * f_s[:, 1] - p_s[:, 1] * f_s[:, 0]).sum())
+    return f_s[:, :2].sum(0), torque
