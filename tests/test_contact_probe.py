@@ -79,3 +79,17 @@ def test_episodes_that_never_rest_on_the_face_are_refused_by_name():
         contact_frames([(ep, {"task": "peg_in_hole"})], clearance=0.0008)
     with pytest.raises(ValueError, match="stride"):
         contact_frames([], clearance=0.0008, stride=0)
+
+
+def test_shear_moments_sum_the_flow_and_its_twist():
+    from dtlib.eval.contact_probe import shear_moments
+
+    h, w, field = 6, 8, (6.0, 8.0)  # 1 mm pixels
+    y, x = np.mgrid[0:h, 0:w] + 0.5
+    x, y = x - w / 2, y - h / 2
+    u = np.zeros((1, 2, h, w, 2))
+    u[0, 0] = (0.1, -0.2)  # gel 0: a uniform translation
+    u[0, 1, ..., 0], u[0, 1, ..., 1] = -0.01 * y, 0.01 * x  # gel 1: a rigid twist of 0.01 rad
+    got = shear_moments(u, field).reshape(2, 3)
+    np.testing.assert_allclose(got[0], [0.1 * h * w, -0.2 * h * w, 0.0], atol=1e-9)
+    np.testing.assert_allclose(got[1], [0.0, 0.0, 0.01 * (x**2 + y**2).sum()], atol=1e-9)

@@ -59,23 +59,28 @@ def test_the_wrench_is_read_in_the_sensor_frame():
     assert m == pytest.approx(np.cross(r_s, f_s)[:, 2].sum(), abs=1e-12)
 
 
-def test_the_pads_carry_an_upward_push_on_the_held_object():
-    """The held object is pushed up by P while the arm holds still: the pads' loads sum to the push plus its
-    weight (the object is static), and the elastic shear then runs the same way on both gels, along the push."""
+def _pushed(engine: str, P: float):
+    """A `engine` backend whose held peg has been pushed up by `P` N for 40 control steps while the arm holds still."""
     from dtlib.core.config import get_preset
     from dtlib.sim.rollout import get_backend
     from dtlib.sim.tasks import Push, sample_episode
 
-    be = get_backend("mujoco", get_preset("smoke"))
+    be = get_backend(engine, get_preset("smoke"))
     spec = sample_episode("peg_in_hole", 0)
-    P = 2.0
     spec = dataclasses.replace(spec, pushes=(Push(spec.variant.held.name, 0, 1000, (0.0, 0.0, P)),))
     be.reset(spec)
     q = be.joint_pos()
-    be.elastic_shear = True
+    for t in range(40):
+        be.step(q, 0.0, t)
+    return be, spec
+
+
+def test_the_pads_carry_an_upward_push_on_the_held_object():
+    """The held object is pushed up by P while the arm holds still: the pads' loads sum to the push plus its
+    weight (the object is static), and the elastic shear then runs the same way on both gels, along the push."""
+    P = 2.0
+    be, spec = _pushed("mujoco", P)
     try:
-        for t in range(40):
-            be.step(q, 0.0, t)
         e = be.model_for(spec.variant)
         m, d = e["model"], e["data"]
         body = e["bodies"][spec.variant.held.name]["body"]
@@ -100,19 +105,9 @@ def test_the_pads_carry_an_upward_push_on_the_held_object():
 
 def test_the_pybullet_pads_carry_an_upward_push_on_the_held_object():
     """The same balance in the PyBullet twin, whose contact forces are solved inside each step (with the push)."""
-    from dtlib.core.config import get_preset
-    from dtlib.sim.rollout import get_backend
-    from dtlib.sim.tasks import Push, sample_episode
-
-    be = get_backend("pybullet", get_preset("smoke"))
-    spec = sample_episode("peg_in_hole", 0)
     P = 2.0
-    spec = dataclasses.replace(spec, pushes=(Push(spec.variant.held.name, 0, 1000, (0.0, 0.0, P)),))
-    be.reset(spec)
-    q = be.joint_pos()
+    be, spec = _pushed("pybullet", P)
     try:
-        for t in range(40):
-            be.step(q, 0.0, t)
         total = sum(f.sum(0) for f, _ in be.pad_loads())
         mass = be._p.getDynamicsInfo(be.bodies[spec.variant.held.name], -1, physicsClientId=be._sim)[0]
         np.testing.assert_allclose(total, [0.0, 0.0, P - 9.81 * mass], atol=0.1)

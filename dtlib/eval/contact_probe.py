@@ -12,6 +12,8 @@ notebook 02 (`dtlib.eval.touch_probe.grouped_cv`: held-out episodes, a shared pl
 
 - ``tactile``: the 22 imprint moments (`imprint_moments`) of the two indentation maps;
 - ``tactile_pixels`` / ``shear_pixels``: the indentation and shear maps, block-averaged;
+- ``shear_moments``: per gel, the shear summed over the contact (x, y) and its moment about the gel's centre: the
+  marker flow's translation and twist, 6 numbers (under `dtlib.tactile.elastic` they are the pads' wrench);
 - ``tactile_change`` / ``shear_change``: the moments and the shear maps minus their values at the first step the
   object came within `FREE_HEIGHT` of the top, still in free space: what contact changed in the imprint, without
   the grasp's own pattern (a policy with one remembered frame could compute it);
@@ -35,10 +37,11 @@ from pathlib import Path
 import numpy as np
 
 from dtlib.core.se3 import pose7_to_matrix
-from dtlib.eval.touch_probe import ProbeData, _pool, grouped_cv, imprint_moments
+from dtlib.eval.touch_probe import ProbeData, _pool, imprint_moments, source_predictions
 from dtlib.eval.trace import FACE_BAND, INSERTIONS, held_in_fixture
 
-SOURCES = ("tactile", "tactile_pixels", "shear_pixels", "tactile_change", "shear_change", "wrist_rgb", "tpv_rgb")
+SOURCES = ("tactile", "tactile_pixels", "shear_pixels", "shear_moments", "tactile_change", "shear_change", "wrist_rgb",
+           "tpv_rgb")
 FREE_HEIGHT = 0.01  # m: the reference frame of the *_change sources is the first step this close above the top
 KEYS = ("obs/tactile_depth", "obs/tactile_shear", "obs/wrist_rgb", "obs/tpv_rgb", "obs/ee_pose",
         "privileged/object_pose", "privileged/contact_force")
@@ -66,6 +69,18 @@ def fit_in_flange(arrays: Mapping[str, np.ndarray], idx: np.ndarray) -> np.ndarr
     return out
 
 
+def shear_moments(shear_mm: np.ndarray, field_mm: tuple[float, float] = (18.0, 24.0)) -> np.ndarray:
+    """(n, 6): per gel of shear maps (n, 2, h, w, 2) mm, the sum of the field (x, y; mm) and of its moment
+    ``x u_y − y u_x`` about the gel's centre (mm²), pixel x along the columns (module docstring)."""
+    u = np.asarray(shear_mm, np.float64)
+    h, w = u.shape[-3:-1]
+    y = (np.arange(h) + 0.5 - h / 2) * field_mm[0] / h
+    x = (np.arange(w) + 0.5 - w / 2) * field_mm[1] / w
+    total = u.sum((-3, -2))  # (n, 2, 2)
+    twist = (x[None, :] * u[..., 1] - y[:, None] * u[..., 0]).sum((-2, -1))  # (n, 2)
+    return np.concatenate([total, twist[..., None]], -1).reshape(len(u), -1)
+
+
 def contact_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]], clearance: float,
                    stride: int = 2, pool: int = 4, field_mm: tuple[float, float] = (18.0, 24.0)) -> ProbeData:
     """The probe's frames from ``(arrays, attrs)`` pairs of one task: every `stride`-th blocked step
@@ -82,12 +97,14 @@ def contact_frames(episodes: Iterable[tuple[Mapping[str, np.ndarray], Mapping]],
         free = np.flatnonzero(held_in_fixture(arrays["privileged/object_pose"])[:, 2] <= FREE_HEIGHT)
         ref = int(free[0]) if len(free) and free[0] < idx[0] else int(idx[0])  # the free-space reference step
         depth = np.asarray(arrays["obs/tactile_depth"][np.r_[ref, idx]], np.float32)
-        shear = np.moveaxis(np.asarray(arrays["obs/tactile_shear"][np.r_[ref, idx]], np.float32), -1, -3)
+        raw = np.asarray(arrays["obs/tactile_shear"][np.r_[ref, idx]], np.float32)  # (n + 1, 2, h, w, 2)
+        shear = np.moveaxis(raw, -1, -3)
         moments = imprint_moments(depth, field_mm).reshape(len(idx) + 1, -1)
         shear = _pool(shear, pool).reshape(len(idx) + 1, -1)  # (n + 1, 2 gels · 2 axes · pooled pixels)
         feats["tactile"].append(moments[1:])
         feats["tactile_pixels"].append(_pool(depth[1:], pool).reshape(len(idx), -1))
         feats["shear_pixels"].append(shear[1:])
+        feats["shear_moments"].append(shear_moments(raw[1:], field_mm))
         feats["tactile_change"].append(moments[1:] - moments[0])
         feats["shear_change"].append(shear[1:] - shear[0])
         for s in ("wrist_rgb", "tpv_rgb"):
@@ -113,11 +130,7 @@ def direction_hit(pred: np.ndarray, true: np.ndarray, deg: float = DIRECTION_HIT
 def contact_probe(data: ProbeData, folds: int = 5, seed: int = 0, sources: Sequence[str] = SOURCES) -> list[dict]:
     """Rows (task, source, rmse_mm, rmse_mean_baseline_mm, direction_hit, direction_hit_mean, frames, episodes)."""
     rows = []
-    for source in sources:
-        if source not in data.features:
-            raise ValueError(f"source must be one of {tuple(data.features)}, got {source!r}")
-        pred, base = grouped_cv(data.features[source], data.targets, data.groups, folds, seed,
-                                variants=data.variants)
+    for source, pred, base in source_predictions(data, sources, folds, seed):
         rows.append({"task": data.task, "source": source,
                      "rmse_mm": float(np.sqrt(((pred - data.targets) ** 2).sum(1).mean())),
                      "rmse_mean_baseline_mm": float(np.sqrt(((base - data.targets) ** 2).sum(1).mean())),

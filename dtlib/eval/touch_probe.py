@@ -160,14 +160,19 @@ def grouped_cv(X: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5,
     return pred, base
 
 
-def touch_probe(data: ProbeData, folds: int = 5, seed: int = 0, sources: Sequence[str] = SOURCES) -> list[dict]:
-    """Rows (task, source, target, rmse, rmse_mean_baseline, frames, episodes) of the probe."""
-    rows = []
+def source_predictions(data: ProbeData, sources: Sequence[str], folds: int = 5, seed: int = 0):
+    """Yield ``(source, pred, mean_pred)`` of `grouped_cv` (per-variant maps) for each of `sources` (validated)."""
     for source in sources:
         if source not in data.features:
             raise ValueError(f"source must be one of {tuple(data.features)}, got {source!r}")
-        pred, base = grouped_cv(data.features[source], data.targets, data.groups, folds, seed,
-                                variants=data.variants)
+        yield (source, *grouped_cv(data.features[source], data.targets, data.groups, folds, seed,
+                                   variants=data.variants))
+
+
+def touch_probe(data: ProbeData, folds: int = 5, seed: int = 0, sources: Sequence[str] = SOURCES) -> list[dict]:
+    """Rows (task, source, target, rmse, rmse_mean_baseline, frames, episodes) of the probe."""
+    rows = []
+    for source, pred, base in source_predictions(data, sources, folds, seed):
         for j, target in enumerate(TARGETS):
             rows.append({
                 "task": data.task, "source": source, "target": target,
