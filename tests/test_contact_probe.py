@@ -93,3 +93,16 @@ def test_shear_moments_sum_the_flow_and_its_twist():
     got = shear_moments(u, field).reshape(2, 3)
     np.testing.assert_allclose(got[0], [0.1 * h * w, -0.2 * h * w, 0.0], atol=1e-9)
     np.testing.assert_allclose(got[1], [0.0, 0.0, 0.01 * (x**2 + y**2).sum()], atol=1e-9)
+
+
+def test_the_cli_names_a_folder_without_episodes_and_bad_tasks(tmp_path, capsys):
+    from dtlib.cli import main
+
+    out = tmp_path / "probe.csv"
+    assert main(["contact-probe", "--data", str(tmp_path), "--task", "peg_in_hole", "--out", str(out)]) == 2
+    assert "peg_in_hole does not exist" in capsys.readouterr().err and not out.exists()
+    (tmp_path / "peg_in_hole").mkdir()
+    assert main(["contact-probe", "--data", str(tmp_path), "--task", "peg_in_hole", "--out", str(out)]) == 2
+    assert "needs at least 2 episodes" in capsys.readouterr().err and not out.exists()
+    assert main(["contact-probe", "--data", str(tmp_path), "--task", "tool_stabilization", "--out", str(out)]) == 2
+    assert "task must be one of" in capsys.readouterr().err
