@@ -48,7 +48,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
-from dtlib.tactile.elastic import elastic_shear, wrench_in_sensor
+from dtlib.tactile.elastic import gel_elastic_shear
 
 egl.preload()  # before any GL context: see dtlib.core.egl
 
@@ -272,18 +272,22 @@ class MujocoBackend:
         bid = e["bodies"][name]["body"]
         return transform(d.xmat[bid].reshape(3, 3), d.xpos[bid])
 
-    def contacts_between(self, geoms_a: set[int], geoms_b: set[int]) -> list[tuple[float, np.ndarray]]:
-        """(normal force N, position in the base frame m) of each contact between a geom of `geoms_a` and one of
-        `geoms_b`."""
+    def _contacts(self, geoms_a: set[int], geoms_b: set[int]):
+        """Yield ``(contact, a_is_geom1, f6)`` of each contact between a geom of `geoms_a` and one of `geoms_b`:
+        f6 is `mj_contactForce`'s force and torque in the contact frame, the force on geom2 from geom1."""
         mj, e = self._mj, self._e
         m, d = e["model"], e["data"]
-        out, f6 = [], np.zeros(6)
         for i in range(d.ncon):
             c = d.contact[i]
             if (c.geom1 in geoms_a and c.geom2 in geoms_b) or (c.geom2 in geoms_a and c.geom1 in geoms_b):
+                f6 = np.zeros(6)
                 mj.mj_contactForce(m, d, i, f6)
-                out.append((abs(float(f6[0])), np.array(c.pos)))
-        return out
+                yield c, c.geom1 in geoms_a, f6
+
+    def contacts_between(self, geoms_a: set[int], geoms_b: set[int]) -> list[tuple[float, np.ndarray]]:
+        """(normal force N, position in the base frame m) of each contact between a geom of `geoms_a` and one of
+        `geoms_b`."""
+        return [(abs(float(f6[0])), np.array(c.pos)) for c, _, f6 in self._contacts(geoms_a, geoms_b)]
 
     def _contact_normal_sum(self, geoms_a: set[int], geoms_b: set[int]) -> float:
         return sum(f for f, _ in self.contacts_between(geoms_a, geoms_b))
@@ -339,21 +343,13 @@ class MujocoBackend:
 
     def pad_loads(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per pad: the forces (n, 3) N, base frame, that the held object's contacts exert on it, and their points
-        (n, 3) m (`mj_contactForce` gives the force on geom2 from geom1 in the contact frame)."""
-        mj, e = self._mj, self._e
-        m, d = e["model"], e["data"]
-        held = set(e["bodies"][self.spec.variant.held.name]["geoms"])
-        out, f6 = [], np.zeros(6)
-        for g in e["pad_geoms"]:
-            forces, points = [], []
-            for i in range(d.ncon):
-                c = d.contact[i]
-                if (c.geom1 == g and c.geom2 in held) or (c.geom2 == g and c.geom1 in held):
-                    mj.mj_contactForce(m, d, i, f6)
-                    f = c.frame.reshape(3, 3).T @ f6[:3]
-                    forces.append(-f if c.geom1 == g else f)
-                    points.append(np.array(c.pos))
-            out.append((np.reshape(forces, (-1, 3)), np.reshape(points, (-1, 3))))
+        (n, 3) m (`_contacts`)."""
+        held = set(self._e["bodies"][self.spec.variant.held.name]["geoms"])
+        out = []
+        for g in self._e["pad_geoms"]:
+            found = [((-1.0 if pad_first else 1.0) * (c.frame.reshape(3, 3).T @ f6[:3]), np.array(c.pos))
+                     for c, pad_first, f6 in self._contacts({g}, held)]
+            out.append((np.reshape([f for f, _ in found], (-1, 3)), np.reshape([p for _, p in found], (-1, 3))))
         return out
 
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
@@ -383,10 +379,7 @@ class MujocoBackend:
                 field = A[c, 0] * gx + A[c, 1] * gy + b[c]
                 out[k, rows, cols, c] = np.where(inside, np.round(field, 3), 0.0)
         if self.elastic_shear:
-            for k, (forces, points) in enumerate(self.pad_loads()):
-                if len(forces) and indentation[k].any():
-                    f_t, m_n = wrench_in_sensor(forces, points, sensors[k])
-                    out[k] += np.round(elastic_shear(indentation[k], self._grid, f_t, m_n), 3)
+            out += gel_elastic_shear(indentation, self.pad_loads(), sensors, self._grid)
         self._init_shear = False
         return out
 

@@ -60,7 +60,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
-from dtlib.tactile.elastic import elastic_shear, wrench_in_sensor
+from dtlib.tactile.elastic import gel_elastic_shear
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object (as the MuJoCo twin)
 TACTILE_CAM_DIST = 2.0  # m, distance of the tactile depth camera behind the gel surface (near-parallel rays)
@@ -406,10 +406,7 @@ class PybulletBackend:
             disp = (self._grid[..., :2] - p0[..., :2]) * 1000.0
             out[k][contact] = disp[contact]
         if self.elastic_shear:
-            for k, (forces, points) in enumerate(self.pad_loads()):
-                if len(forces) and indentation[k].any():
-                    f_t, m_n = wrench_in_sensor(forces, points, sensors[k])
-                    out[k] += np.round(elastic_shear(indentation[k], self._grid, f_t, m_n), 3)
+            out += gel_elastic_shear(indentation, self.pad_loads(), sensors, self._grid)
         self._init_shear = False
         return out
 

@@ -72,3 +72,16 @@ def wrench_in_sensor(forces: np.ndarray, points: np.ndarray, T_sensor: np.ndarra
     p_s = (p - o) @ R
     torque = float((p_s[:, 0] * f_s[:, 1] - p_s[:, 1] * f_s[:, 0]).sum())
     return f_s[:, :2].sum(0), torque
+
+
+def gel_elastic_shear(indentation_mm: np.ndarray, loads, sensors: np.ndarray, grid_m: np.ndarray) -> np.ndarray:
+    """The elastic shear (K, h, w, 2) mm, rounded to 1 µm like the twins' kinematic field, of K gels with
+    indentation maps (K, h, w), the `loads` each carries (K pairs of forces (n, 3) N and their points (n, 3) m,
+    base frame: a twin's `pad_loads`) and their poses `sensors` (K, 4, 4); zero on a gel without contact."""
+    ind = np.asarray(indentation_mm)
+    out = np.zeros(ind.shape + (2,), np.float32)
+    for k, (forces, points) in enumerate(loads):
+        if len(forces) and ind[k].any():
+            f_t, m_n = wrench_in_sensor(forces, points, sensors[k])
+            out[k] = np.round(elastic_shear(ind[k], grid_m, f_t, m_n), 3)
+    return out
