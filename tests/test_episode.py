@@ -67,7 +67,10 @@ def test_images_are_chunked_per_frame_and_compressed(tmp_path):
             assert f[key].fletcher32
             if spec.image:
                 assert f[key].chunks == (1, *f[key].shape[1:])
-                assert f[key].compression == E.COMPRESSION
+                plist = f[key].id.get_create_plist()
+                filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+                assert E.ZSTD_FILTER in filters, (key, filters)
+                assert (h5py.h5z.FILTER_SHUFFLE in filters) == (f[key].dtype.kind == "f"), (key, filters)
 
 
 @pytest.mark.parametrize("key", list(E.SCHEMA))

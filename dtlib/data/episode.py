@@ -15,8 +15,11 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
   then writes ``.<name>.tmp<pid>`` in the same folder and renames it with `os.replace`
   (`dtlib.core.io.atomic_path`), so a crash leaves no file that looks like an episode (loaders only
   take ``*.h5`` not starting with ``.``).
-  Images are chunked one frame per chunk (random access by the data loader) and gzip-1 compressed;
-  float fields use the shuffle filter + gzip-1. The two tactile float maps (indentation, shear) are
+  Images are chunked one frame per chunk (random access by the data loader) and Zstandard-1 compressed
+  (`hdf5plugin`'s filter 32015; a plain h5py reader needs ``import hdf5plugin`` first); float fields use the
+  shuffle filter before it. Zstandard-1 replaced gzip-1 in the sixteenth session: on the cpu preset's
+  episodes it writes the image fields in 0.94 instead of 1.53 ms a step and makes the files 10 % smaller
+  (5.05 vs 5.64 MB an episode; `bench/episode_io.py`); files written with gzip still read. The two tactile float maps (indentation, shear) are
   stored as float16 (relative error ≤ 2⁻¹¹, i.e. < 1 µm at the gel's 4 mm) and read back as float32:
   in float32 the shear field alone was 70 kB a step compressed and 4 ms a step to write at the cpu
   preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). The tactile
@@ -50,8 +53,8 @@ ENGINES = ("mujoco", "pybullet")
 TASK_NAMES = ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization")
 SIDES = ("left", "right")
 SYMBOLS = ("T", "H", "W", "h", "w", "K")
-COMPRESSION = "gzip"  # gzip-1: 15 % smaller than lzf on rendered episodes; float16 maps keep it cheap
-COMPRESSION_LEVEL = 1
+ZSTD_FILTER = 32015  # HDF5's registered id of the Zstandard filter (hdf5plugin.Zstd)
+COMPRESSION_LEVEL = 1  # Zstandard level: 1 is the fastest; 10 % smaller than gzip-1, 1.6× faster to write
 DELTA_ENCODING = "delta_frame0_mod256"  # dataset attribute `encoding` of delta-coded fields
 
 
@@ -238,6 +241,23 @@ def _check_attr(name: str, value: Any, where: str = "") -> Any:
     return value
 
 
+def h5py_with_filters():
+    """h5py, with hdf5plugin's filters (Zstandard) registered: every reader and writer of episodes imports it
+    through here."""
+    import h5py
+    import hdf5plugin  # noqa: F401 - registers the filters with HDF5 on import
+
+    return h5py
+
+
+def compression_kwargs(shuffle: bool) -> dict[str, Any]:
+    """`h5py.Group.create_dataset` keywords of an image field: Zstandard level `COMPRESSION_LEVEL`, after the
+    byte shuffle filter when `shuffle` (float fields)."""
+    import hdf5plugin
+
+    return {**hdf5plugin.Zstd(clevel=COMPRESSION_LEVEL), "shuffle": bool(shuffle)}
+
+
 def validate_episode(arrays: Mapping[str, Any], attrs: Mapping[str, Any]) -> tuple[dict, dict, dict]:
     """Validate a whole episode; return (arrays as numpy, attrs as python scalars, dims)."""
     if not isinstance(arrays, Mapping):
@@ -296,7 +316,7 @@ def write_episode(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], att
 
 def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[str, Any]) -> Path:
     """Atomically write what `validate_episode` returned (no second validation pass)."""
-    import h5py
+    h5py = h5py_with_filters()
 
     with atomic_path(path) as tmp, h5py.File(tmp, "w", libver="earliest", track_order=False) as f:
         for key in sorted(clean_attrs):
@@ -307,8 +327,7 @@ def write_validated(path: Path, data: dict[str, np.ndarray], clean_attrs: dict[s
             kwargs: dict[str, Any] = {"track_times": False, "fletcher32": True,
                                       "chunks": _chunks(key, value.shape)}
             if spec.image:
-                kwargs.update(compression=COMPRESSION, compression_opts=COMPRESSION_LEVEL,
-                              shuffle=value.dtype.kind == "f")
+                kwargs.update(compression_kwargs(value.dtype.kind == "f"))
             if spec.storage is not None:
                 value = to_storage(value, spec.storage)
             if spec.delta:
@@ -358,7 +377,7 @@ def decode_delta(stored: np.ndarray, frame0: np.ndarray, index: Any, steps: int)
 
 
 def _open_h5(path: Path):
-    import h5py
+    h5py = h5py_with_filters()
 
     if not path.is_file():
         raise ValueError(f"episode file {path} does not exist")

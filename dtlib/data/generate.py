@@ -195,8 +195,14 @@ def run_attempt(engine: str, task: str, preset: Preset, base_seed: int, attempt:
 
 
 def _worker_init() -> None:
+    """The workers already share the cores out: each renders (Mesa's llvmpipe) and filters (OpenCV) in its own
+    thread. Thread pools inside each worker cost 15 % more CPU a step for nothing (`bench/generate.py`)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 class _Lock:

@@ -43,7 +43,9 @@ def _engine_folder(folder: str | os.PathLike, engine: str) -> Path:
 
 def read_attrs(path: Path) -> dict[str, Any]:
     """The HDF5 attributes of one episode file, without validating its arrays."""
-    import h5py
+    from dtlib.data.episode import h5py_with_filters
+
+    h5py = h5py_with_filters()
 
     try:
         with h5py.File(path, "r") as f:
