@@ -28,14 +28,14 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from dtlib.core.config import get_preset  # noqa: E402
-from dtlib.data.generate import _worker_init  # noqa: E402
 from dtlib.core.throughput import Report  # noqa: E402
+from dtlib.data.generate import worker_init  # noqa: E402
 from dtlib.sim import rollout  # noqa: E402
 from dtlib.sim.tasks import TASKS  # noqa: E402
 
 
 def measure(engine: str, episodes: int, attempts: int) -> dict[str, float]:
-    _worker_init()  # what a generation worker runs first: one render and one OpenCV thread
+    worker_init()  # what a generation worker runs first: one render and one OpenCV thread
     preset = get_preset("cpu")
     if engine not in rollout.ENGINES:
         print(f"{engine}: not available (dtlib.sim.rollout offers {rollout.ENGINES})")

@@ -37,6 +37,19 @@ def _start(initializer: Callable[..., Any] | None, initargs: Sequence[Any]) -> N
         initializer(*initargs)
 
 
+def render_in_this_thread() -> None:
+    """Configure a worker process of a pool that already shares the cores out: headless EGL rendering in the
+    calling thread (Mesa's llvmpipe, ``LP_NUM_THREADS=0``) and one OpenCV thread. Per-worker thread pools on
+    small frames cost CPU for nothing: 15–38 % more a generation step (`bench/generate.py`). Call it before the
+    first GL context or OpenCV call."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def spawn_pool(workers: int, initializer: Callable[..., Any] | None = None,
                initargs: Sequence[Any] = ()) -> ProcessPoolExecutor:
     """`workers` spawned processes, each running `initializer(*initargs)` once, that exit when this process dies."""

@@ -19,7 +19,8 @@ each symbol must take one value across the whole file. Sides are ordered ``("lef
   (`hdf5plugin`'s filter 32015; a plain h5py reader needs ``import hdf5plugin`` first); float fields use the
   shuffle filter before it. Zstandard-1 replaced gzip-1 in the sixteenth session: on the cpu preset's
   episodes it writes the image fields in 0.94 instead of 1.53 ms a step and makes the files 10 % smaller
-  (5.05 vs 5.64 MB an episode; `bench/episode_io.py`); files written with gzip still read. The two tactile float maps (indentation, shear) are
+  (5.05 vs 5.64 MB an episode; `bench/episode_io.py`); files written with gzip still read.
+  The two tactile float maps (indentation, shear) are
   stored as float16 (relative error ≤ 2⁻¹¹, i.e. < 1 µm at the gel's 4 mm) and read back as float32:
   in float32 the shear field alone was 70 kB a step compressed and 4 ms a step to write at the cpu
   preset, in float16 15 kB and 1.2 ms (measured on the first cpu-preset episodes). The tactile

@@ -55,7 +55,7 @@ from typing import Any
 
 from dtlib.core.config import PRESET_NAMES, Preset, expert_record, get_preset, recorded_expert
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
-from dtlib.core.workers import spawn_pool
+from dtlib.core.workers import render_in_this_thread, spawn_pool
 from dtlib.data.episode import (
     ENGINES,
     TASK_NAMES,
@@ -194,15 +194,9 @@ def run_attempt(engine: str, task: str, preset: Preset, base_seed: int, attempt:
                    time.perf_counter() - t0, rel)
 
 
-def _worker_init() -> None:
-    """The workers already share the cores out: each renders (Mesa's llvmpipe) and filters (OpenCV) in its own
-    thread. Thread pools inside each worker cost 15 % more CPU a step for nothing (`bench/generate.py`)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    os.environ.setdefault("LP_NUM_THREADS", "0")
-    import cv2
-
-    cv2.setNumThreads(1)
+def worker_init() -> None:
+    """A generation worker: renders and filters in its own thread (`dtlib.core.workers.render_in_this_thread`)."""
+    render_in_this_thread()
 
 
 class _Lock:
@@ -498,7 +492,7 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
     bar = tqdm(total=needed, desc=f"generate {engine}/{preset.name}", unit="ep", disable=not progress)
     pool = None
     if workers > 1 and needed:
-        pool = spawn_pool(workers, _worker_init)
+        pool = spawn_pool(workers, worker_init)
     pending: dict[Future, tuple[str, int]] = {}
     reasons: dict[str, dict[str, int]] = {t: {} for t in tasks}
 

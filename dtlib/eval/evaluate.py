@@ -70,7 +70,7 @@ import pandas as pd
 
 from dtlib.core.config import PRESET_NAMES, Preset, get_preset
 from dtlib.core.io import write_text_atomic
-from dtlib.core.workers import spawn_pool
+from dtlib.core.workers import render_in_this_thread, spawn_pool
 from dtlib.data.generate import attempt_seed, read_attempts
 from dtlib.eval.closed_loop import FAILURES, run_trial, run_trials
 from dtlib.eval.stats import binomial_floor, wilson
@@ -284,8 +284,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(spec: PolicySpec, threads: int) -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    render_in_this_thread()
     import torch
 
     torch.set_num_threads(max(1, int(threads)))
