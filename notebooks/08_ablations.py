@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -41,7 +43,7 @@ import pandas as pd
 import torch
 from IPython.display import display
 
-from dtlib.core.paths import data_dir, figures_dir
+from dtlib.core.paths import ROOT, data_dir, figures_dir
 from dtlib.data.hybrid import ensure_hybrid
 from dtlib.eval import ablations as A
 from dtlib.figures import ablations as F
@@ -93,6 +95,28 @@ if "data" in tables:
     F.plot_data_curve(curve).savefig(FIG / "08_data.png", dpi=120)
     plt.show()
     display(curve[curve.task == "average"])
+
+# %% [markdown]
+# ### The data line that was run on this machine
+#
+# The whole grid at `PRESET = "cpu"` is 24 cells on the cpu preset's own data, hours of training on 2 cores, and has
+# not been run. What was run (`scripts/experiments/data_size.py`, docs/TRAINING.md §34) is the data line of
+# `act_tactile` and `full` with the study's best recipe on the DART demonstrations (`data/cpu_dart`: the fine
+# in-domain trunk, the first chunk step weighted 20×, bf16), 20 / 40 / 60 / 80 / 100 % of each task's
+# demonstrations, each cell trained once (seed 0) and evaluated on MuJoCo seeds 0–29 of all four tasks. The
+# committed CSVs below are that run's; the paired table tests each fraction against its variant on all the data,
+# and `full` against `act_tactile` at the same fraction (exact McNemar on the same seeds). Retraining alone moves a
+# row by up to 9 of 200 successes (TRAINING §32), so a single-seed line resolves only large effects.
+
+# %%
+measured = ROOT / "figures" / "08_data_dart.csv"
+if measured.is_file():
+    dart = pd.read_csv(measured)
+    F.plot_data_curve(dart, "success vs demonstrations (cpu, DART data, MuJoCo)")
+    plt.show()
+    display(dart[dart.task == "average"][["cell", "variant", "data_percent", "episodes", "successes", "trials",
+                                          "rate", "lo", "hi", "train_s"]])
+    display(pd.read_csv(measured.with_name("08_data_dart_paired.csv")))
 
 # %% [markdown]
 # ## World-model target
