@@ -504,3 +504,56 @@ def test_the_token_cache_keeps_a_hybrid_manifests_namesakes_apart(tmp_path, smok
     frames[twin] = frames[paths[0]]
     with pytest.raises(ValueError, match="would share the token cache's name"):
         build_token_cache([paths[0], twin], model.policy, root=tmp_path / "cache", progress=False)
+
+
+def test_a_subsets_token_cache_links_its_supersets_tokens_and_never_a_changed_files(tmp_path, smoke, monkeypatch):
+    """A build takes each episode's tokens from a complete cache of the same encoders that holds it unchanged (hard
+    links, nothing encoded), and encodes the episodes whose file changed since that cache was built."""
+    import os
+
+    import dtlib.data.episode
+    import dtlib.models.token_cache as TC
+
+    preset, model = smoke
+    H, W = preset.sim.image_hw
+    h, w = preset.sim.tactile_hw
+    rng = np.random.default_rng(2)
+    paths = [tmp_path / "mujoco" / "peg_in_hole" / f"peg_in_hole_s0_{i:05d}.h5" for i in range(3)]
+    frames = {}
+    for path in paths:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"x")
+        frames[path] = {"obs/tpv_rgb": rng.integers(0, 255, (3, H, W, 3), dtype=np.uint8),
+                        "obs/wrist_rgb": rng.integers(0, 255, (3, H, W, 3), dtype=np.uint8),
+                        "obs/tactile_rgb": rng.integers(0, 255, (3, 2, h, w, 3), dtype=np.uint8)}
+
+    class FakeEpisode:
+        def __init__(self, path):
+            self.data, self.steps = frames[Path(path)], 3
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def read(self, key, index=slice(None), check=True):
+            return self.data[key][index]
+
+    monkeypatch.setattr(dtlib.data.episode, "open_episode", FakeEpisode)
+    root = tmp_path / "cache"
+    full = build_token_cache(paths, model.policy, root=root, progress=False)
+    encoded = []
+    real = TC.episode_tokens
+    monkeypatch.setattr(TC, "episode_tokens", lambda policy, f, bs=32: encoded.append(Path(f)) or real(policy, f, bs))
+    subset = build_token_cache(paths[:2], model.policy, root=root, progress=False)
+    assert subset != full and encoded == []
+    for path in paths[:2]:
+        for stream in TC.streams_of(model.policy):
+            a, b = (folder / f"{TC._stem(path)}.{stream}.npy" for folder in (full, subset))
+            assert os.path.samefile(a, b)  # a hard link: no second copy on disk
+            np.testing.assert_array_equal(TokenCache(subset).episode(path, stream), TokenCache(full).episode(path,
+                                                                                                            stream))
+    paths[2].write_bytes(b"changed")  # the superset's key no longer matches its files: nothing is taken from it
+    build_token_cache([paths[1], paths[2]], model.policy, root=root, progress=False)
+    assert encoded == [paths[2]]  # paths[1] from the subset's cache, which still matches; paths[2] encoded anew

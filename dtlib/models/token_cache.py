@@ -17,6 +17,10 @@ into ``data/cache/tokens/<key>/``, each file written atomically (temporary file 
 ``manifest.json`` last. The key is a SHA-256 over the encoders' fingerprint (every frozen weight,
 the input sizes) and the episode files (name, size, modification time), so another dataset or
 another encoder checkpoint gets another folder, and an interrupted build resumes where it stopped.
+An episode's tokens depend only on that episode and the encoders, so a build first takes them from any complete
+sibling cache of the same encoders that holds the episode unchanged (`reusable_caches`: its own key, recomputed
+from its manifest, still matches, i.e. none of its files changed name, size or modification time) as hard links:
+the nested subsets of a data ablation (issue 17) encode nothing again.
 `TokenCache.attach(batch, files)` adds the ``tokens/…`` keys to a batch of `dtlib.data.dataset.EpisodeDataset`
 (using its ``episode`` and ``t`` entries; the future frame is ``min(t+N, T−1)`` like the dataset's).
 """
@@ -94,6 +98,41 @@ def _stem(path: str | os.PathLike) -> str:
     return f"{p.parent.parent.name}__{p.parent.name}__{p.stem}"
 
 
+def reusable_caches(policy, root: Path, exclude: Path | None = None) -> dict[str, Path]:
+    """Episode path (resolved) → the complete cache folder under `root` holding its tokens for
+    `policy`'s encoders and streams, over the caches whose key still matches their files (module docstring)."""
+    fingerprint, streams = encoder_fingerprint(policy), set(streams_of(policy))
+    found: dict[str, Path] = {}
+    for folder in sorted(Path(root).iterdir()) if Path(root).is_dir() else ():
+        manifest = folder / "manifest.json"
+        if folder == exclude or not manifest.is_file():
+            continue
+        try:
+            m = json.loads(manifest.read_text())
+            if m.get("encoders") != fingerprint or not streams <= set(m.get("streams", ())):
+                continue
+            key = hashlib.sha256((CACHE_LAYOUT + fingerprint + dataset_fingerprint(m["files"])).encode()).hexdigest()
+        except (OSError, ValueError, KeyError, TypeError):  # a file of it is gone, or a foreign manifest
+            continue
+        if key[:24] == folder.name:
+            for f in m["files"]:
+                found.setdefault(str(Path(f).resolve()), folder)
+    return found
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """`dst` as a hard link to `src` (cache files are written once, never changed), a copy across file systems."""
+    import shutil
+
+    tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 @torch.no_grad()
 def episode_tokens(policy, path: str | os.PathLike, batch_size: int = 32) -> dict[str, np.ndarray]:
     """Frozen features of every frame of one episode file: {stream: float16 array}."""
@@ -134,12 +173,19 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
     if (folder / "manifest.json").is_file():
         return folder
     folder.mkdir(parents=True, exist_ok=True)
+    reuse = reusable_caches(policy, folder.parent, exclude=folder)
     was_training = policy.training
     policy.eval()
     try:
         with torch_threads(threads):
             for f in tqdm(files, desc="token cache", disable=not progress):
                 if all((folder / f"{_stem(f)}.{s}.npy").is_file() for s in streams_of(policy)):
+                    continue
+                source = reuse.get(str(f.resolve()))
+                if source is not None:
+                    for stream in streams_of(policy):
+                        name = f"{_stem(f)}.{stream}.npy"
+                        _link_or_copy(source / name, folder / name)
                     continue
                 for stream, arr in episode_tokens(policy, f, batch_size).items():
                     write_atomic(folder / f"{_stem(f)}.{stream}.npy", lambda tmp, a=arr: np.save(tmp, a), suffix=".npy")
