@@ -48,7 +48,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
-from dtlib.tactile.elastic import gel_elastic_shear
+from dtlib.tactile.elastic import gel_elastic_indentation, gel_elastic_shear
 
 egl.preload()  # before any GL context: see dtlib.core.egl
 
@@ -139,6 +139,8 @@ class MujocoBackend:
         self.render_enabled = render
         self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`); off in
         # every dataset so far (docs/TRAINING.md §32)
+        self.elastic_normal = False  # the gel's normal response to its load in the indentation maps
+        # (`dtlib.tactile.elastic.gel_elastic_indentation`, docs/TRAINING.md §34); off in every dataset so far
         self._cache: dict[tuple[str, str], dict] = {}
         self.spec: EpisodeSpec | None = None
         h, w = self.tactile_hw
@@ -339,7 +341,10 @@ class MujocoBackend:
         """Indentation maps of both pads, (2, h, w) float32, mm."""
         depth = self._e["renderer"].depth(self._e["data"])
         ind = np.minimum(np.maximum(np.float32(mjcf.TACTILE_CAM_BACK) - depth, 0.0), np.float32(kin.GEL_THICKNESS))
-        return remove_spikes(ind * np.float32(1000.0))
+        ind = remove_spikes(ind * np.float32(1000.0))
+        if self.elastic_normal:
+            ind = gel_elastic_indentation(ind, self.pad_loads(), self.sensor_poses(), self._grid)
+        return ind
 
     def pad_loads(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per pad: the forces (n, 3) N, base frame, that the held object's contacts exert on it, and their points

@@ -60,7 +60,7 @@ from dtlib.sim.tasks import (
     occluder_pose,
     pressure_centre,
 )
-from dtlib.tactile.elastic import gel_elastic_shear
+from dtlib.tactile.elastic import gel_elastic_indentation, gel_elastic_shear
 
 SETTLE_TIME = 0.25  # s of physics after placing the grasped object (as the MuJoCo twin)
 TACTILE_CAM_DIST = 2.0  # m, distance of the tactile depth camera behind the gel surface (near-parallel rays)
@@ -132,6 +132,8 @@ class PybulletBackend:
         self.render_enabled = render
         self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`; the MuJoCo
         # twin's attribute of the same name)
+        self.elastic_normal = False  # the gel's normal response to its load in the indentation maps
+        # (`dtlib.tactile.elastic.gel_elastic_indentation`, docs/TRAINING.md §34); off in every dataset so far
         self.tactile_noise = real_sensor_noise()  # read by dtlib.sim.rollout.tactile_rgb (one per finger)
         self.spec: EpisodeSpec | None = None
         self._sim = pybullet.connect(pybullet.DIRECT)
@@ -386,7 +388,10 @@ class PybulletBackend:
             _, buf = self._image(self._tac, w, h, view_matrix(T_cam), self._tac_proj)
             dist = linear_depth(buf, self._tac_near, self._tac_far)
             maps.append(np.clip(TACTILE_CAM_DIST - dist, 0.0, kin.GEL_THICKNESS) * 1000.0)
-        return np.stack(maps).astype(np.float32)
+        ind = np.stack(maps).astype(np.float32)
+        if self.elastic_normal:
+            ind = gel_elastic_indentation(ind, self.pad_loads(), self.sensor_poses(), self._grid)
+        return ind
 
     def shear_field(self, indentation: np.ndarray) -> np.ndarray:
         """Shear of both gels, (2, h, w, 2) float32, mm: the MuJoCo twin's stick model (dtlib.sim.mujoco_twin)."""
