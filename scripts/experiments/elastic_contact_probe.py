@@ -1,12 +1,15 @@
-"""The contact probe with and without the gel's elastic shear, on the same rollouts (docs/TRAINING.md §32).
+"""The contact probe on the kinematic gel and on the elastic ones, on the same rollouts (docs/TRAINING.md §32, §34).
 
-`dtlib.tactile.elastic` adds to the twins' kinematic shear the gel's deformation under the load it carries
-(`backend.elastic_shear`, off in every dataset). Elastic shear changes the observation, not the physics, so each
-of the touch expert's attempts (estimate 5 / 2 mm off, touch search, DART 5 mm; `data/cpu_touch`'s expert) is rolled
-out twice in MuJoCo, once with each model, and `dtlib.eval.contact_probe` reads the fit's direction from each:
+`dtlib.tactile.elastic` adds to the twins' kinematic gel its deformation under the load it carries: the shear
+(`backend.elastic_shear`, §32) and the normal response in the indentation (`backend.elastic_normal`, §34), both off
+in every dataset. They change the observation, not the physics, so each of the touch expert's attempts (estimate
+5 / 2 mm off, touch search, DART 5 mm; `data/cpu_touch`'s expert) is rolled out once per gel model of `--gels` in
+MuJoCo, and `dtlib.eval.contact_probe` reads the fit's direction from each:
 
-    MUJOCO_GL=egl .venv/bin/python scripts/experiments/elastic_contact_probe.py --episodes 30 \\
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/elastic_contact_probe.py --episodes 30 --gels kinematic,shear \\
         --out figures/07_contact_probe_elastic.csv
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/elastic_contact_probe.py --episodes 30 \\
+        --gels kinematic,shear,shear+normal,normal --out figures/07_contact_probe_elastic_normal.csv
 """
 
 from __future__ import annotations
@@ -22,31 +25,37 @@ from dtlib.eval.trace import INSERTIONS
 from dtlib.sim.rollout import get_backend, run_expert_episode
 from dtlib.sim.tasks import variants
 
-SOURCES = ("tactile", "shear_moments", "shear_change", "wrist_rgb")
+SOURCES = ("tactile", "tactile_change", "shear_moments", "shear_change", "wrist_rgb")
+GELS = {"kinematic": (False, False), "shear": (True, False), "normal": (False, True), "shear+normal": (True, True)}
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=30, help="expert attempts per task")
-    ap.add_argument("--out", required=True, help="CSV, one row per task, source and shear model")
+    ap.add_argument("--gels", default="kinematic,shear,shear+normal", help=f"comma-separated models of {tuple(GELS)}")
+    ap.add_argument("--out", required=True, help="CSV, one row per task, source and gel model")
     args = ap.parse_args()
+    gels = [g for g in args.gels.split(",") if g]
+    bad = [g for g in gels if g not in GELS]
+    if bad:
+        raise SystemExit(f"--gels: unknown models {bad}; choose from {tuple(GELS)}")
     preset = with_dart(with_expert("cpu", 5.0, 2.0, "touch"), 5.0)
     backend = get_backend("mujoco", preset)
     rows = []
     for task in INSERTIONS:
-        episodes: dict[bool, list] = {False: [], True: []}
+        episodes: dict[str, list] = {g: [] for g in gels}
         for attempt in range(args.episodes):
-            for elastic in (False, True):
-                backend.elastic_shear = elastic
+            for gel in gels:
+                backend.elastic_shear, backend.elastic_normal = GELS[gel]
                 arrays, meta = run_expert_episode(task, attempt_seed(0, task, attempt), preset, "mujoco",
                                                   keep_failed=True)
                 if arrays is not None:
-                    episodes[elastic].append(({k: arrays[k] for k in KEYS},
-                                              {"task": task, "variant": meta.get("variant", "")}))
-        backend.elastic_shear = False
+                    episodes[gel].append(({k: arrays[k] for k in KEYS},
+                                          {"task": task, "variant": meta.get("variant", "")}))
+        backend.elastic_shear = backend.elastic_normal = False
         clearance = min(v.clearance for v in variants(task))
-        for elastic in (False, True):
-            for r in contact_probe(contact_frames(episodes[elastic], clearance), sources=SOURCES):
-                rows.append({**r, "elastic_shear": elastic})
+        for gel in gels:
+            for r in contact_probe(contact_frames(episodes[gel], clearance), sources=SOURCES):
+                rows.append({**r, "gel": gel, "elastic_shear": GELS[gel][0], "elastic_normal": GELS[gel][1]})
     df = pd.DataFrame(rows)
     write_table_atomic(df, args.out)
     print(df.round(3).to_string(index=False))
