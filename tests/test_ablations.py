@@ -229,17 +229,17 @@ def test_the_experts_label_names_its_search_and_estimate():
     assert A.expert_label({**spiral, "expert_touch": True}) == "touch, 5 / 2 mm"
 
 
-def test_a_grid_table_on_the_first_seeds_counts_only_those(tmp_path):
+def test_a_grid_table_on_the_first_trials_counts_only_those(tmp_path):
     from dataclasses import asdict
 
     from dtlib.eval.stats import wilson
 
-    wins = (True, False, True, True, False, False)  # seeds 0 … 5 of one task
+    wins = (True, False, True, True, False, False)  # trials 0 … 5 of one task
     root = tmp_path
     _results(root / "c", {("mujoco", "usb_insert", s): ok for s, ok in enumerate(wins)})
     (root / "c" / A.CELL_JSON).write_text(json.dumps({"cell": asdict(A.Cell("c"))}))
     for below in (1, 4, 6, None):
-        table = A.grid_table(root, ["c"], seeds_below=below).set_index("task")
+        table = A.grid_table(root, ["c"], trials_per_task=below).set_index("task")
         kept = wins[:below]
         assert (table.loc["average", "trials"], table.loc["average", "successes"]) == (len(kept), sum(kept))
         assert (table.loc["usb_insert", "lo"], table.loc["usb_insert", "hi"]) == pytest.approx(wilson(sum(kept),

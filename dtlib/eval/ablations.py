@@ -237,11 +237,11 @@ def _cells(grid: str | Sequence[Cell]) -> tuple[Cell, ...]:
 
 
 def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None,
-               seeds_below: int | None = None) -> pd.DataFrame:
+               trials_per_task: int | None = None) -> pd.DataFrame:
     """One row per (cell, task) and per cell ``average`` (pooled): successes, trials, rate, Wilson 95 % low / high,
     the cell's variant, data share, train and evaluation seconds. Cells without results are left out.
-    `seeds_below`: count only the trials of evaluation seeds 0 … seeds_below − 1 (cells evaluated on more seeds
-    than others then enter a line on the same seeds)."""
+    `trials_per_task`: count only each task's trials 0 … n − 1 (the evaluation seeds `eval_seeds(base, task, n)`),
+    so that cells evaluated on more seeds than others enter a line on the same seeds."""
     from dtlib.eval.evaluate import read_results
 
     root = Path(root)
@@ -253,8 +253,8 @@ def grid_table(root: str | os.PathLike, names: Sequence[str] | None = None,
             continue
         record = json.loads((folder / CELL_JSON).read_text())
         trials = pd.DataFrame(read_results(folder / "results.csv"))
-        if seeds_below is not None:
-            trials = trials[trials["seed"].astype(int) < int(seeds_below)]
+        if trials_per_task is not None:
+            trials = trials[trials["trial"].astype(int) < int(trials_per_task)]
         groups = [(t, g) for t, g in trials.groupby("task", sort=False)] + [("average", trials)]
         for task, g in groups:
             k, n = int(g["success"].sum()), len(g)

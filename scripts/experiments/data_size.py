@@ -25,6 +25,7 @@ import pandas as pd  # noqa: E402
 
 from dtlib.core.paths import ROOT  # noqa: E402
 from dtlib.eval import ablations as A  # noqa: E402
+from dtlib.eval.evaluate import eval_seeds  # noqa: E402
 
 DATA = "data/cpu_dart/hybrid.txt"
 EXPERIMENTS = ROOT / "data" / "cpu" / "experiments"
@@ -47,12 +48,13 @@ def write_tables(trials_per_task: int) -> pd.DataFrame:
     cells = [cell(v, p) for v in VARIANTS for p in PERCENTS
              if (EXPERIMENTS / cell(v, p).name / "results.csv").is_file()]
     names = [c.name for c in cells]
-    table = A.grid_table(EXPERIMENTS, names, seeds_below=trials_per_task)
+    table = A.grid_table(EXPERIMENTS, names, trials_per_task=trials_per_task)
     table.insert(2, "data_percent", table["data_fraction"].mul(100).round().astype(int))
     out = ROOT / "figures" / "08_data_dart.csv"
     table.to_csv(out, index=False)
     trials = A.trials_table(EXPERIMENTS, names)
-    trials = trials[trials["seed"].astype(int) < trials_per_task]
+    first = {(task, s) for task in trials["task"].unique() for s in eval_seeds(0, task, trials_per_task)}
+    trials = trials[[(t, int(s)) in first for t, s in zip(trials["task"], trials["seed"], strict=True)]]
     paired = []
     for v in VARIANTS:  # each fraction against the same variant on all the data
         ref = cell(v, 100).name
