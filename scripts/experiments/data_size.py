@@ -10,8 +10,9 @@ seed 0 and evaluated closed loop in MuJoCo on evaluation seeds 0 … trials − 
 the existing cells (50 seeds per task; the lines use their first `trials`, so every point has the same seeds).
 Resumable: a rerun skips what is done. Writes, over every cell that has results:
 ``figures/08_data_dart.csv`` (one row per cell and task, plus the pooled ``average`` with its Wilson 95 % interval),
-``figures/08_data_dart_paired.csv`` (each fraction against its variant's 100 %, and `full` against `act_tactile`
-at each fraction; exact McNemar on the shared seeds) and ``figures/08_data_dart.png``.
+``figures/08_data_dart_paired.csv`` (each fraction against its variant's 100 %, for `act_tactile` also against its
+100 % retrained at training seed 1 (§32: the same recipe scored 27 and 14 of 200), and `full` against `act_tactile`
+at each fraction; exact McNemar on the shared seeds) and ``figures/08_data_dart.png`` (training seed 0).
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ def cell(variant: str, percent: int) -> A.Cell:
     return A.Cell(name, variant, data_fraction=percent / 100, **RECIPE)
 
 
+SEED1 = {"act_tactile": "act_tactile_trunkfine_bf16_dart_w20_cachefix_seed1"}  # 100 % at training seed 1 (§32)
+
+
 def write_tables(trials_per_task: int) -> pd.DataFrame:
     """The committed CSVs and figure over the cells that have results; returns the table."""
     from dtlib.figures.ablations import plot_data_curve
@@ -48,11 +52,13 @@ def write_tables(trials_per_task: int) -> pd.DataFrame:
     cells = [cell(v, p) for v in VARIANTS for p in PERCENTS
              if (EXPERIMENTS / cell(v, p).name / "results.csv").is_file()]
     names = [c.name for c in cells]
-    table = A.grid_table(EXPERIMENTS, names, trials_per_task=trials_per_task)
+    seed1 = [n for v, n in SEED1.items() if (EXPERIMENTS / n / "results.csv").is_file()]
+    table = A.grid_table(EXPERIMENTS, names + seed1, trials_per_task=trials_per_task)
     table.insert(2, "data_percent", table["data_fraction"].mul(100).round().astype(int))
+    table.insert(3, "train_seed", table["cell"].isin(seed1).astype(int))
     out = ROOT / "figures" / "08_data_dart.csv"
     table.to_csv(out, index=False)
-    trials = A.trials_table(EXPERIMENTS, names)
+    trials = A.trials_table(EXPERIMENTS, names + seed1)
     first = {(task, s) for task in trials["task"].unique() for s in eval_seeds(0, task, trials_per_task)}
     trials = trials[[(t, int(s)) in first for t, s in zip(trials["task"], trials["seed"], strict=True)]]
     paired = []
@@ -61,14 +67,16 @@ def write_tables(trials_per_task: int) -> pd.DataFrame:
         if ref in names:
             others = [c.name for c in cells if c.variant == v and c.name != ref]
             paired.append(A.paired_from_trials(trials, ref, others))
+            if v in SEED1 and SEED1[v] in seed1:  # and against the same recipe retrained at another seed
+                paired.append(A.paired_from_trials(trials, SEED1[v], others + [ref]))
     for p in PERCENTS:  # full against act_tactile at the same fraction
         a, b = cell("full", p).name, cell("act_tactile", p).name
         if a in names and b in names:
             paired.append(A.paired_from_trials(trials, b, [a]))
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
-    plot_data_curve(table, f"success vs demonstrations (MuJoCo, {trials_per_task} seeds per task)").savefig(
-        out.with_suffix(".png"), dpi=120)
+    title = f"success vs demonstrations (MuJoCo, {trials_per_task} seeds per task)"
+    plot_data_curve(table[table["train_seed"] == 0], title).savefig(out.with_suffix(".png"), dpi=120)
     print(table[table["task"] == "average"].to_string(index=False))
     print(paired.to_string(index=False))
     return table
