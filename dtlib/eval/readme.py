@@ -92,6 +92,20 @@ def _ablations(path: Path) -> str:
     return markdown(out)
 
 
+def _data_line(path: Path) -> str:
+    """A data line (`scripts/experiments/data_size.py`): per variant and share of the demonstrations, its training
+    seed, episodes, pooled successes of trials with the Wilson interval, and its training seconds."""
+    df = pd.read_csv(path)
+    df = df[df.task == "average"].sort_values(["variant", "data_percent", "train_seed"])
+    out = pd.DataFrame({"variant": df.variant, "data": df.data_percent.map(lambda v: f"{v} %"),
+                        "training seed": df.train_seed, "episodes": df.episodes,
+                        "success (Wilson 95 %)": [f"{k} / {n} ({100 * k / n:.1f} %, {100 * lo:.1f}–{100 * hi:.1f} %)"
+                                                  for k, n, lo, hi in zip(df.successes, df.trials, df.lo, df.hi,
+                                                                          strict=True)],
+                        "train s": df.train_s.map(lambda v: f"{v:.0f}")})
+    return markdown(out)
+
+
 def _changes(text: str) -> str:
     """A cell's changed config fields (JSON) as ``field = value, …`` ("recipe" when none)."""
     import json
@@ -255,6 +269,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "correction_study": ("07_correction_study.csv", _correction_study),
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
+    "data_line_dart": ("08_data_dart.csv", _data_line),
     "throughput": ("throughput.csv", _throughput),
     "reproduce": ("reproduce.csv", _reproduce),
 }

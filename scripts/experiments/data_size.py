@@ -75,7 +75,7 @@ def write_tables(trials_per_task: int) -> pd.DataFrame:
             paired.append(A.paired_from_trials(trials, b, [a]))
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
-    title = f"success vs demonstrations (MuJoCo, {trials_per_task} seeds per task)"
+    title = f"success vs data (MuJoCo, {trials_per_task} seeds a task)"
     plot_data_curve(table[table["train_seed"] == 0], title).savefig(out.with_suffix(".png"), dpi=120)
     print(table[table["task"] == "average"].to_string(index=False))
     print(paired.to_string(index=False))
