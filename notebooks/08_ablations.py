@@ -110,10 +110,10 @@ if "data" in tables:
 measured = ROOT / "figures" / "08_data_dart.csv"
 if measured.is_file():
     dart = pd.read_csv(measured)
-    F.plot_data_curve(dart, "success vs demonstrations (cpu, DART data, MuJoCo)")
+    F.plot_data_curve(dart[dart.train_seed == 0], "success vs data (cpu, DART data, MuJoCo)")  # training seed 0
     plt.show()
-    display(dart[dart.task == "average"][["cell", "variant", "data_percent", "episodes", "successes", "trials",
-                                          "rate", "lo", "hi", "train_s"]])
+    display(dart[dart.task == "average"][["cell", "variant", "data_percent", "train_seed", "episodes", "successes",
+                                          "trials", "rate", "lo", "hi", "train_s"]])
     display(pd.read_csv(measured.with_name("08_data_dart_paired.csv")))
 
 # %% [markdown]
