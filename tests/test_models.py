@@ -457,6 +457,27 @@ def test_a_wrist_crop_feeds_the_trunk_the_cut_out_pixels(smoke):
             ThinkDreamAct(replace(preset.model, wrist_crop=bad))
 
 
+def _fake_episodes(frames: dict):
+    """An `open_episode` stand-in over in-memory frames {path: {key: array}} (the cache reads only the image
+    streams)."""
+
+    class FakeEpisode:
+        def __init__(self, path):
+            self.data = frames[Path(path)]
+            self.steps = len(self.data["obs/tpv_rgb"])
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def read(self, key, index=slice(None), check=True):
+            return self.data[key][index]
+
+    return FakeEpisode
+
+
 def test_the_token_cache_keeps_a_hybrid_manifests_namesakes_apart(tmp_path, smoke, monkeypatch):
     """A hybrid manifest holds ``mujoco/<task>/<name>.h5`` and the PyBullet episode of the same name: each gets its
     own tokens (before TRAINING §30 the PyBullet one was given its MuJoCo namesake's), and two files that would still
@@ -476,21 +497,7 @@ def test_the_token_cache_keeps_a_hybrid_manifests_namesakes_apart(tmp_path, smok
                         "obs/wrist_rgb": rng.integers(0, 255, (steps, H, W, 3), dtype=np.uint8),
                         "obs/tactile_rgb": rng.integers(0, 255, (steps, 2, h, w, 3), dtype=np.uint8)}
 
-    class FakeEpisode:  # the cache only reads the three image streams
-        def __init__(self, path):
-            self.data = frames[Path(path)]
-            self.steps = len(self.data["obs/tpv_rgb"])
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *a):
-            return False
-
-        def read(self, key, index=slice(None), check=True):
-            return self.data[key][index]
-
-    monkeypatch.setattr(dtlib.data.episode, "open_episode", FakeEpisode)
+    monkeypatch.setattr(dtlib.data.episode, "open_episode", _fake_episodes(frames))
     folder = build_token_cache(paths, model.policy, root=tmp_path / "cache", batch_size=2, progress=False)
     cache = TokenCache(folder)
     for path in paths:
@@ -527,20 +534,7 @@ def test_a_subsets_token_cache_links_its_supersets_tokens_and_never_a_changed_fi
                         "obs/wrist_rgb": rng.integers(0, 255, (3, H, W, 3), dtype=np.uint8),
                         "obs/tactile_rgb": rng.integers(0, 255, (3, 2, h, w, 3), dtype=np.uint8)}
 
-    class FakeEpisode:
-        def __init__(self, path):
-            self.data, self.steps = frames[Path(path)], 3
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *a):
-            return False
-
-        def read(self, key, index=slice(None), check=True):
-            return self.data[key][index]
-
-    monkeypatch.setattr(dtlib.data.episode, "open_episode", FakeEpisode)
+    monkeypatch.setattr(dtlib.data.episode, "open_episode", _fake_episodes(frames))
     root = tmp_path / "cache"
     full = build_token_cache(paths, model.policy, root=root, progress=False)
     encoded = []
