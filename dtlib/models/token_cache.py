@@ -82,9 +82,12 @@ def cache_dir_for(files: Sequence[str | os.PathLike], policy, root: Path | None 
     from dtlib.core.paths import data_root
 
     root = Path(root) if root is not None else data_root() / "cache" / "tokens"
-    key = hashlib.sha256((CACHE_LAYOUT + encoder_fingerprint(policy) + dataset_fingerprint(files)).encode()
-                         ).hexdigest()[:24]
-    return root / key
+    return root / cache_key(encoder_fingerprint(policy), files)
+
+
+def cache_key(encoders: str, files: Sequence[str | os.PathLike]) -> str:
+    """A cache folder's name: SHA-256 over the layout, the encoders' fingerprint and the files' (24 hex digits)."""
+    return hashlib.sha256((CACHE_LAYOUT + encoders + dataset_fingerprint(files)).encode()).hexdigest()[:24]
 
 
 CACHE_LAYOUT = "engine-task-stem"  # enters every key: caches named by task and stem alone (before it) are not reused
@@ -111,10 +114,10 @@ def reusable_caches(policy, root: Path, exclude: Path | None = None) -> dict[str
             m = json.loads(manifest.read_text())
             if m.get("encoders") != fingerprint or not streams <= set(m.get("streams", ())):
                 continue
-            key = hashlib.sha256((CACHE_LAYOUT + fingerprint + dataset_fingerprint(m["files"])).encode()).hexdigest()
+            key = cache_key(fingerprint, m["files"])
         except (OSError, ValueError, KeyError, TypeError):  # a file of it is gone, or a foreign manifest
             continue
-        if key[:24] == folder.name:
+        if key == folder.name:
             for f in m["files"]:
                 found.setdefault(str(Path(f).resolve()), folder)
     return found
@@ -124,13 +127,10 @@ def _link_or_copy(src: Path, dst: Path) -> None:
     """`dst` as a hard link to `src` (cache files are written once, never changed), a copy across file systems."""
     import shutil
 
-    tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
-    tmp.unlink(missing_ok=True)
     try:
-        os.link(src, tmp)
+        os.link(src, dst)
     except OSError:
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+        shutil.copyfile(src, dst)
 
 
 @torch.no_grad()
@@ -185,7 +185,7 @@ def build_token_cache(files: Sequence[str | os.PathLike], policy, root: Path | N
                 if source is not None:
                     for stream in streams_of(policy):
                         name = f"{_stem(f)}.{stream}.npy"
-                        _link_or_copy(source / name, folder / name)
+                        write_atomic(folder / name, lambda tmp, src=source / name: _link_or_copy(src, tmp))
                     continue
                 for stream, arr in episode_tokens(policy, f, batch_size).items():
                     write_atomic(folder / f"{_stem(f)}.{stream}.npy", lambda tmp, a=arr: np.save(tmp, a), suffix=".npy")
