@@ -42,16 +42,37 @@ GEL_SHEAR_MODULUS = 1.0e5  # Pa: silicone gels of optical tactile sensors have E
 GEL_YOUNG_MODULUS = 3.0 * GEL_SHEAR_MODULUS  # Pa: E = 2 G (1 + ν) with ν = 0.5 (incompressible)
 
 
+def _maps(indentation_mm: np.ndarray, grid_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The indentation (h, w) and the pixel grid (h, w, ≥ 2) as float64, their shapes checked."""
+    ind = np.asarray(indentation_mm, np.float64)
+    grid = np.asarray(grid_m, np.float64)
+    if ind.ndim != 2 or grid.shape[:2] != ind.shape or grid.shape[-1] < 2:
+        raise ValueError(f"indentation_mm must be (h, w) and grid_m (h, w, ≥2), got {ind.shape} and {grid.shape}")
+    return ind, grid
+
+
+def _pixel_area(grid: np.ndarray) -> float:
+    """m² of one pixel of a regular grid (h, w, ≥ 2); 1 for a grid one pixel wide or high."""
+    if min(grid.shape[:2]) < 2:
+        return 1.0
+    return abs((grid[0, 1, 0] - grid[0, 0, 0]) * (grid[1, 0, 1] - grid[0, 0, 1]))
+
+
+def _in_sensor(forces: np.ndarray, points: np.ndarray, T_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point forces (n, 3) N and their points (n, 3) m, base frame, in the frame of a gel posed at `T_sensor`."""
+    f = np.asarray(forces, np.float64).reshape(-1, 3)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    R, o = np.asarray(T_sensor)[:3, :3], np.asarray(T_sensor)[:3, 3]
+    return f @ R, (p - o) @ R
+
+
 def elastic_shear(indentation_mm: np.ndarray, grid_m: np.ndarray, force_n: np.ndarray, torque_nm: float,
                   thickness_m: float = GEL_THICKNESS, modulus_pa: float = GEL_SHEAR_MODULUS) -> np.ndarray:
     """Shear (h, w, 2), mm in sensor x and y, of a gel carrying the tangential force `force_n` (2,) N and the
     torque `torque_nm` N·m about its normal through the sensor's origin (`wrench_in_sensor`; module docstring);
     zero outside the contact (indentation > 0). `grid_m` (h, w, ≥ 2) holds each pixel's sensor-frame x and y in
     metres."""
-    ind = np.asarray(indentation_mm, np.float64)
-    grid = np.asarray(grid_m, np.float64)
-    if ind.ndim != 2 or grid.shape[:2] != ind.shape or grid.shape[-1] < 2:
-        raise ValueError(f"indentation_mm must be (h, w) and grid_m (h, w, ≥2), got {ind.shape} and {grid.shape}")
+    ind, grid = _maps(indentation_mm, grid_m)
     force = np.asarray(force_n, np.float64)
     if force.shape != (2,) or not np.isfinite(force).all() or not np.isfinite(torque_nm):
         raise ValueError(f"force_n must be 2 finite numbers and torque_nm finite, got {force_n!r}, {torque_nm!r}")
@@ -62,7 +83,7 @@ def elastic_shear(indentation_mm: np.ndarray, grid_m: np.ndarray, force_n: np.nd
     if total <= 0:
         return out
     xy = grid[..., :2]
-    area = abs((grid[0, 1, 0] - grid[0, 0, 0]) * (grid[1, 0, 1] - grid[0, 0, 1])) if min(ind.shape) > 1 else 1.0
+    area = _pixel_area(grid)
     centre = (ind[..., None] * xy).sum((0, 1)) / total
     r = xy - centre
     torque_nm = float(torque_nm) - (centre[0] * force[1] - centre[1] * force[0])  # about the pressure centroid
@@ -78,11 +99,7 @@ def wrench_in_sensor(forces: np.ndarray, points: np.ndarray, T_sensor: np.ndarra
     """The tangential force (2,) N and the torque (N·m) about the normal through the sensor's origin that point
     forces `forces` (n, 3) N, base frame, applied at `points` (n, 3) m, exert on a gel whose pose is `T_sensor`
     (4, 4; z = its outward normal)."""
-    f = np.asarray(forces, np.float64).reshape(-1, 3)
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    R, o = np.asarray(T_sensor)[:3, :3], np.asarray(T_sensor)[:3, 3]
-    f_s = f @ R  # rows: each force in the sensor frame
-    p_s = (p - o) @ R
+    f_s, p_s = _in_sensor(forces, points, T_sensor)
     torque = float((p_s[:, 0] * f_s[:, 1] - p_s[:, 1] * f_s[:, 0]).sum())
     return f_s[:, :2].sum(0), torque
 
@@ -104,11 +121,8 @@ def pressing_load(forces: np.ndarray, points: np.ndarray, T_sensor: np.ndarray) 
     """The load (N, > 0 pressing into the gel) that point forces `forces` (n, 3) N, base frame, at `points` (n, 3) m
     exert along a gel's normal (pose `T_sensor`, z = its outward normal), and its first moment (2,) N·m about the
     sensor's origin, in sensor x and y (``Σ P_i (x_i, y_i)``)."""
-    f = np.asarray(forces, np.float64).reshape(-1, 3)
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    R, o = np.asarray(T_sensor)[:3, :3], np.asarray(T_sensor)[:3, 3]
-    press = -(f @ R)[:, 2]  # a force on the gel against its outward normal presses into it
-    p_s = (p - o) @ R
+    f_s, p_s = _in_sensor(forces, points, T_sensor)
+    press = -f_s[:, 2]  # a force on the gel against its outward normal presses into it
     return float(press.sum()), (press[:, None] * p_s[:, :2]).sum(0)
 
 
@@ -120,10 +134,7 @@ def elastic_indentation(indentation_mm: np.ndarray, grid_m: np.ndarray, load_n: 
     sensor's origin (`pressing_load`), beyond `reference_n` N (the grasp's share: ΔP = load − reference); clipped
     to [0, thickness], unchanged outside the imprint and without contact. `grid_m` (h, w, ≥ 2): each pixel's
     sensor-frame x and y in metres."""
-    ind = np.asarray(indentation_mm, np.float64)
-    grid = np.asarray(grid_m, np.float64)
-    if ind.ndim != 2 or grid.shape[:2] != ind.shape or grid.shape[-1] < 2:
-        raise ValueError(f"indentation_mm must be (h, w) and grid_m (h, w, ≥2), got {ind.shape} and {grid.shape}")
+    ind, grid = _maps(indentation_mm, grid_m)
     moment = np.asarray(moment_nm, np.float64)
     if moment.shape != (2,) or not np.isfinite(moment).all() or not (np.isfinite(load_n) and np.isfinite(reference_n)):
         raise ValueError(f"moment_nm must be 2 finite numbers, load_n and reference_n finite, got {moment_nm!r}, "
@@ -135,7 +146,7 @@ def elastic_indentation(indentation_mm: np.ndarray, grid_m: np.ndarray, load_n: 
     if n == 0:
         return ind.astype(np.float32)
     k = modulus_pa / thickness_m  # Pa per metre of indentation
-    area = abs((grid[0, 1, 0] - grid[0, 0, 0]) * (grid[1, 0, 1] - grid[0, 0, 1])) if min(ind.shape) > 1 else 1.0
+    area = _pixel_area(grid)
     xy = grid[..., :2][inside]
     centre = xy.mean(0)
     r = xy - centre  # (n, 2) about the imprint's centroid c
