@@ -29,13 +29,13 @@ os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from dtlib.core.config import get_preset  # noqa: E402
 from dtlib.core.throughput import Report  # noqa: E402
-from dtlib.data.generate import worker_init  # noqa: E402
+from dtlib.core.workers import render_in_this_thread  # noqa: E402
 from dtlib.sim import rollout  # noqa: E402
 from dtlib.sim.tasks import TASKS  # noqa: E402
 
 
 def measure(engine: str, episodes: int, attempts: int) -> dict[str, float]:
-    worker_init()  # what a generation worker runs first: one render and one OpenCV thread
+    render_in_this_thread()  # what a generation worker runs first: one render and one OpenCV thread
     preset = get_preset("cpu")
     if engine not in rollout.ENGINES:
         print(f"{engine}: not available (dtlib.sim.rollout offers {rollout.ENGINES})")

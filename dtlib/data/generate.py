@@ -194,11 +194,6 @@ def run_attempt(engine: str, task: str, preset: Preset, base_seed: int, attempt:
                    time.perf_counter() - t0, rel)
 
 
-def worker_init() -> None:
-    """A generation worker: renders and filters in its own thread (`dtlib.core.workers.render_in_this_thread`)."""
-    render_in_this_thread()
-
-
 class _Lock:
     """``DIR/.generate.lock`` holding the pid of the one generator writing DIR."""
 
@@ -492,7 +487,7 @@ def _generate(engine: str, tasks: list[str], episodes: int, seed: int, preset: P
     bar = tqdm(total=needed, desc=f"generate {engine}/{preset.name}", unit="ep", disable=not progress)
     pool = None
     if workers > 1 and needed:
-        pool = spawn_pool(workers, worker_init)
+        pool = spawn_pool(workers, render_in_this_thread)
     pending: dict[Future, tuple[str, int]] = {}
     reasons: dict[str, dict[str, int]] = {t: {} for t in tasks}
 
