@@ -119,3 +119,28 @@ def test_a_push_across_the_grasp_deepens_the_pad_it_is_pushed_into():
     finally:
         be.elastic_normal = False
         d.xfrc_applied[:] = 0.0
+
+
+def test_the_gel_model_is_a_recorded_preset_field_the_backend_follows():
+    """`with_gel` names the two SimConfig fields; every backend call takes them from the preset, and a real rollout
+    records them in the episode's attributes (checked on resume, `test_generate`)."""
+    from dtlib.core.config import GEL_FIELDS, GEL_MODELS, gel_model, get_preset, recorded_sim, with_gel
+    from dtlib.sim.rollout import get_backend, run_expert_episode
+
+    for name, flags in GEL_MODELS.items():
+        preset = with_gel("smoke", name)
+        assert (preset.sim.gel_elastic_shear, preset.sim.gel_elastic_normal) == flags
+        assert gel_model(preset.sim) == gel_model(recorded_sim(vars(preset.sim), GEL_FIELDS)) == name
+    assert gel_model(recorded_sim({}, GEL_FIELDS)) == "kinematic"  # a file older than the fields
+    with pytest.raises(ValueError, match=r"gel model must be one of \('kinematic', 'shear', 'normal', "
+                                         r"'shear\+normal'\), got 'soft'"):
+        with_gel("smoke", "soft")
+    both = with_gel("smoke", "shear+normal")
+    be = get_backend("mujoco", both)
+    try:
+        assert be.elastic_shear and be.elastic_normal
+        assert get_backend("mujoco", get_preset("smoke")) is be and not (be.elastic_shear or be.elastic_normal)
+        _, meta = run_expert_episode("peg_in_hole", 0, with_gel("smoke", "normal"), render=False)
+        assert (meta["gel_elastic_shear"], meta["gel_elastic_normal"]) == (False, True)
+    finally:
+        be.elastic_shear = be.elastic_normal = False

@@ -19,7 +19,7 @@ from conftest import fake_episode
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dtlib.core.config import expert_record
+from dtlib.core.config import sim_record
 from dtlib.core.paths import ROOT
 from dtlib.data import generate as G
 from dtlib.data.episode import list_episodes, read_episode
@@ -351,7 +351,26 @@ def test_a_bad_dart_sigma_is_refused_before_work(tmp_path):
 def _expert_rollout(task, seed, preset, engine="mujoco"):
     """The fake expert, recording the expert's estimate and search as the real rollout does."""
     arrays, meta = fake_rollout(task, seed, preset, engine)
-    return arrays, {**meta, **expert_record(preset.sim)}
+    return arrays, {**meta, **sim_record(preset.sim)}
+
+
+def test_the_gel_model_is_recorded_and_another_is_refused_on_resume(tmp_path):
+    from dtlib.core.config import GEL_FIELDS, gel_model, recorded_sim, with_gel
+    from dtlib.data.episode import open_episode
+
+    shear = with_gel("smoke", "shear")
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, shear, tmp_path, rollout=_expert_rollout, progress=False)
+    G.generate("mujoco", ["peg_in_hole"], 2, 0, shear, tmp_path, rollout=_exploding, progress=False)  # resumes
+    for f in list_episodes(tmp_path / "mujoco" / "peg_in_hole"):
+        with open_episode(f) as ep:
+            assert gel_model(recorded_sim(ep.attrs, GEL_FIELDS)) == "shear"
+    with pytest.raises(ValueError, match=r"was made with \{'gel_elastic_shear': True\}, expected "
+                                         r"\{'gel_elastic_shear': False\}.*use another --out"):
+        G.generate("mujoco", ["peg_in_hole"], 3, 0, "smoke", tmp_path, rollout=_expert_rollout, progress=False)
+    proc = subprocess.run([sys.executable, "-m", "dtlib", "generate", "--episodes", "1", "--preset", "smoke",
+                           "--gel", "soft", "--out", str(tmp_path / "o")], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 2 and b"--gel: invalid choice: 'soft'" in proc.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_touch_experts_episodes_and_the_exact_experts_never_share_a_folder(tmp_path):
@@ -363,7 +382,7 @@ def test_a_touch_experts_episodes_and_the_exact_experts_never_share_a_folder(tmp
     G.generate("mujoco", ["peg_in_hole"], 2, 0, touch, tmp_path, rollout=_expert_rollout, progress=False)
     G.generate("mujoco", ["peg_in_hole"], 2, 0, touch, tmp_path, rollout=_exploding, progress=False)  # resumes
     for other in ("smoke", spiral):
-        with pytest.raises(ValueError, match="was made by the expert .* use another --out"):
+        with pytest.raises(ValueError, match="was made with .* use another --out"):
             G.generate("mujoco", ["peg_in_hole"], 3, 0, other, tmp_path, rollout=_expert_rollout, progress=False)
     with pytest.raises(ValueError, match="expert search must be one of"):
         G.with_expert("smoke", 5, 2, "grid")

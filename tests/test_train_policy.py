@@ -106,6 +106,18 @@ def test_every_variant_trains_and_its_checkpoint_acts(env, runs, observation, va
         assert all(np.isfinite(float(r[k])) for k in terms)
 
 
+def test_a_policy_records_its_episodes_gel_and_the_closed_loop_renders_touch_with_it(runs):
+    from dtlib.eval.closed_loop import _checked, deployed_preset
+
+    policy = load_policy(runs["act_tactile"]["policy"], preset="smoke")
+    assert policy.provenance["gel"] == "kinematic"  # the smoke episodes' (SimConfig's default)
+    assert deployed_preset(policy, SMOKE) is SMOKE
+    policy.provenance["gel"] = "shear+normal"  # as a policy trained on elastic-gel episodes records it
+    sim = _checked(policy, "peg_in_hole", "smoke").sim  # what every trial's backend is made from
+    assert (sim.gel_elastic_shear, sim.gel_elastic_normal) == (True, True)
+    assert replace(sim, gel_elastic_shear=False, gel_elastic_normal=False) == SMOKE.sim
+
+
 def test_stage1_twins_are_the_same_run(env, runs):
     """`full`'s own Stage 1 is exactly `hsa_only`'s, which is why Stage 2 may start from the twin."""
     own = run(env, "full", "full_own", stage=1)
@@ -339,7 +351,9 @@ def test_bad_input_is_named(env, tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match="run `python -m dtlib train --variant full --stage 1"):
         run(env, "full", "never_trained", stage=2)
     for attr, value, match in (("preset", "cpu", "holds episodes of preset 'cpu'"),
-                               ("schema_version", 3, "has schema_version 3")):
+                               ("schema_version", 3, "has schema_version 3"),
+                               ("gel_elastic_normal", True, r"mixes episodes of the gel models \['kinematic', "
+                                                            r"'normal'\].*train on one")):
         folder = tmp_path / attr
         folder.mkdir()
         for i, f in enumerate(list_episodes(env["data"])[:2]):

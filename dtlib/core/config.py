@@ -15,7 +15,9 @@ Where the paper contradicts itself the chosen reading is the default and the oth
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 PRESET_NAMES = ("smoke", "cpu", "paper")
 
@@ -41,22 +43,29 @@ class SimConfig:
     expert_near_sigma_mm: float = 0.0  # σ (mm per axis) after it re-localises the fit 30 mm above it; 0 = exact
     expert_search: bool = False  # the expert inserts by contact search around its estimate (`Expert(search=True)`)
     expert_touch: bool = False  # with expert_search: the search follows the support's centre of pressure (touch)
+    gel_elastic_shear: bool = False  # the gel's elastic shear under its load in the shear maps
+    # (`dtlib.tactile.elastic.gel_elastic_shear`, docs/TRAINING.md §32); False: the kinematic shear alone
+    gel_elastic_normal: bool = False  # the gel's normal response to its load in the indentation maps
+    # (`dtlib.tactile.elastic.gel_elastic_indentation`, TRAINING §34); False: the kinematic imprint alone
 
 
-EXPERT_FIELDS = ("expert_far_sigma_mm", "expert_near_sigma_mm", "expert_search", "expert_touch")  # the SimConfig
-# fields every episode records as attributes (`dtlib.sim.rollout`); a file without one was made with its default
+EXPERT_FIELDS = ("expert_far_sigma_mm", "expert_near_sigma_mm", "expert_search", "expert_touch")  # how the expert
+# acted: the SimConfig fields of `RECORDED_FIELDS` that `dtlib.eval.ablations.expert_label` names
+GEL_FIELDS = ("gel_elastic_shear", "gel_elastic_normal")  # the gel model the tactile maps were rendered with
+RECORDED_FIELDS = EXPERT_FIELDS + GEL_FIELDS  # the SimConfig fields every episode records as attributes
+# (`dtlib.sim.rollout`); a file without one was made with its default (files older than the field)
 
 
-def expert_record(sim: SimConfig | None = None) -> dict[str, float | bool]:
-    """The `EXPERT_FIELDS` of `sim` (default: SimConfig's defaults), each of its default's type."""
+def sim_record(sim: SimConfig | None = None, names: tuple[str, ...] = RECORDED_FIELDS) -> dict[str, float | bool]:
+    """The fields `names` of `sim` (default: SimConfig's defaults), each of its default's type."""
     default = SimConfig()
     sim = sim if sim is not None else default
-    return {k: type(getattr(default, k))(getattr(sim, k)) for k in EXPERT_FIELDS}
+    return {k: type(getattr(default, k))(getattr(sim, k)) for k in names}
 
 
-def recorded_expert(attrs) -> dict[str, float | bool]:
-    """The `EXPERT_FIELDS` an episode's attributes record (a mapping; absent ones: SimConfig's defaults)."""
-    return {k: type(v)(attrs.get(k, v)) for k, v in expert_record().items()}
+def recorded_sim(attrs, names: tuple[str, ...] = RECORDED_FIELDS) -> dict[str, float | bool]:
+    """The fields `names` an episode's attributes record (a mapping; absent ones: SimConfig's defaults)."""
+    return {k: type(v)(attrs.get(k, v)) for k, v in sim_record(None, names).items()}
 
 
 @dataclass(frozen=True)
@@ -300,3 +309,25 @@ def get_preset(name: str = "cpu", **overrides: object) -> Preset:
         raise ValueError(f"preset must be one of {PRESET_NAMES}, got {name!r}")
     preset = _BUILDERS[name]()
     return replace(preset, **overrides) if overrides else preset
+
+
+GEL_MODELS = {"kinematic": (False, False), "shear": (True, False), "normal": (False, True),
+              "shear+normal": (True, True)}  # the gel's model → (SimConfig.gel_elastic_shear, gel_elastic_normal)
+
+
+def gel_model(sim: SimConfig | Mapping[str, Any]) -> str:
+    """The `GEL_MODELS` name of a SimConfig's two gel fields, or of a mapping's (an episode's `recorded_sim`)."""
+    values = sim if isinstance(sim, Mapping) else sim_record(sim, GEL_FIELDS)
+    flags = (bool(values["gel_elastic_shear"]), bool(values["gel_elastic_normal"]))
+    return next(name for name, f in GEL_MODELS.items() if f == flags)
+
+
+def with_gel(preset: Preset | str, model: str) -> Preset:
+    """`preset` whose tactile maps are rendered with the gel `model` (one of `GEL_MODELS`: the kinematic imprint
+    alone, or with the elastic shear, the elastic normal response or both; `dtlib.tactile.elastic`)."""
+    if isinstance(preset, str):
+        preset = get_preset(preset)
+    if model not in GEL_MODELS:
+        raise ValueError(f"gel model must be one of {tuple(GEL_MODELS)}, got {model!r}")
+    shear, normal = GEL_MODELS[model]
+    return replace(preset, sim=replace(preset.sim, gel_elastic_shear=shear, gel_elastic_normal=normal))

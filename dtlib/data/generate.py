@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from dtlib.core.config import PRESET_NAMES, Preset, expert_record, get_preset, recorded_expert
+from dtlib.core.config import GEL_MODELS, PRESET_NAMES, Preset, get_preset, recorded_sim, sim_record, with_gel
 from dtlib.core.io import atomic_path, process_alive, write_json_atomic
 from dtlib.core.workers import render_in_this_thread, spawn_pool
 from dtlib.data.episode import (
@@ -335,12 +335,14 @@ def _present_files(folder: Path, task: str, seed: int) -> dict[int, Path]:
 def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int,
                 dart_sigma_mm: float = 0.0, expert: dict[str, Any] | None = None) -> int:
     """Open an episode file (a bad one raises ValueError naming it), check its attributes (with `expert`, also the
-    expert's, `dtlib.core.config.EXPERT_FIELDS`); return its steps."""
+    expert's and the gel's, `dtlib.core.config.RECORDED_FIELDS`); return its steps."""
     with open_episode(path) as ep:
         if expert is not None:
-            got_expert = recorded_expert(ep.attrs)
+            got_expert = recorded_sim(ep.attrs)
             if got_expert != expert:
-                raise ValueError(f"episode file {path} was made by the expert {got_expert}, expected {expert}: "
+                differ = {k: got_expert[k] for k in expert if got_expert[k] != expert[k]}
+                raise ValueError(f"episode file {path} was made with {differ}, expected "
+                                 f"{ {k: expert[k] for k in differ} } (the expert's and the gel's RECORDED_FIELDS): "
                                  "use another --out")
         want = {"task": task, "engine": engine, "preset": preset, "seed": attempt_seed(seed, task, attempt),
                 "dart_sigma_mm": float(dart_sigma_mm)}
@@ -365,7 +367,7 @@ def _scan(out: Path, engine: str, task: str, preset: Preset, seed: int, rows: li
     logged = {r.attempt for r in mine if r.success}
     for attempt, path in sorted(present.items()):
         steps = _check_file(path, engine, task, preset.name, seed, attempt, preset.sim.dart_sigma_mm,
-                            expert_record(preset.sim))  # a bad file is reported, never skipped
+                            sim_record(preset.sim))  # a bad file is reported, never skipped
         if attempt not in logged:  # killed between writing the file and logging it
             _append_attempt(csv_path, Attempt(engine, task, preset.name, seed, attempt,
                                               attempt_seed(seed, task, attempt), True, "", steps, 0.0,
@@ -852,6 +854,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         if args.expert_search is not None or args.expert_sigma_mm is not None:
             far, near = _sigmas(args.expert_sigma_mm)
             preset = with_expert(preset, far, near, args.expert_search or "none")
+        if args.gel is not None:
+            preset = with_gel(preset, args.gel)
         shard = parse_shard(args.shard) if args.shard is not None else None
         counts = generate(args.engine, args.task, args.episodes, args.seed, preset, args.out,
                           workers=args.workers or preset.sim.workers, shard=shard,
@@ -906,6 +910,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--expert-search", default=None, choices=list(EXPERT_SEARCHES),
                    help="how the expert inserts from its estimate: its servo (none), the spiral or the touch-guided "
                         "search (default: the preset's)")
+    p.add_argument("--gel", default=None, choices=list(GEL_MODELS),
+                   help="the gel model of the tactile maps: the kinematic imprint, or with its elastic shear, "
+                        "normal response or both (default: the preset's, kinematic)")
     p.set_defaults(func=_cmd_generate)
     m = sub.add_parser("merge-shards", help="merge the folders of generate --shard i/n into one dataset folder")
     m.add_argument("--out", required=True, help="dataset folder to write (may already hold other episodes)")

@@ -5,7 +5,8 @@ One trial is one task, one seed, one engine. At each control step t, exactly as 
 geometric test is evaluated on the state at t (`dtlib.sim.tasks.step_ok`), the policy returns its action,
 the action becomes a flange target (`dtlib.sim.expert.target_from_action`), IK solves it and the physics
 steps. A trial runs for ``preset.sim.max_steps`` control steps, or until a scripted policy reports
-`episode_done` (the expert's plan ended: where generation ends a demonstration). It succeeds when the test
+`episode_done` (the expert's plan ended: where generation ends a demonstration). The twin renders touch with the
+gel model the policy's demonstrations were made with (`deployed_preset`). It succeeds when the test
 holds over the task's final window (`dtlib.sim.tasks.success_window`), the rule that labels demonstrations.
 
 Every failed trial gets one cause from `FAILURES`, checked in this order:
@@ -32,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.config import Preset, get_preset
+from dtlib.core.config import Preset, gel_model, get_preset, with_gel
 from dtlib.policies.base import Policy, check_action
 from dtlib.sim.expert import solve_ik, target_from_action
 from dtlib.sim.observer import EpisodeContext, Observer
@@ -161,6 +162,13 @@ class _Episode:
         return trial, ({k: np.stack(v) for k, v in self.frames.items() if v} if self.record else None)
 
 
+def deployed_preset(policy: Any, preset: Preset) -> Preset:
+    """`preset` with the gel model the policy was trained on (``provenance["gel"]``, recorded by
+    `dtlib.train.policy.train_policy` from its episodes): a policy sees touch rendered as in its demonstrations."""
+    gel = (getattr(policy, "provenance", None) or {}).get("gel")
+    return with_gel(preset, gel) if gel is not None and gel != gel_model(preset.sim) else preset
+
+
 def _checked(policy: Any, task: str, preset: Preset | str) -> Preset:
     check_task(task)
     preset = get_preset(preset) if isinstance(preset, str) else preset
@@ -168,7 +176,7 @@ def _checked(policy: Any, task: str, preset: Preset | str) -> Preset:
         raise ValueError(f"preset must be a Preset or a preset name, got {preset!r}")
     if not isinstance(policy, Policy):
         raise ValueError(f"policy must be a dtlib.policies.Policy, got {type(policy).__name__}")
-    return preset
+    return deployed_preset(policy, preset)
 
 
 def run_trial(policy: Policy, task: str, seed: int, preset: Preset | str = "cpu", engine: str = "mujoco",

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from dtlib.core.config import Preset, expert_record, get_preset
+from dtlib.core.config import Preset, get_preset, sim_record
 from dtlib.core.se3 import pose7
 from dtlib.sim import mjcf
 from dtlib.sim.dart import DartNoise
@@ -47,7 +47,8 @@ _BACKENDS: dict[tuple, Any] = {}
 def get_backend(engine: str, preset: Preset, slot: int = 0):
     """A cached backend of `engine` at the preset's resolutions (models compile once per process). `slot` > 0 gives
     another, independent instance (its own model, data and renderer): batched evaluation steps several episodes
-    side by side (`dtlib.eval.closed_loop.run_trials`); slot 0 is the one every other caller shares."""
+    side by side (`dtlib.eval.closed_loop.run_trials`); slot 0 is the one every other caller shares. The backend's
+    gel model (`elastic_shear`, `elastic_normal`) is set from `preset` on every call."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0:
@@ -66,7 +67,10 @@ def get_backend(engine: str, preset: Preset, slot: int = 0):
 
         opts = mjcf.MjcfOptions(timestep=preset.sim.mujoco_dt)
         _BACKENDS[key] = MujocoBackend(preset.sim.image_hw, preset.sim.tactile_hw, preset.sim.control_hz, opts)
-    return _BACKENDS[key]
+    backend = _BACKENDS[key]
+    backend.elastic_shear = bool(preset.sim.gel_elastic_shear)  # the gel model is the preset's, whoever cached it
+    backend.elastic_normal = bool(preset.sim.gel_elastic_normal)
+    return backend
 
 
 def expert_estimate(preset: Preset, seed: int) -> dict[str, Any]:
@@ -101,7 +105,7 @@ def run_expert_episode(task: str, seed: int, preset: Preset | str, engine: str =
         "instruction": spec.variant.instruction, "preset": preset.name, "variant": spec.variant.name,
         "control_hz": float(preset.sim.control_hz), "physics_dt": float(backend.physics_dt),
         "failure_reason": "", "steps": 0, "dart_sigma_mm": float(preset.sim.dart_sigma_mm),
-        **expert_record(preset.sim),
+        **sim_record(preset.sim),
     }
     t0 = time.perf_counter()
     try:

@@ -73,7 +73,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from dtlib.core.config import Preset, get_preset
+from dtlib.core.config import GEL_FIELDS, Preset, gel_model, get_preset, recorded_sim
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.data.phase import FIT_PHASE_MM
@@ -162,16 +162,24 @@ def data_digest(files: Sequence[str | os.PathLike]) -> str:
     return h.hexdigest()
 
 
-def check_episodes(files: Sequence[Path], preset: Preset, data: Any) -> None:
-    """Refuse episodes of another preset (or schema version: `open_episode` names the file and the version)."""
+def check_episodes(files: Sequence[Path], preset: Preset, data: Any) -> str:
+    """Refuse episodes of another preset (or schema version: `open_episode` names the file and the version) and a
+    mix of gel models; return the episodes' gel model (`dtlib.core.config.GEL_MODELS`), which the policy records
+    and is evaluated with (`dtlib.eval.closed_loop.deployed_preset`)."""
     from dtlib.data.episode import open_episode
 
+    gels: dict[str, Path] = {}
     for f in files:
         with open_episode(f) as ep:
             got = ep.attrs.get("preset")
+            gels.setdefault(gel_model(recorded_sim(ep.attrs, GEL_FIELDS)), f)
         if got != preset.name:
             raise ValueError(f"data {data} holds episodes of preset {got!r} (first: {f}), not {preset.name!r}: "
                              f"make them with `python -m dtlib generate --preset {preset.name} ...`")
+    if len(gels) > 1:
+        raise ValueError(f"data {data} mixes episodes of the gel models {sorted(gels)} (e.g. "
+                         f"{', '.join(f'{g}: {f}' for g, f in sorted(gels.items()))}): train on one")
+    return next(iter(gels), "kinematic")
 
 
 def world_model_file(world_model: str | os.PathLike | None, preset: Preset, data: Any) -> Path:
@@ -470,7 +478,8 @@ def check_init(variant: str, init: Path, want: dict) -> None:
 
 def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out: Path, stage: int, steps: int,
                world_path: Path | None, init: Path | None, options: TrainerOptions, fresh: bool,
-               cache_root: Path | None, progress: bool, dist: _Dist, world_rgb_path: Path | None = None) -> dict:
+               cache_root: Path | None, progress: bool, dist: _Dist, world_rgb_path: Path | None = None,
+               gel: str = "kinematic") -> dict:
     from tqdm.auto import tqdm
 
     tc = preset.train
@@ -541,7 +550,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
         opt.load_state_dict(state["optimizer"])
         sampler.position, step, best_val = state["position"], state["step"], state["best_val"]
         history = state["history"]
-    policy.provenance = {"data_digest": digest, "world_model_digest": world_digest, "recipe": now, "stage": stage}
+    policy.provenance = {"data_digest": digest, "world_model_digest": world_digest, "recipe": now, "stage": stage,
+                         "gel": gel}  # the episodes' gel model: the closed loop renders touch with it
     model = policy.model
     module = model
     if dist.on:
@@ -676,7 +686,7 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
         todo = (2,)
     options = options or TrainerOptions()
     files = episode_files(Path(data))
-    check_episodes(files, preset, data)
+    gel = check_episodes(files, preset, data)
     try:
         world_path = world_model_file(world_model, preset, data)
     except ValueError:
@@ -701,7 +711,7 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
                                      f"--init RUN of one of {STAGE1_TWINS[variant]}")
             summary = _run_stage(variant, preset, files, digest, out / f"stage{s}", s, n, world_path, start,
                                  options, fresh, Path(cache_root) if cache_root else None, progress, dist,
-                                 world_rgb_path)
+                                 world_rgb_path, gel)
             result[f"stage{s}"] = summary
             result["policy"] = summary["best"]
     return result
