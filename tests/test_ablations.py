@@ -227,6 +227,8 @@ def test_the_experts_label_names_its_search_and_estimate():
     spiral = {"expert_search": True, "expert_far_sigma_mm": 5.0, "expert_near_sigma_mm": 2.0}
     assert A.expert_label(spiral) == "spiral, 5 / 2 mm"
     assert A.expert_label({**spiral, "expert_touch": True}) == "touch, 5 / 2 mm"
+    assert A.expert_label({**spiral, "expert_touch": True, "gel_elastic_shear": True, "gel_elastic_normal": True}) \
+        == "touch, 5 / 2 mm; gel shear+normal"
 
 
 def test_a_grid_table_on_the_first_trials_counts_only_those(tmp_path):

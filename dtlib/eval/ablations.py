@@ -44,7 +44,17 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dtlib.core.config import EXPERT_FIELDS, PRESET_NAMES, ModelConfig, Preset, TrainConfig, get_preset, recorded_sim
+from dtlib.core.config import (
+    EXPERT_FIELDS,
+    GEL_FIELDS,
+    PRESET_NAMES,
+    ModelConfig,
+    Preset,
+    TrainConfig,
+    gel_model,
+    get_preset,
+    recorded_sim,
+)
 from dtlib.core.io import write_json_atomic, write_text_atomic
 from dtlib.eval.stats import wilson
 
@@ -275,12 +285,16 @@ STUDY_TOTALS = ("successes", "trials", "failures", "train_s", "eval_wall_s")  # 
 
 def expert_label(attrs: Mapping[str, Any]) -> str:
     """How an episode's expert inserted (its attributes, `dtlib.sim.rollout`): ``"exact"``, or the search
-    (``"spiral"`` / ``"touch"``) and its estimate's far / near σ, e.g. ``"touch, 5 / 2 mm"``."""
+    (``"spiral"`` / ``"touch"``) and its estimate's far / near σ, e.g. ``"touch, 5 / 2 mm"``; then the gel model when
+    it is not the kinematic one, e.g. ``"touch, 5 / 2 mm; gel shear+normal"``."""
     e = recorded_sim(attrs, EXPERT_FIELDS)
     far, near = e["expert_far_sigma_mm"], e["expert_near_sigma_mm"]
     if not e["expert_search"]:
-        return "exact" if not (far or near) else f"servo, {far:g} / {near:g} mm"
-    return f"{'touch' if e['expert_touch'] else 'spiral'}, {far:g} / {near:g} mm"
+        label = "exact" if not (far or near) else f"servo, {far:g} / {near:g} mm"
+    else:
+        label = f"{'touch' if e['expert_touch'] else 'spiral'}, {far:g} / {near:g} mm"
+    gel = gel_model(recorded_sim(attrs, GEL_FIELDS))
+    return label if gel == "kinematic" else f"{label}; gel {gel}"
 
 
 def _data_expert(data: str | None) -> str | None:
