@@ -91,3 +91,22 @@ def test_the_training_block_shows_each_runs_time_and_best_validation(tmp_path):
     assert R.block("training", tmp_path).splitlines()[2:] == [
         "| `act` | 1 | 4 | 120 s | 1.500 |", "| `full` | 2 | 3 | 180 s | 0.900 |",
         "| **the five** |  |  | **5.0 min** |  |"]
+
+
+def test_the_design_block_shows_each_cells_tasks_pool_and_paired_test(tmp_path):
+    from dtlib.eval.stats import wilson
+
+    rows = []
+    for cell, choice, per in (("ref", "full (reference)", (2, 1)), ("c", "N=1", (0, 3))):
+        for task, k in zip(("peg_in_hole", "gear_assembly", "average"), (*per, sum(per)), strict=True):
+            n = 60 if task == "average" else 30
+            lo, hi = wilson(k, n)
+            rows.append({"cell": cell, "choice": choice, "task": task, "successes": k, "trials": n, "lo": lo,
+                         "hi": hi, "train_s": 600.4})
+    pd.DataFrame(rows).to_csv(tmp_path / "08_design_dart.csv", index=False)
+    pd.DataFrame([{"cell": "c", "reference": "ref", "paired_seeds": 60, "cell_only": 2, "reference_only": 2, "p": 1.0,
+                   "verdict": "no measurable difference"}]).to_csv(tmp_path / "08_design_dart_paired.csv", index=False)
+    table = R.block("design_dart", tmp_path)
+    lo, hi = wilson(3, 60)
+    assert f"| full (reference) | 2 / 30 | 1 / 30 | 3 / 60 ({100 * lo:.1f}–{100 * hi:.1f} %) |  | 600 |" in table
+    assert "| N=1 | 0 / 30 | 3 / 30 | 3 / 60 " in table and "| 2–2, p = 1, no measurable difference | 600 |" in table

@@ -106,6 +106,26 @@ def _data_line(path: Path) -> str:
     return markdown(out)
 
 
+def _grid_dart(path: Path) -> str:
+    """A bar grid on the DART recipe (`scripts/experiments/dart_grid.py`): per cell its successes per task, pooled
+    with the Wilson interval, and the paired test against the reference (the ``_paired.csv`` beside `path`)."""
+    from dtlib.sim.tasks import TASKS
+
+    df = pd.read_csv(path)
+    paired = pd.read_csv(path.with_name(path.stem + "_paired.csv")).set_index("cell")
+    rows = []
+    for cell, g in df.groupby("cell", sort=False):
+        per = g.set_index("task")
+        avg = per.loc["average"]
+        test = (f"{paired.at[cell, 'cell_only']}–{paired.at[cell, 'reference_only']}, p = {paired.at[cell, 'p']:.2g}, "
+                f"{paired.at[cell, 'verdict']}" if cell in paired.index else "")
+        pooled = f"{avg.successes} / {avg.trials} ({100 * avg.lo:.1f}–{100 * avg.hi:.1f} %)"
+        rows.append({"choice": avg.choice, **{t.split("_")[0]: f"{per.at[t, 'successes']} / {per.at[t, 'trials']}"
+                                              for t in TASKS if t in per.index},
+                     "pooled (Wilson 95 %)": pooled, "vs reference (paired)": test, "train s": f"{avg.train_s:.0f}"})
+    return markdown(pd.DataFrame(rows))
+
+
 def _changes(text: str) -> str:
     """A cell's changed config fields (JSON) as ``field = value, …`` ("recipe" when none)."""
     import json
@@ -270,6 +290,7 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
     "data_line_dart": ("08_data_dart.csv", _data_line),
+    "design_dart": ("08_design_dart.csv", _grid_dart),
     "throughput": ("throughput.csv", _throughput),
     "reproduce": ("reproduce.csv", _reproduce),
 }

@@ -137,10 +137,10 @@ class MujocoBackend:
         self.control_hz = float(control_hz)
         self.substeps = max(1, int(round(1.0 / (self.control_hz * self.physics_dt))))
         self.render_enabled = render
-        self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`); off in
-        # every dataset so far (docs/TRAINING.md §32)
+        self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`,
+        # docs/TRAINING.md §32); `get_backend` sets it from `SimConfig.gel_elastic_shear`
         self.elastic_normal = False  # the gel's normal response to its load in the indentation maps
-        # (`dtlib.tactile.elastic.gel_elastic_indentation`, docs/TRAINING.md §34); off in every dataset so far
+        # (`dtlib.tactile.elastic.gel_elastic_indentation`, §34); set from `SimConfig.gel_elastic_normal`
         self._cache: dict[tuple[str, str], dict] = {}
         self.spec: EpisodeSpec | None = None
         h, w = self.tactile_hw

@@ -133,7 +133,7 @@ class PybulletBackend:
         self.elastic_shear = False  # add the gel's elastic response to its load (`dtlib.tactile.elastic`; the MuJoCo
         # twin's attribute of the same name)
         self.elastic_normal = False  # the gel's normal response to its load in the indentation maps
-        # (`dtlib.tactile.elastic.gel_elastic_indentation`, docs/TRAINING.md §34); off in every dataset so far
+        # (`dtlib.tactile.elastic.gel_elastic_indentation`, docs/TRAINING.md §34); both set by `get_backend`
         self.tactile_noise = real_sensor_noise()  # read by dtlib.sim.rollout.tactile_rgb (one per finger)
         self.spec: EpisodeSpec | None = None
         self._sim = pybullet.connect(pybullet.DIRECT)
