@@ -195,6 +195,25 @@ def test_predictions_are_the_deployment_path(env):
     torch.testing.assert_close(out["draft"], full.model.act(batch, dream=False))
 
 
+def test_blind_touch_is_the_first_tactile_frame_and_moves_only_a_policy_with_touch(env, monkeypatch):
+    """`blind_touch` hands the policy the episode's first tactile frame at every step: `act`, which reads no touch,
+    scores exactly as before; `full`, which does, moves."""
+    seen = []
+    real = O.observation_batch
+    monkeypatch.setattr(O, "observation_batch", lambda policy, obs: seen.append(obs) or real(policy, obs))
+    for name, moves in (("act", False), ("full", True)):
+        policy = env["policies"][name]
+        base = O.action_errors(policy, env["data"], "smoke", stride=STRIDE)
+        seen.clear()
+        blind = O.action_errors(policy, env["data"], "smoke", stride=STRIDE, blind_touch=True)
+        assert set(blind.model) == {f"{policy.name} (touch at frame 0)"} and (blind.n_samples == base.n_samples).all()
+        firsts = [raw(p, O.TACTILE_KEY)[0] for p in held_out(env["files"])]
+        assert seen and all(any(np.array_equal(o[O.TACTILE_KEY], f) for f in firsts) for batch in seen for o in batch)
+        cols = ["pos_mm", "rot_deg", "grip_mm"]
+        same = np.allclose(blind[cols].to_numpy(), base[cols].to_numpy(), rtol=0, atol=0)
+        assert same != moves
+
+
 def test_mean_trajectory_chunk_is_the_brute_force_mean():
     rng = np.random.default_rng(0)
     train = [rng.normal(size=(n, 7)) for n in (9, 14, 20)]

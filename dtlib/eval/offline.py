@@ -20,6 +20,9 @@ did, or with what the frozen world model W_φ saw next.
   the privileged object poses, held − fixture, against their last step). Over all steps the tables are dominated
   by the transport's large moves and by the release and lift, which the expert times by the clock (a time table
   replays them; a policy sees no clock), so the phase the closed loop fails in needs its own rows.
+* ``blind_touch``: `action_errors` with every observation's tactile images replaced by the episode's first frame
+  (the gels before contact): how much the policy's chunk rests on what touch shows. A policy that reads nothing
+  from touch scores the same either way.
 * `mean_trajectory_errors`: the reference a policy must beat. It ignores the observation: at step t of a held-out
   episode of T steps it predicts, per chunk position j, the mean over the task's TRAINING episodes (length T')
   of their action at ``⌊t / T · T' + ½⌋ + j`` (the same normalised time; episodes past their end are left out
@@ -70,6 +73,7 @@ BASELINE = "mean trajectory"
 CLOCKS = {"normalised": BASELINE, "absolute": "mean trajectory (absolute t)"}  # baseline clock → model name
 ALL = "all"
 OBS_KEYS = ("obs/tpv_rgb", "obs/wrist_rgb", "obs/tactile_rgb", "obs/joint_pos", "obs/ee_pose", "obs/gripper")
+TACTILE_KEY = "obs/tactile_rgb"  # the observation `blind_touch` replaces
 
 
 # ---------------------------------------------------------------------------------------------- inputs
@@ -231,12 +235,16 @@ def chunk_target(actions: np.ndarray, t: int, chunk: int) -> tuple[np.ndarray, n
     return out, valid
 
 
-def _episode_samples(info: EpisodeInfo, steps: np.ndarray, action_targets: str = "delta") -> dict[str, Any]:
-    """The observations at `steps` and the episode's actions as the policy's targets (`to_action_targets`: the
-    error of an absolute target is that of the Δ-pose it stands for, measured from the same pose)."""
+def _episode_samples(info: EpisodeInfo, steps: np.ndarray, action_targets: str = "delta",
+                     blind_touch: bool = False) -> dict[str, Any]:
+    """The observations at `steps` (with `blind_touch`, each with the episode's first tactile frame) and the
+    episode's actions as the policy's targets (`to_action_targets`: the error of an absolute target is that of the
+    Δ-pose it stands for, measured from the same pose)."""
     with open_episode(info.path) as ep:
         data = {k: ep.read(k) for k in (*OBS_KEYS, "action")}
-    obs = [{**{k: data[k][t] for k in OBS_KEYS}, "instruction": info.instruction, CLOCK_KEY: int(t)} for t in steps]
+    touch = TACTILE_KEY
+    obs = [{**{k: data[k][t] for k in OBS_KEYS}, **({touch: data[touch][0]} if blind_touch else {}),
+            "instruction": info.instruction, CLOCK_KEY: int(t)} for t in steps]
     action = to_action_targets(data["action"], data["obs/ee_pose"], action_targets)
     return {"obs": obs, "action": np.asarray(action, np.float64), "tactile": data["obs/tactile_rgb"]}
 
@@ -268,7 +276,8 @@ class _Errors:
         return pd.DataFrame(rows, columns=list(ERROR_COLUMNS))
 
 
-def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: int, near_mm: float | None = None):
+def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: int, near_mm: float | None = None,
+             blind_touch: bool = False):
     """(info, steps, episode data, batch of steps, phase mask) over the held-out episodes, `batch_size` observations
     at a time (with `near_mm`, only the sampled steps of the fit phase, `near_fit_steps`; else the mask is None)."""
     for info in vals:
@@ -276,7 +285,7 @@ def _batches(policy: Any, vals: Sequence[EpisodeInfo], stride: int, batch_size: 
         steps = _keep(sampled_steps(info.steps, stride), mask)
         if not len(steps):
             continue
-        data = _episode_samples(info, steps, policy.model_cfg.action_targets)
+        data = _episode_samples(info, steps, policy.model_cfg.action_targets, blind_touch)
         for i in range(0, len(steps), batch_size):
             yield info, steps[i:i + batch_size], data, observation_batch(policy, data["obs"][i:i + batch_size]), mask
 
@@ -325,20 +334,21 @@ def _in_phase(valid: np.ndarray, t: int, mask: np.ndarray | None) -> np.ndarray:
 
 def action_errors(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
                   stride: int = 4, batch_size: int = 32, val_fraction: float | None = None,
-                  near_mm: float | None = None) -> pd.DataFrame:
+                  near_mm: float | None = None, blind_touch: bool = False) -> pd.DataFrame:
     """Per task (and ``all``), the mean absolute error of `policy`'s action chunk against the expert's on the held-out
     episodes of `files` (the trainer's split: `val_fraction`, default the policy's recipe), every `stride`-th step
     (with `near_mm`, only those of them near the fit, `near_fit_steps`): columns `ERROR_COLUMNS` (position mm,
-    rotation deg, gripper mm, the phase; module docstring)."""
+    rotation deg, gripper mm, the phase; module docstring). With `blind_touch`, every observation's touch is the
+    episode's first tactile frame (the model column then says so)."""
     preset, split = _setup(policy, files, preset, stride, batch_size, val_fraction)
     chunk = policy.model_cfg.chunk
     errors = _Errors()
-    for info, steps, data, batch, mask in _batches(policy, split["val"], stride, batch_size, near_mm):
+    for info, steps, data, batch, mask in _batches(policy, split["val"], stride, batch_size, near_mm, blind_touch):
         pred = predict_chunks(policy, batch)
         for t, p in zip(steps, pred, strict=True):
             target, valid = chunk_target(data["action"], int(t), chunk)
             errors.add(info.task, info.path, p, target, _in_phase(valid, int(t), mask))
-    return errors.table(policy.name, _phase(near_mm))
+    return errors.table(policy.name + (" (touch at frame 0)" if blind_touch else ""), _phase(near_mm))
 
 
 def mean_trajectory_chunk(train_actions: Sequence[np.ndarray], u: float | None, chunk: int, *,
