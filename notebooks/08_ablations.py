@@ -81,6 +81,26 @@ if "design" in tables:
     display(paired)
 
 # %% [markdown]
+# ### The design grid that was run on this machine
+#
+# The grid above at `PRESET = "cpu"` trains on the cpu preset's own data and has not been run. What was run
+# (`scripts/experiments/dart_grid.py --grid design`, docs/TRAINING.md §36) is the same six changes on top of the
+# study's best recipe on the DART demonstrations (`data/cpu_dart`: the fine in-domain trunk, the first chunk step
+# weighted 20×, bf16), each cell trained once (seed 0) and evaluated on MuJoCo seeds 0–29 of all four tasks against
+# `full` of that recipe on the same seeds (exact McNemar). Retraining alone moves a row by up to 9 of 200 successes
+# (TRAINING §32), so one training run a cell resolves only large effects.
+
+# %%
+measured = ROOT / "figures" / "08_design_dart.csv"
+if measured.is_file():
+    design_dart = pd.read_csv(measured)
+    F.plot_cells(design_dart.assign(cell=design_dart.choice), "design choices (cpu, DART data, MuJoCo)")
+    plt.show()
+    display(design_dart[design_dart.task == "average"][["choice", "successes", "trials", "rate", "lo", "hi",
+                                                        "train_s", "eval_s"]])
+    display(pd.read_csv(measured.with_name("08_design_dart_paired.csv")))
+
+# %% [markdown]
 # ## Data size
 #
 # Nested subsets by episode (`dtlib.eval.ablations.data_subset`, one fixed shuffle per task: each fraction holds
