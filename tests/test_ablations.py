@@ -246,3 +246,5 @@ def test_a_grid_table_on_the_first_trials_counts_only_those(tmp_path):
         assert (table.loc["average", "trials"], table.loc["average", "successes"]) == (len(kept), sum(kept))
         assert (table.loc["usb_insert", "lo"], table.loc["usb_insert", "hi"]) == pytest.approx(wilson(sum(kept),
                                                                                                    len(kept)))
+        trials = A.trials_table(root, ["c"], trials_per_task=below)  # the same first trials, for paired tests
+        assert list(trials.success.astype(bool)) == list(kept)

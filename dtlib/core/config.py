@@ -316,8 +316,9 @@ GEL_MODELS = {"kinematic": (False, False), "shear": (True, False), "normal": (Fa
 
 
 def gel_model(sim: SimConfig | Mapping[str, Any]) -> str:
-    """The `GEL_MODELS` name of a SimConfig's two gel fields, or of a mapping's (an episode's `recorded_sim`)."""
-    values = sim if isinstance(sim, Mapping) else sim_record(sim, GEL_FIELDS)
+    """The `GEL_MODELS` name of a SimConfig's two gel fields, or of an episode's attributes (a mapping; absent
+    fields: their defaults, `recorded_sim`)."""
+    values = recorded_sim(sim, GEL_FIELDS) if isinstance(sim, Mapping) else sim_record(sim, GEL_FIELDS)
     flags = (bool(values["gel_elastic_shear"]), bool(values["gel_elastic_normal"]))
     return next(name for name, f in GEL_MODELS.items() if f == flags)
 

@@ -333,16 +333,16 @@ def _present_files(folder: Path, task: str, seed: int) -> dict[int, Path]:
 
 
 def _check_file(path: Path, engine: str, task: str, preset: str, seed: int, attempt: int,
-                dart_sigma_mm: float = 0.0, expert: dict[str, Any] | None = None) -> int:
-    """Open an episode file (a bad one raises ValueError naming it), check its attributes (with `expert`, also the
+                dart_sigma_mm: float = 0.0, recorded: dict[str, Any] | None = None) -> int:
+    """Open an episode file (a bad one raises ValueError naming it), check its attributes (with `recorded`, also the
     expert's and the gel's, `dtlib.core.config.RECORDED_FIELDS`); return its steps."""
     with open_episode(path) as ep:
-        if expert is not None:
-            got_expert = recorded_sim(ep.attrs)
-            if got_expert != expert:
-                differ = {k: got_expert[k] for k in expert if got_expert[k] != expert[k]}
+        if recorded is not None:
+            got = recorded_sim(ep.attrs)
+            if got != recorded:
+                differ = {k: got[k] for k in recorded if got[k] != recorded[k]}
                 raise ValueError(f"episode file {path} was made with {differ}, expected "
-                                 f"{ {k: expert[k] for k in differ} } (the expert's and the gel's RECORDED_FIELDS): "
+                                 f"{ {k: recorded[k] for k in differ} } (the expert's and the gel's RECORDED_FIELDS): "
                                  "use another --out")
         want = {"task": task, "engine": engine, "preset": preset, "seed": attempt_seed(seed, task, attempt),
                 "dart_sigma_mm": float(dart_sigma_mm)}

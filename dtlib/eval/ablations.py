@@ -46,7 +46,6 @@ import pandas as pd
 
 from dtlib.core.config import (
     EXPERT_FIELDS,
-    GEL_FIELDS,
     PRESET_NAMES,
     ModelConfig,
     Preset,
@@ -293,7 +292,7 @@ def expert_label(attrs: Mapping[str, Any]) -> str:
         label = "exact" if not (far or near) else f"servo, {far:g} / {near:g} mm"
     else:
         label = f"{'touch' if e['expert_touch'] else 'spiral'}, {far:g} / {near:g} mm"
-    gel = gel_model(recorded_sim(attrs, GEL_FIELDS))
+    gel = gel_model(attrs)
     return label if gel == "kinematic" else f"{label}; gel {gel}"
 
 
@@ -350,15 +349,17 @@ TRIAL_COLUMNS = ("cell", "engine", "task", "seed", "success", "failure")
 
 
 def trials_table(root: str | os.PathLike, names: Sequence[str],
-                 results: Sequence[str] = ("results.csv",)) -> pd.DataFrame:
+                 results: Sequence[str] = ("results.csv",), trials_per_task: int | None = None) -> pd.DataFrame:
     """Every trial of the cells `names` under `root` that have results: one row per (cell, engine, task, seed) with
     its success and failure cause. Small enough to commit beside a study (``figures/*_trials.csv``), so that its
     paired tests (`paired_from_trials`) can be rerun without the trained policies. `results`: the CSVs of each
-    cell folder to read (add ``results_pybullet.csv`` for the PyBullet evaluations written beside the MuJoCo one)."""
+    cell folder to read (add ``results_pybullet.csv`` for the PyBullet evaluations written beside the MuJoCo one).
+    `trials_per_task`: only each task's trials 0 … n − 1, as in `grid_table`."""
     from dtlib.eval.evaluate import read_results
 
     rows = [{"cell": name, **{k: r[k] for k in TRIAL_COLUMNS[1:]}} for name in names for csv in results
-            for r in read_results(Path(root) / name / csv)]
+            for r in read_results(Path(root) / name / csv)
+            if trials_per_task is None or int(r["trial"]) < int(trials_per_task)]
     return pd.DataFrame(rows, columns=list(TRIAL_COLUMNS))
 
 

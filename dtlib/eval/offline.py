@@ -242,11 +242,10 @@ def _episode_samples(info: EpisodeInfo, steps: np.ndarray, action_targets: str =
     Δ-pose it stands for, measured from the same pose)."""
     with open_episode(info.path) as ep:
         data = {k: ep.read(k) for k in (*OBS_KEYS, "action")}
-    touch = TACTILE_KEY
-    obs = [{**{k: data[k][t] for k in OBS_KEYS}, **({touch: data[touch][0]} if blind_touch else {}),
+    obs = [{**{k: data[k][t] for k in OBS_KEYS}, **({TACTILE_KEY: data[TACTILE_KEY][0]} if blind_touch else {}),
             "instruction": info.instruction, CLOCK_KEY: int(t)} for t in steps]
     action = to_action_targets(data["action"], data["obs/ee_pose"], action_targets)
-    return {"obs": obs, "action": np.asarray(action, np.float64), "tactile": data["obs/tactile_rgb"]}
+    return {"obs": obs, "action": np.asarray(action, np.float64), "tactile": data[TACTILE_KEY]}
 
 
 class _Errors:

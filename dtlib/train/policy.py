@@ -73,7 +73,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from dtlib.core.config import GEL_FIELDS, Preset, gel_model, get_preset, recorded_sim
+from dtlib.core.config import Preset, gel_model, get_preset
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.data.phase import FIT_PHASE_MM
@@ -172,7 +172,7 @@ def check_episodes(files: Sequence[Path], preset: Preset, data: Any) -> str:
     for f in files:
         with open_episode(f) as ep:
             got = ep.attrs.get("preset")
-            gels.setdefault(gel_model(recorded_sim(ep.attrs, GEL_FIELDS)), f)
+            gels.setdefault(gel_model(ep.attrs), f)
         if got != preset.name:
             raise ValueError(f"data {data} holds episodes of preset {got!r} (first: {f}), not {preset.name!r}: "
                              f"make them with `python -m dtlib generate --preset {preset.name} ...`")

@@ -38,7 +38,6 @@ from data_size import DATA, EXPERIMENTS, RECIPE  # noqa: E402
 
 from dtlib.core.paths import ROOT  # noqa: E402
 from dtlib.eval import ablations as A  # noqa: E402
-from dtlib.eval.evaluate import eval_seeds  # noqa: E402
 
 FULL = "full_trunkfine_bf16_dart_w20_cachefix"  # `full` with the recipe: the preset's design, dreaming touch
 WORLD_MODEL = "data/cpu_dart/world_model_tactile"
@@ -78,9 +77,7 @@ def write_tables(grid: str, trials_per_task: int) -> pd.DataFrame:
     table.insert(1, "choice", table["cell"].str.removeprefix("full_dart_").replace(label))
     out = ROOT / "figures" / f"08_{grid}_dart.csv"
     table.to_csv(out, index=False)
-    trials = A.trials_table(EXPERIMENTS, names)
-    first = {(task, s) for task in trials["task"].unique() for s in eval_seeds(0, task, trials_per_task)}
-    trials = trials[[(t, int(s)) in first for t, s in zip(trials["task"], trials["seed"], strict=True)]]
+    trials = A.trials_table(EXPERIMENTS, names, trials_per_task=trials_per_task)
     paired = A.paired_from_trials(trials, ref, [n for n in names if n != ref])
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
     title = f"{grid.replace('_', ' ')} of full (MuJoCo, {trials_per_task} seeds a task)"

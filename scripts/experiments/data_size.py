@@ -26,7 +26,6 @@ import pandas as pd  # noqa: E402
 
 from dtlib.core.paths import ROOT  # noqa: E402
 from dtlib.eval import ablations as A  # noqa: E402
-from dtlib.eval.evaluate import eval_seeds  # noqa: E402
 
 DATA = "data/cpu_dart/hybrid.txt"
 EXPERIMENTS = ROOT / "data" / "cpu" / "experiments"
@@ -58,9 +57,7 @@ def write_tables(trials_per_task: int) -> pd.DataFrame:
     table.insert(3, "train_seed", table["cell"].isin(seed1).astype(int))
     out = ROOT / "figures" / "08_data_dart.csv"
     table.to_csv(out, index=False)
-    trials = A.trials_table(EXPERIMENTS, names + seed1)
-    first = {(task, s) for task in trials["task"].unique() for s in eval_seeds(0, task, trials_per_task)}
-    trials = trials[[(t, int(s)) in first for t, s in zip(trials["task"], trials["seed"], strict=True)]]
+    trials = A.trials_table(EXPERIMENTS, names + seed1, trials_per_task=trials_per_task)
     paired = []
     for v in VARIANTS:  # each fraction against the same variant on all the data
         ref = cell(v, 100).name

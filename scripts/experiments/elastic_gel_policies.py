@@ -27,15 +27,13 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pandas as pd  # noqa: E402
-from data_size import EXPERIMENTS  # noqa: E402
+from data_size import EXPERIMENTS, RECIPE  # noqa: E402
 
 from dtlib.core.paths import ROOT  # noqa: E402
 from dtlib.eval import ablations as A  # noqa: E402
 
 DATA = "data/cpu_touch_elastic/hybrid.txt"
 KINEMATIC = ("act_tactile_touchdata_trunkfine_bf16_w20", "act_touchdata_trunkfine_bf16_w20")  # §30's cells
-RECIPE = dict(model={"rgb_weights": "data/cpu_dart/rgb_trunk_fine/resnet18.pt"},
-              train={"first_action_weight": 20.0, "precision": "bf16"})
 RESULTS = {"mujoco": ("results.csv", 50), "pybullet": ("results_pybullet.csv", 25)}
 
 
