@@ -548,3 +548,50 @@ def test_a_clock_run_reads_the_control_step_in_training_and_at_deployment(env, a
         clock({CLOCK_KEY: torch.tensor([-1])})
     with pytest.raises(ValueError, match="ACT-family models only"):
         TDAPolicy(TDAPolicyConfig(variant="diffusion", preset="smoke"), model_cfg=clocked.model)
+
+
+def test_a_fit_aux_run_reads_the_fit_offset_back_from_the_encoder_and_is_another_recipe(env, act_run, observation):
+    from dtlib.models import losses
+    from dtlib.models.act import check_fit_aux
+    from dtlib.models.batch import FIT_KEY, fit_offset
+    from dtlib.policies.tda import TDAPolicyConfig
+
+    aux = replace(SMOKE, model=replace(SMOKE.model, fit_aux_weight=2.0))
+    rows, reference, result = another_recipe_run(env, act_run, aux, r"model.fit_aux_weight: None → 2.0", "act4_aux")
+    assert all(r["fit"] == "" for r in reference) and all(float(r["fit"]) > 0 for r in rows)
+    for r in rows:  # the total is Stage 1's loss plus the weighted read-out error
+        l1, kl, fit = (torch.tensor(float(r[k])) for k in ("l1", "kl", "fit"))
+        expected = losses.stage1_loss(l1, kl, torch.zeros(()), SMOKE.train, SMOKE.model.kl_weight) + 2.0 * fit
+        assert float(r["loss"]) == pytest.approx(float(expected), rel=1e-4)
+    policy = load_policy(result["policy"], inference="chunk")
+    model = policy.model.policy
+    assert model.fit_head is not None and load_policy(act_run["policy"]).model.policy.fit_head is None
+    policy.reset()
+    assert policy.select_action(observation).shape == (7,)  # deployment needs no privileged pose
+    batch = policy.observation_batch(observation)
+    batch[FIT_KEY] = torch.tensor([[[0.40, 0.02, 0.10, 1, 0, 0, 0], [0.401, 0.018, 0.09, 1, 0, 0, 0]]])
+    target = fit_offset(batch)
+    model.train()
+    model.zero_grad()
+    losses.fit_aux_loss(model.fit_prediction(model.encode(batch, with_actions=False)), target).backward()
+    assert model.fit_head.weight.grad.abs().sum() > 0  # the read-out shapes the encoder, not the decoder
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.encoder.parameters())
+    assert all(p.grad is None for p in model.decoder.parameters())
+    pred, tgt = torch.randn(5, 6), torch.randn(5, 6)
+    assert float(losses.fit_aux_loss(pred, tgt)) == pytest.approx(float(F.mse_loss(pred, tgt)), rel=1e-6)
+    with pytest.raises(ValueError, match=r"both be \(B, 6\)"):
+        losses.fit_aux_loss(pred[:, :3], tgt[:, :3])
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="fit_aux_weight must be a finite number ≥ 0"):
+            check_fit_aux(bad)
+    with pytest.raises(ValueError, match="fit_aux_weight must be a finite number ≥ 0"):
+        TDAPolicy(TDAPolicyConfig(variant="act", preset="smoke"), model_cfg=replace(SMOKE.model, fit_aux_weight=-2.0))
+    with pytest.raises(ValueError, match="ACT-family models only"):
+        TDAPolicy(TDAPolicyConfig(variant="diffusion", preset="smoke"), model_cfg=aux.model)
+    with pytest.raises(ValueError, match="no fit head"):
+        load_policy(act_run["policy"]).model.policy.fit_prediction(model.encode(batch, with_actions=False))
+    del batch[FIT_KEY]
+    batch.update(action=torch.zeros(1, SMOKE.model.chunk, 7), action_is_pad=torch.zeros(1, SMOKE.model.chunk,
+                                                                                            dtype=torch.bool))
+    with pytest.raises(ValueError, match="privileged/object_pose"):  # training without the labels is refused
+        policy.compute_loss(batch)

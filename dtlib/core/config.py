@@ -121,6 +121,8 @@ class ModelConfig:
     oracle_fit: bool = False  # also add the privileged fit offset (fixture − held object, base frame): perfect vision
     clock: bool = False  # ACT reads the control step since the episode began (sin-cos code into the proprio token):
     # the clock the expert times its transport and lift by, and what any controller knows (TRAINING §30)
+    fit_aux_weight: float = 0.0  # weight of an auxiliary loss: a linear head reads the privileged fit offset back from
+    # the proprio token's encoder output (labels at training time only; 0 = no head; docs/TRAINING.md §38)
 
 
 @dataclass(frozen=True)

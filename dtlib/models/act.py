@@ -26,6 +26,7 @@ output plus one dream token, so Think–Dream–Act re-runs only this decoder (`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -54,6 +55,13 @@ def check_dream_target(target: object) -> str:
     if target not in DREAM_TARGETS:
         raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {target!r}")
     return str(target)
+
+
+def check_fit_aux(weight: float) -> float:
+    """`ModelConfig.fit_aux_weight`, or a ValueError naming it unless it is a finite number ≥ 0."""
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight < 0:
+        raise ValueError(f"fit_aux_weight must be a finite number ≥ 0 (0: no fit head), got {weight!r}")
+    return float(weight)
 
 
 @dataclass
@@ -244,6 +252,8 @@ class ACTPolicy(ObservationInputs):
         self.fit = nn.Linear(6, d) if getattr(cfg, "oracle_fit", False) else None
         # the clock: a fixed sin-cos code of the control step through a linear layer, into the proprio token too
         self.clock = nn.Linear(d, d) if getattr(cfg, "clock", False) else None
+        # the fit auxiliary: a linear read-out of the privileged fit offset from the proprio token's output (training)
+        self.fit_head = nn.Linear(d, 6) if check_fit_aux(getattr(cfg, "fit_aux_weight", 0.0)) > 0 else None
         if not cfg.tactile:  # no touch: the tactile heads and projection never see an input
             self.tactile.heads.requires_grad_(False)
             self.tactile_proj.requires_grad_(False)
@@ -303,6 +313,13 @@ class ACTPolicy(ObservationInputs):
             z_tau = torch.cat([z_tac, z_tau], 1)
         return Encoded(memory=memory, tap_tpv=tap[:, 3:3 + g], tap_wrist=tap[:, 3 + g:3 + 2 * g],
                        tap_tactile=tap[:, 3 + 2 * g:], z_tau=z_tau, mu=mu, logvar=logvar)
+
+    def fit_prediction(self, enc: Encoded) -> torch.Tensor:
+        """(B, 6): the fit head's read-out of the privileged fit offset (`dtlib.models.batch.fit_offset`'s features)
+        from the proprio token's encoder output; ValueError when the model has no head (`fit_aux_weight` 0)."""
+        if self.fit_head is None:
+            raise ValueError("this model has no fit head: build it with ModelConfig.fit_aux_weight > 0")
+        return self.fit_head(enc.memory[:, 1])
 
     @staticmethod
     def _noise(batch: Mapping, mu: torch.Tensor) -> torch.Tensor:

@@ -14,6 +14,8 @@
 - `kl_divergence` — KL(N(μ, σ²) ‖ N(0, I)) of the ACT CVAE, summed over latent dims, batch mean.
 - `world_model_loss` — L_W = ‖H_dream − sg(z_τ(t+N))‖², here the mean over dimensions and batch
   (so its scale does not grow with the width of the world model's latent).
+- `fit_aux_loss` — the auxiliary of docs/TRAINING.md §38 (not in the paper): the squared error of a linear head's
+  read-out of the privileged fit offset, mean over its 6 features and the batch.
 - `stage1_loss` / `stage2_loss` — Eq. (stage1_loss) and Alg. 1:
   ``L₁ = λ_a (L_action + β_KL·KL) + λ_HSA L_HSA``, ``L₂ = L₁ + λ_W L_W``.
 """
@@ -165,6 +167,14 @@ def world_model_loss(dream: torch.Tensor, target: torch.Tensor, valid: torch.Ten
         return per.mean()
     w = valid.to(per.dtype)
     return (per * w).sum() / w.sum().clamp_min(1.0)
+
+
+def fit_aux_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the fit head's read-out (B, 6) to the privileged fit offset's features (B, 6,
+    `dtlib.models.batch.fit_offset`); ValueError unless both have that shape."""
+    if pred.shape != target.shape or pred.ndim != 2 or pred.shape[1] != 6:
+        raise ValueError(f"pred and target must both be (B, 6), got {tuple(pred.shape)}, {tuple(target.shape)}")
+    return (pred.float() - target.float().to(pred.device)).pow(2).mean()
 
 
 def stage1_loss(l_action: torch.Tensor, l_kl: torch.Tensor, l_hsa: torch.Tensor, train_cfg,

@@ -56,7 +56,7 @@ from dtlib.core.config import BaselineConfig, ModelConfig, TrainConfig, get_pres
 from dtlib.core.io import atomic_folder
 from dtlib.data.dataset import FIT_PHASE_KEY, to_command
 from dtlib.models import losses
-from dtlib.models.batch import CAMERAS, CLOCK_KEY, concat_batches
+from dtlib.models.batch import CAMERAS, CLOCK_KEY, concat_batches, fit_offset
 from dtlib.models.ensembling import TemporalEnsembler
 from dtlib.models.tda import ThinkDreamAct
 from dtlib.models.vit import ViT, from_config
@@ -76,7 +76,8 @@ STAGE1_TWINS = {  # variants whose Stage 1 is the same run
     "hsa_only": ("hsa_only", "full"), "full": ("full", "hsa_only")}
 WEIGHTS = "model.safetensors"
 WORLD_MODEL = "world_model.safetensors"
-TERMS = ("loss", "l1", "kl", "hsa", "world")  # what compute_loss may return (hsa / world where the stage has them)
+TERMS = ("loss", "l1", "kl", "hsa", "world", "fit")  # what compute_loss may return (hsa / world where the stage has
+# them, fit with ModelConfig.fit_aux_weight > 0)
 DEPLOYMENT_FIELDS = ("inference", "n_action_steps", "temporal_k", "ensemble_order")  # `load(..., **overrides)`
 
 
@@ -234,6 +235,9 @@ class TDAPolicy(Policy):
         if self.model_cfg.clock and config.variant in BASELINES:
             raise ValueError(f"model_cfg.clock is read by the ACT-family models only: {config.variant!r} has no "
                              "proprio token to add it to")
+        if self.model_cfg.fit_aux_weight and config.variant in BASELINES:
+            raise ValueError(f"model_cfg.fit_aux_weight is for the ACT-family models only: {config.variant!r} has no "
+                             "proprio token for the fit head to read")
         self.baseline_cfg = baseline_cfg or preset.baselines
         self.train_cfg = train_cfg or preset.train
         self.box_image_hw = tuple(int(v) for v in (box_image_hw or preset.sim.image_hw))
@@ -421,6 +425,9 @@ class TDAPolicy(Policy):
             valid = ~torch.as_tensor(batch["future/is_pad"]).bool() if "future/is_pad" in batch else None
             terms["world"] = losses.world_model_loss(out.dream, out.target, valid) * s.get("world", 1.0)
             total = losses.stage2_loss(terms["l1"], terms["kl"], hsa, terms["world"], tc, self.model_cfg.kl_weight)
+        if self.model_cfg.fit_aux_weight > 0:  # the fit auxiliary (TRAINING §38): privileged labels, training only
+            terms["fit"] = losses.fit_aux_loss(self.model.policy.fit_prediction(enc), fit_offset(batch))
+            total = total + self.model_cfg.fit_aux_weight * terms["fit"]
         return {"loss": total, **terms}
 
     # ------------------------------------------------------------------ deployment

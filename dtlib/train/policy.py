@@ -232,7 +232,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 # fields added after runs were recorded, with the value those runs had: recorded only when they differ from it, so
 # that the earlier runs still resume
-LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile", "clock": False}
+LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile", "clock": False,
+                      "fit_aux_weight": 0.0}
 LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32", "fit_phase_weight": 1.0}
 
 
@@ -519,8 +520,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
     extra = (IN_HAND_KEY,) if variant in ORACLES else ()  # the oracle reads the privileged in-hand offset
-    if policy.model_cfg.oracle_fit:  # … and, as the perception oracle, the object poses
-        extra = (*extra, FIT_KEY)
+    if policy.model_cfg.oracle_fit or policy.model_cfg.fit_aux_weight > 0:  # … and, as the perception oracle or
+        extra = (*extra, FIT_KEY)  # the fit auxiliary's labels (TRAINING §38), the object poses
     phase = FIT_PHASE_MM if tc.fit_phase_weight != 1.0 else None  # L_action weighs the fit phase's entries
     train_ds = EpisodeDataset(files, preset, split="train", val_fraction=options.val_fraction, stats=stats,
                               images=False, extra_keys=extra, fit_phase_mm=phase)  # the token cache: no frames

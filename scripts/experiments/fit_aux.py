@@ -1,0 +1,95 @@
+"""Does an auxiliary read-out of the fit offset teach the policy to see the fit? (docs/TRAINING.md §38; §37 item 1)
+
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/fit_aux.py [--cells base,aux,act_aux] [--table-only]
+
+§34–37 found that the trained policies steer the last centimetres by the cameras and correct as much of the fit's
+offset as `act` does (correction gain about 0.4), whether or not they read touch. Here a linear head reads the
+privileged fit offset (fixture − held object, `dtlib.models.batch.fit_offset`) back from the proprio token's encoder
+output, weighted `fit_aux_weight` in the loss (`ModelConfig.fit_aux_weight`): the labels are used in training only,
+the deployed policy reads what it always read. Every cell has the recipe of §36 (the fine in-domain trunk, the first
+chunk step weighted 20×, bf16, training seed 0) on the touch expert's demonstrations rendered on the elastic gel,
+with the trunk and the frozen tactile W_φ pretrained on that same data (`data/cpu_touch_elastic`, made as
+`scripts/experiments/elastic_gel_policies.py` says, then `pretrain-world-model --data data/cpu_touch_elastic --out
+data/cpu_touch_elastic/world_model_tactile --skip-forecaster` and `pretrain-rgb --data
+data/cpu_touch_elastic/hybrid.txt --out data/cpu_touch_elastic/rgb_trunk_fine --fine-mm 3`). Each is evaluated on
+the 50 MuJoCo and 25 PyBullet seeds a task of §36 and its correction gain recorded. Resumable. Writes
+``figures/07_fit_aux.csv`` (`study_table` per engine), ``figures/07_fit_aux_paired.csv`` (exact McNemar on the
+shared seeds, both engines pooled and apart) and ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pandas as pd  # noqa: E402
+from data_size import EXPERIMENTS  # noqa: E402
+from elastic_gel_policies import RESULTS, evaluate_pybullet  # noqa: E402
+
+from dtlib.core.paths import ROOT  # noqa: E402
+from dtlib.eval import ablations as A  # noqa: E402
+
+D = "data/cpu_touch_elastic"
+DATA, WORLD_MODEL = f"{D}/hybrid.txt", f"{D}/world_model_tactile"
+RECIPE = dict(model={"rgb_weights": f"{D}/rgb_trunk_fine/resnet18.pt"},
+              train={"first_action_weight": 20.0, "precision": "bf16"})
+WEIGHT = 1.0  # fit_aux_weight of the auxiliary cells: the read-out's MSE (features of about unit scale) beside ℓ1
+CELLS = {  # key → (cell name, variant, fit_aux_weight)
+    "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0),
+    "aux": ("act_tactile_elastic_ownwm_fitaux1", "act_tactile", WEIGHT),
+    "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT),
+    "act": ("act_elastic_ownwm", "act", 0.0),
+}
+PAIRS = (("base", "aux"), ("act", "act_aux"), ("base", "act_aux"), ("act", "base"))  # (reference, other)
+
+
+def cell(key: str) -> A.Cell:
+    """The cell of `key` (`CELLS`): the recipe, plus the fit auxiliary at its weight."""
+    name, variant, weight = CELLS[key]
+    model = {**RECIPE["model"], **({"fit_aux_weight": weight} if weight else {})}
+    return A.Cell(name, variant, model=model, train=RECIPE["train"])
+
+
+def write_tables(keys: list[str]) -> pd.DataFrame:
+    """The committed CSVs over the cells of `keys` that have results; returns the study table."""
+    names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
+    study = pd.concat([A.study_table(EXPERIMENTS, [n for n in names.values() if (EXPERIMENTS / n / csv).is_file()],
+                                     "cpu", results=csv).assign(engine=engine)
+                       for engine, (csv, _) in RESULTS.items()], ignore_index=True)
+    out = ROOT / "figures" / "07_fit_aux.csv"
+    study.to_csv(out, index=False)
+    trials = A.trials_table(EXPERIMENTS, list(names.values()), results=tuple(csv for csv, _ in RESULTS.values()))
+    trials.to_csv(out.with_name(out.stem + "_trials.csv"), index=False)
+    paired = [A.paired_from_trials(rows, names[ref], [names[other]]).assign(engines=scope)
+              for ref, other in PAIRS if ref in names and other in names
+              for scope, rows in (("both", trials), *((e, trials[trials.engine == e]) for e in RESULTS))]
+    paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
+    paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
+    print(study[["engine", "cell", "successes", "trials", "failures"]].to_string(index=False))
+    print(paired.to_string(index=False))
+    return study
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", default="base,aux,act_aux", help=f"cells to run, in order ({', '.join(CELLS)})")
+    ap.add_argument("--table-only", action="store_true", help="only rewrite the CSVs")
+    args = ap.parse_args()
+    keys = [k for k in args.cells.split(",") if k]
+    unknown = [k for k in keys if k not in CELLS]
+    if unknown:
+        ap.error(f"--cells: unknown {unknown}; expected some of {list(CELLS)}")
+    if not args.table_only:
+        for k in keys:
+            c = cell(k)
+            record = A.run_cell(c, "cpu", DATA, EXPERIMENTS, trials=RESULTS["mujoco"][1], workers=2, threads=2,
+                                world_model=WORLD_MODEL, progress=True, gain=True)
+            print(f"{c.name}: train {record['train_s']} s, eval {record['eval_s']} s", flush=True)
+            evaluate_pybullet(c.name)
+    write_tables(list(CELLS))
+
+
+if __name__ == "__main__":
+    main()
