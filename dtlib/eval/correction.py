@@ -11,6 +11,10 @@ the label — with the median residual ``|â − a|`` and the median ``|a|`` in 
 δ), so the gain says how much of an offset one query corrects: near 1 the policy servos, near 0 it ignores where
 the fit is. On exact demonstrations the labels are the plan's small steps and the gain is a weaker test.
 
+`fit_readout` asks the same steps what the fit head of a policy trained with `ModelConfig.fit_aux_weight`
+(docs/TRAINING.md §38) reads of the fit's lateral offset from the deployment observations: the median error in mm
+beside the error of reading 0, and the R² of each axis (scikit-learn).
+
 The observations go through the deployment path (`TDAPolicy.observation_batch`); the privileged fields are passed
 along so that the oracle rows read them as in training. Bad input raises a ValueError naming the argument.
 """
@@ -18,21 +22,24 @@ along so that the oracle rows read them as in training. Bad input raises a Value
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch
 
 from dtlib.core.config import Preset
 from dtlib.data.dataset import to_action_targets
 from dtlib.data.episode import open_episode
 from dtlib.eval.offline import ALL, OBS_KEYS, _setup, observation_batch, predict_chunks
 from dtlib.eval.trace import INSERTIONS, held_in_fixture
-from dtlib.models.batch import CLOCK_KEY
+from dtlib.models.batch import CLOCK_KEY, FIT_SCALE
 
 PRIVILEGED = ("privileged/in_hand_offset", "privileged/object_pose")  # read by the oracle rows
 GAIN_COLUMNS = ("model", "task", "gain", "residual_mm", "label_mm", "n_episodes", "n_samples")
+READOUT_COLUMNS = ("model", "task", "error_mm", "offset_mm", "r2_x", "r2_y", "n_episodes", "n_samples")
+FINE_LIMIT = 0.95  # |tanh| below which `offset_from_features` inverts the fine channel (tanh(300 · 6.1 mm) = 0.95)
 
 
 def gain_stats(pred: np.ndarray, label: np.ndarray) -> dict[str, float]:
@@ -48,17 +55,13 @@ def gain_stats(pred: np.ndarray, label: np.ndarray) -> dict[str, float]:
             "label_mm": 1e3 * float(np.median(np.linalg.norm(label, axis=1)))}
 
 
-def correction_gain(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
-                    low: float = 0.005, high: float = 0.040, batch_size: int = 32,
-                    val_fraction: float | None = None) -> pd.DataFrame:
-    """Per insertion task (and ``all``), `gain_stats` of `policy`'s first lateral action against the label's at the
-    held-out approach steps of `files` (the trainer's split): columns `GAIN_COLUMNS` (module docstring)."""
+def _approach_batches(policy: Any, files, preset, low: float, high: float, batch_size: int,
+                      val_fraction: float | None) -> Iterator[tuple[str, str, dict, np.ndarray, dict]]:
+    """(task, path, the episode's arrays, steps, deployment batch) for every `batch_size` approach steps (the held
+    object `low`–`high` m above the fixture's face) of the held-out insertion episodes of `files`."""
     if not (0 <= low < high):
         raise ValueError(f"low and high must satisfy 0 <= low < high (m above the fixture's face), got {low}, {high}")
     _, split = _setup(policy, files, preset, 1, batch_size, val_fraction)
-    preds: dict[str, list[np.ndarray]] = {}
-    labels: dict[str, list[np.ndarray]] = {}
-    episodes: dict[str, set[str]] = {}
     for info in split["val"]:
         if info.task not in INSERTIONS:
             continue
@@ -66,18 +69,87 @@ def correction_gain(policy: Any, files: str | os.PathLike | Sequence[str | os.Pa
             data = {k: ep.read(k) for k in (*OBS_KEYS, "action", *PRIVILEGED)}
         z = held_in_fixture(data["privileged/object_pose"])[:, 2]
         steps = np.flatnonzero((z >= low) & (z <= high))
-        if not len(steps):
-            continue
-        label = to_action_targets(data["action"], data["obs/ee_pose"], policy.model_cfg.action_targets)
-        obs = [{**{k: data[k][t] for k in (*OBS_KEYS, *PRIVILEGED)}, "instruction": info.instruction,
-                CLOCK_KEY: int(t)} for t in steps]
-        for i in range(0, len(obs), batch_size):
-            chunk = predict_chunks(policy, observation_batch(policy, obs[i:i + batch_size]))
-            for key in (info.task, ALL):
-                preds.setdefault(key, []).append(chunk[:, 0, :2])
-                labels.setdefault(key, []).append(label[steps[i:i + batch_size], :2])
-                episodes.setdefault(key, set()).add(str(info.path))
+        for i in range(0, len(steps), batch_size):
+            now = steps[i:i + batch_size]
+            obs = [{**{k: data[k][t] for k in (*OBS_KEYS, *PRIVILEGED)}, "instruction": info.instruction,
+                    CLOCK_KEY: int(t)} for t in now]
+            yield info.task, str(info.path), data, now, observation_batch(policy, obs)
+
+
+def _rows(stats, preds: dict, labels: dict, episodes: dict, name: str, columns) -> pd.DataFrame:
+    """One row per task (sorted) and ``all`` of `stats` over the concatenated predictions and labels."""
     keys = sorted(k for k in preds if k != ALL) + ([ALL] if ALL in preds else [])
-    rows = [{"model": policy.name, "task": k, **gain_stats(np.concatenate(preds[k]), np.concatenate(labels[k])),
+    rows = [{"model": name, "task": k, **stats(np.concatenate(preds[k]), np.concatenate(labels[k])),
              "n_episodes": len(episodes[k]), "n_samples": int(sum(len(p) for p in preds[k]))} for k in keys]
-    return pd.DataFrame(rows, columns=list(GAIN_COLUMNS))
+    return pd.DataFrame(rows, columns=list(columns))
+
+
+def correction_gain(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
+                    low: float = 0.005, high: float = 0.040, batch_size: int = 32,
+                    val_fraction: float | None = None) -> pd.DataFrame:
+    """Per insertion task (and ``all``), `gain_stats` of `policy`'s first lateral action against the label's at the
+    held-out approach steps of `files` (the trainer's split): columns `GAIN_COLUMNS` (module docstring)."""
+    preds: dict[str, list[np.ndarray]] = {}
+    labels: dict[str, list[np.ndarray]] = {}
+    episodes: dict[str, set[str]] = {}
+    for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
+                                                            val_fraction):
+        label = to_action_targets(data["action"][steps], data["obs/ee_pose"][steps], policy.model_cfg.action_targets)
+        chunk = predict_chunks(policy, batch)
+        for key in (task, ALL):
+            preds.setdefault(key, []).append(chunk[:, 0, :2])
+            labels.setdefault(key, []).append(label[:, :2])
+            episodes.setdefault(key, set()).add(path)
+    return _rows(gain_stats, preds, labels, episodes, policy.name, GAIN_COLUMNS)
+
+
+def offset_from_features(features: np.ndarray) -> np.ndarray:
+    """(N, 3) m: the fit offset that `fit_offset`'s (N, 6) features encode: the fine channel's inverse tanh where it
+    is below `FINE_LIMIT` in magnitude (within about ±6 mm), the coarse channel elsewhere."""
+    f = np.asarray(features, np.float64)
+    if f.ndim != 2 or f.shape[1] != 6:
+        raise ValueError(f"features must be (N, 6) (dtlib.models.batch.fit_offset), got {f.shape}")
+    coarse, fine = f[:, :3] / FIT_SCALE[0], f[:, 3:]
+    inside = np.abs(fine) < FINE_LIMIT
+    return np.where(inside, np.arctanh(np.clip(fine, -FINE_LIMIT, FINE_LIMIT)) / FIT_SCALE[1], coarse)
+
+
+def readout_stats(pred: np.ndarray, label: np.ndarray) -> dict[str, float]:
+    """Medians of the lateral |pred − label| and |label| (mm) and the R² of each lateral axis (scikit-learn) of
+    predicted fit offsets `pred` against the true ones `label` (N, 2; m)."""
+    from sklearn.metrics import r2_score
+
+    pred, label = np.asarray(pred, np.float64), np.asarray(label, np.float64)
+    if pred.shape != label.shape or pred.ndim != 2 or pred.shape[1] != 2:
+        raise ValueError(f"pred and label must both be (N, 2), got {pred.shape} and {label.shape}")
+    if len(label) < 2:
+        return dict.fromkeys(READOUT_COLUMNS[2:6], float("nan"))
+    return {"error_mm": 1e3 * float(np.median(np.linalg.norm(pred - label, axis=1))),
+            "offset_mm": 1e3 * float(np.median(np.linalg.norm(label, axis=1))),
+            "r2_x": float(r2_score(label[:, 0], pred[:, 0])), "r2_y": float(r2_score(label[:, 1], pred[:, 1]))}
+
+
+@torch.no_grad()
+def fit_readout(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLike], preset: Preset | str, *,
+                low: float = 0.005, high: float = 0.040, batch_size: int = 32,
+                val_fraction: float | None = None) -> pd.DataFrame:
+    """How well the fit head of a policy trained with `ModelConfig.fit_aux_weight` (docs/TRAINING.md §38) reads the
+    fit's lateral offset (fixture − held object, base x, y) from the deployment observations at the held-out approach
+    steps of `files`, per insertion task and ``all``: columns `READOUT_COLUMNS` (`readout_stats`; ``offset_mm`` is
+    the error of reading 0). ValueError when the policy has no fit head."""
+    model = policy.model.policy
+    if getattr(model, "fit_head", None) is None:
+        raise ValueError(f"policy {policy.name!r} has no fit head: train it with ModelConfig.fit_aux_weight > 0")
+    model.eval()
+    preds: dict[str, list[np.ndarray]] = {}
+    labels: dict[str, list[np.ndarray]] = {}
+    episodes: dict[str, set[str]] = {}
+    for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
+                                                            val_fraction):
+        features = model.fit_prediction(model.encode(batch, with_actions=False)).float().cpu().numpy()
+        poses = data["privileged/object_pose"][steps]
+        for key in (task, ALL):
+            preds.setdefault(key, []).append(offset_from_features(features)[:, :2])
+            labels.setdefault(key, []).append(poses[:, 1, :2] - poses[:, 0, :2])
+            episodes.setdefault(key, set()).add(path)
+    return _rows(readout_stats, preds, labels, episodes, policy.name, READOUT_COLUMNS)

@@ -14,7 +14,9 @@ data/cpu_touch_elastic/world_model_tactile --skip-forecaster` and `pretrain-rgb 
 data/cpu_touch_elastic/hybrid.txt --out data/cpu_touch_elastic/rgb_trunk_fine --fine-mm 3`). Each is evaluated on
 the 50 MuJoCo and 25 PyBullet seeds a task of §36 and its correction gain recorded. Resumable. Writes
 ``figures/07_fit_aux.csv`` (`study_table` per engine), ``figures/07_fit_aux_paired.csv`` (exact McNemar on the
-shared seeds, both engines pooled and apart) and ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests).
+shared seeds, both engines pooled and apart), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests)
+and ``figures/07_fit_aux_readout.csv`` (`dtlib.eval.correction.fit_readout` of the cells with a fit head: how well
+it reads the fit's lateral offset at the held-out approach steps).
 """
 
 from __future__ import annotations
@@ -52,6 +54,20 @@ def cell(key: str) -> A.Cell:
     return A.Cell(name, variant, model=model, train=RECIPE["train"])
 
 
+def readout(name: str) -> pd.DataFrame:
+    """`fit_readout` of the cell's trained policy (computed once, kept as ``fit_readout.csv`` in its folder)."""
+    from dtlib.core.io import write_text_atomic
+    from dtlib.eval.correction import fit_readout
+    from dtlib.eval.offline import final_checkpoint
+    from dtlib.policies import load_policy
+
+    path = EXPERIMENTS / name / "fit_readout.csv"
+    if not path.is_file():
+        policy = load_policy(final_checkpoint(EXPERIMENTS / name / "run"), preset="cpu", inference="chunk")
+        write_text_atomic(path, fit_readout(policy, DATA, "cpu").to_csv(index=False))
+    return pd.read_csv(path).assign(cell=name)
+
+
 def write_tables(keys: list[str]) -> pd.DataFrame:
     """The committed CSVs over the cells of `keys` that have results; returns the study table."""
     names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
@@ -67,6 +83,10 @@ def write_tables(keys: list[str]) -> pd.DataFrame:
               for scope, rows in (("both", trials), *((e, trials[trials.engine == e]) for e in RESULTS))]
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
+    heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]
+    if heads:
+        pd.concat(heads, ignore_index=True).to_csv(out.with_name(out.stem + "_readout.csv"), index=False)
+        print(pd.concat(heads, ignore_index=True).to_string(index=False))
     print(study[["engine", "cell", "successes", "trials", "failures"]].to_string(index=False))
     print(paired.to_string(index=False))
     return study
