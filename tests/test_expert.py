@@ -235,3 +235,44 @@ def test_the_centre_of_pressure_points_to_the_true_fit_in_both_twins(engine, mon
     judged = (np.abs(fit) > 0.0005) & (s != 0)
     assert judged.sum() >= 20
     assert (np.sign(fit) == s)[judged].mean() >= 0.9
+
+
+@settings(max_examples=40, deadline=None)
+@given(travel=st.floats(0.0, 0.2))
+def test_the_touch_sweep_stays_within_its_growing_reach(travel):
+    from dtlib.sim.expert import SEARCH_RADIUS, SWEEP_REACH, sweep_offset
+
+    r = SWEEP_REACH
+    assert sweep_offset(0.0) == 0.0 and sweep_offset(r) == pytest.approx(r)
+    assert sweep_offset(r + 3 * r) == pytest.approx(-2 * r) and sweep_offset(r + 3 * r + 5 * r) == pytest.approx(3 * r)
+    legs = np.cumsum([r * (2 * k - 1) for k in range(1, 7)])  # while uncapped, leg k ends at (−1)^(k+1) k·r
+    k = int(np.searchsorted(legs, travel)) + 1  # the leg `travel` lies on
+    pos = sweep_offset(travel)
+    assert abs(pos) <= min(k * r, SEARCH_RADIUS) + 1e-12
+    assert abs(sweep_offset(travel + 1e-4) - pos) == pytest.approx(1e-4, abs=1e-9)  # unit speed along the legs
+    with pytest.raises(ValueError, match="travel must be"):
+        sweep_offset(-1e-3)
+
+
+@pytest.mark.parametrize("sweep", [False, True])
+def test_the_touch_sweep_moves_the_axis_touch_leaves_blank(sweep, monkeypatch):
+    """Blocked on the face with touch pointing +x and saying nothing about y: x follows touch at TOUCH_SPEED,
+    y holds (touch search) or sweeps about where it was (`sweep`)."""
+    from dtlib.sim.expert import SWEEP_SPEED, TOUCH_SPEED, Expert, sweep_offset
+
+    backend = get_backend("mujoco", get_preset("smoke"))
+    spec = sample_episode("usb_insert", 3)
+    backend.reset(spec)
+    expert = Expert(backend, spec, search=True, touch=True, sweep=sweep)
+    monkeypatch.setattr(expert, "touch_direction", lambda rel: np.array([1.0, 0.0]))
+    offsets, goal = [], expert.obj_goal
+    monkeypatch.setattr(expert, "obj_goal", lambda z, offset: (offsets.append(np.array(offset)), goal(z, offset))[1])
+    plan = expert._touch_search(-0.01)
+    for _ in range(40):  # the physics does not move: the object stays blocked where it is
+        next(plan)
+    got = np.array(offsets)
+    np.testing.assert_allclose(got[:, 0], TOUCH_SPEED / expert.hz * np.arange(1, 41), atol=1e-12)
+    want = [sweep_offset(i * SWEEP_SPEED / expert.hz) for i in range(1, 41)] if sweep else np.zeros(40)
+    np.testing.assert_allclose(got[:, 1], want, atol=1e-12)
+    with pytest.raises(ValueError, match="needs touch=True"):
+        Expert(backend, spec, search=True, sweep=True)

@@ -34,6 +34,7 @@ class ExpertConfig(PolicyConfig):
     fixture_sigma_mm: float = 0.0  # σ of the per-episode error of its fixture-position estimate (0: exact)
     search: bool = False  # insert by contact search around the estimate (dtlib.sim.expert.Expert._contact_search)
     touch: bool = False  # with search: follow the centre of pressure (dtlib.sim.expert.Expert._touch_search)
+    sweep: bool = False  # with touch: sweep an axis the centre of pressure leaves blank (dtlib.sim.expert.sweep_offset)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -73,7 +74,7 @@ class ExpertPolicy(Policy):
         self.expert = Expert(context.backend, context.spec, context.preset.sim.control_hz,
                              in_hand_aware=self.config.in_hand_aware,
                              fixture_offset=fixture_offset(context.seed, self.config.fixture_sigma_mm),
-                             search=self.config.search, touch=self.config.touch)
+                             search=self.config.search, touch=self.config.touch, sweep=self.config.sweep)
         self._plan = self.expert.plan()
         self._last = None
         self.episode_done = False

@@ -46,6 +46,8 @@ SEARCH_PRESS = 0.0006  # m the object is commanded below the face while it sweep
 TOUCH_SPEED = 0.004  # m/s: each axis's first lateral speed towards the fit when touch gives its direction
 TOUCH_DEAD = 0.0005  # m: a centre of pressure closer than this to the object's axis (per axis) gives no direction
 TOUCH_NUDGE = 0.0001  # m per control step away from a wall contact once in the fit
+SWEEP_REACH = 0.001  # m the touch sweep's reach grows by each leg (`sweep_offset`; TRAINING §38 screened 0.3–1 mm)
+SWEEP_SPEED = 0.008  # m/s along the touch sweep (screened 2–8 mm/s)
 TOUCH_RETREAT_S = 1.0  # s of the retreat after the touch search's release (0.4 s tilted released gears: TRAINING §30)
 
 
@@ -60,6 +62,21 @@ def spiral_offset(theta: float) -> np.ndarray:
     """The spiral's point (m, x and y about its centre) at angle `theta`, its radius capped at `SEARCH_RADIUS`."""
     r = min(SEARCH_PITCH * theta / (2 * math.pi), SEARCH_RADIUS)
     return r * np.array([math.cos(theta), math.sin(theta)])
+
+
+def sweep_offset(travel: float) -> float:
+    """The touch sweep's position (m, about its anchor) after `travel` m along the legs +r, −2r, +3r, … of reach
+    growing by r = `SWEEP_REACH`, capped at `SEARCH_RADIUS`: a one-axis search that passes every point within the
+    reach reached so far."""
+    if not (travel >= 0 and math.isfinite(travel)):
+        raise ValueError(f"travel must be a finite number >= 0 (m), got {travel!r}")
+    pos, k = 0.0, 1
+    while True:
+        target = (-1.0) ** (k + 1) * min(k * SWEEP_REACH, SEARCH_RADIUS)
+        leg = abs(target - pos)
+        if travel <= leg:
+            return pos + math.copysign(travel, target - pos)
+        travel, pos, k = travel - leg, target, k + 1
 
 
 def solve_ik(backend: SimBackend, T_target: np.ndarray, q0: np.ndarray, iters: int = 40,
@@ -144,7 +161,8 @@ class Expert:
 
     def __init__(self, backend: SimBackend, spec: EpisodeSpec, control_hz: float = 30.0,
                  in_hand_aware: bool = True, fixture_offset: tuple[float, float] = (0.0, 0.0),
-                 search: bool = False, approach_offset: tuple[float, float] | None = None, touch: bool = False):
+                 search: bool = False, approach_offset: tuple[float, float] | None = None, touch: bool = False,
+                 sweep: bool = False):
         """`in_hand_aware=False` gives a *blind* expert that assumes the nominal grasp (no in-hand
         offset): what a policy without touch would do if it only knew where the object should be.
         `fixture_offset` (m, base x and y) is the error of the expert's estimate of the fixture's position
@@ -152,7 +170,9 @@ class Expert:
         `approach_offset` (m): the estimate's error after re-localising the fit at the start of the approach,
         30 mm above it (a close view of the hole next to the object: a wrist camera's error rather than a far
         view's); None keeps `fixture_offset` throughout. `touch` (with `search`): the search follows the direction
-        the support's centre of pressure gives (`_touch_search`) instead of sweeping the spiral."""
+        the support's centre of pressure gives (`_touch_search`) instead of sweeping the spiral; `sweep` (with
+        `touch`): an axis the centre of pressure gives no direction on sweeps (`sweep_offset`) while the other one
+        follows it (TRAINING §38: it did worse on the USB plugs than the touch search alone)."""
         self.fixture_offset = np.asarray(fixture_offset, dtype=float)
         if self.fixture_offset.shape != (2,) or not np.isfinite(self.fixture_offset).all():
             raise ValueError(f"fixture_offset must be two finite numbers (m), got {fixture_offset!r}")
@@ -167,6 +187,9 @@ class Expert:
         self.touch = bool(touch)  # … guided by the centre of pressure (`_touch_search`)
         if self.touch and not self.search:
             raise ValueError("touch=True guides the contact search: it needs search=True")
+        self.sweep = bool(sweep)  # … sweeping an axis the centre of pressure leaves blank
+        if self.sweep and not self.touch:
+            raise ValueError("sweep=True extends the touch search: it needs touch=True")
         self.T_cmd = backend.flange_pose()
         self.opening = 0.0
         self.failure: str | None = None
@@ -369,6 +392,7 @@ class Expert:
         z_cmd, speed = 0.003, SEARCH_DESCENT / self.hz
         inside, offset, centre, theta = False, np.zeros(2), np.zeros(2), 0.0
         step, last = np.full(2, TOUCH_SPEED / self.hz), np.zeros(2)
+        anchor, travel = np.zeros(2), np.zeros(2)  # the sweep's centre and distance per axis (`sweep`)
         for _ in range(self.steps(SEARCH_SECONDS)):
             T_obj = self.b.object_pose(v.held.name)
             z_obj = float((inv(self.b.object_pose(v.fixture.name)) @ T_obj)[2, 3])  # touch + proprioception
@@ -392,6 +416,10 @@ class Expert:
                     step = np.where(s * last < 0, np.maximum(step * 0.5, 0.00005), step)
                     last = np.where(s != 0, s, last)
                     offset = offset + s * step
+                    if self.sweep:  # an axis with no direction sweeps about where it last had one
+                        anchor = np.where(s != 0, offset, anchor)
+                        travel = np.where(s != 0, 0.0, travel + SWEEP_SPEED / self.hz)
+                        offset = np.where(s != 0, offset, anchor + [sweep_offset(d) for d in travel])
             press, sp = (0.002, 2 * speed) if inside else (SEARCH_PRESS, speed)
             z_cmd = max(min(z_cmd - sp, z_obj - 0.0002), z_obj - press, target_depth)
             self.T_cmd = self.obj_goal(z_cmd, offset) @ inv(self.T_flange_obj())
