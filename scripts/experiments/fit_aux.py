@@ -1,6 +1,7 @@
 """Does an auxiliary read-out of the fit offset teach the policy to see the fit? (docs/TRAINING.md §38; §37 item 1)
 
-    MUJOCO_GL=egl .venv/bin/python scripts/experiments/fit_aux.py [--cells base,aux,act_aux] [--table-only]
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/fit_aux.py [--cells base,aux,act_aux] [--mujoco-only]
+    MUJOCO_GL=egl .venv/bin/python scripts/experiments/fit_aux.py --table-only
 
 §34–37 found that the trained policies steer the last centimetres by the cameras and correct as much of the fit's
 offset as `act` does (correction gain about 0.4), whether or not they read touch. Here a linear head reads the
@@ -38,20 +39,23 @@ DATA, WORLD_MODEL = f"{D}/hybrid.txt", f"{D}/world_model_tactile"
 RECIPE = dict(model={"rgb_weights": f"{D}/rgb_trunk_fine/resnet18.pt"},
               train={"first_action_weight": 20.0, "precision": "bf16"})
 WEIGHT = 1.0  # fit_aux_weight of the auxiliary cells: the read-out's MSE (features of about unit scale) beside ℓ1
-CELLS = {  # key → (cell name, variant, fit_aux_weight)
-    "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0),
-    "aux": ("act_tactile_elastic_ownwm_fitaux1", "act_tactile", WEIGHT),
-    "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT),
-    "act": ("act_elastic_ownwm", "act", 0.0),
+CELLS = {  # key → (cell name, variant, fit_aux_weight, training seed)
+    "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0, 0),
+    "aux": ("act_tactile_elastic_ownwm_fitaux1", "act_tactile", WEIGHT, 0),
+    "base_seed1": ("act_tactile_elastic_ownwm_seed1", "act_tactile", 0.0, 1),
+    "aux_seed1": ("act_tactile_elastic_ownwm_fitaux1_seed1", "act_tactile", WEIGHT, 1),
+    "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT, 0),
+    "act": ("act_elastic_ownwm", "act", 0.0, 0),
 }
-PAIRS = (("base", "aux"), ("act", "act_aux"), ("base", "act_aux"), ("act", "base"))  # (reference, other)
+PAIRS = (("base", "aux"), ("base_seed1", "aux_seed1"), ("base", "base_seed1"), ("aux", "aux_seed1"),
+         ("act", "act_aux"), ("base", "act_aux"), ("act", "base"))  # (reference, other)
 
 
 def cell(key: str) -> A.Cell:
-    """The cell of `key` (`CELLS`): the recipe, plus the fit auxiliary at its weight."""
-    name, variant, weight = CELLS[key]
+    """The cell of `key` (`CELLS`): the recipe at its training seed, plus the fit auxiliary at its weight."""
+    name, variant, weight, seed = CELLS[key]
     model = {**RECIPE["model"], **({"fit_aux_weight": weight} if weight else {})}
-    return A.Cell(name, variant, model=model, train=RECIPE["train"])
+    return A.Cell(name, variant, model=model, train={**RECIPE["train"], **({"seed": seed} if seed else {})})
 
 
 def readout(name: str) -> pd.DataFrame:
@@ -83,7 +87,7 @@ def write_tables(keys: list[str]) -> pd.DataFrame:
               for scope, rows in (("both", trials), *((e, trials[trials.engine == e]) for e in RESULTS))]
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
-    heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]
+    heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]  # and the cells without a head: no readout
     if heads:
         pd.concat(heads, ignore_index=True).to_csv(out.with_name(out.stem + "_readout.csv"), index=False)
         print(pd.concat(heads, ignore_index=True).to_string(index=False))
@@ -96,6 +100,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", default="base,aux,act_aux", help=f"cells to run, in order ({', '.join(CELLS)})")
     ap.add_argument("--table-only", action="store_true", help="only rewrite the CSVs")
+    ap.add_argument("--mujoco-only", action="store_true", help="leave the PyBullet evaluation out")
     args = ap.parse_args()
     keys = [k for k in args.cells.split(",") if k]
     unknown = [k for k in keys if k not in CELLS]
@@ -107,7 +112,8 @@ def main() -> None:
             record = A.run_cell(c, "cpu", DATA, EXPERIMENTS, trials=RESULTS["mujoco"][1], workers=2, threads=2,
                                 world_model=WORLD_MODEL, progress=True, gain=True)
             print(f"{c.name}: train {record['train_s']} s, eval {record['eval_s']} s", flush=True)
-            evaluate_pybullet(c.name)
+            if not args.mujoco_only:
+                evaluate_pybullet(c.name)
     write_tables(list(CELLS))
 
 
