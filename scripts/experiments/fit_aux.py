@@ -13,11 +13,12 @@ with the trunk and the frozen tactile W_φ pretrained on that same data (`data/c
 `scripts/experiments/elastic_gel_policies.py` says, then `pretrain-world-model --data data/cpu_touch_elastic --out
 data/cpu_touch_elastic/world_model_tactile --skip-forecaster` and `pretrain-rgb --data
 data/cpu_touch_elastic/hybrid.txt --out data/cpu_touch_elastic/rgb_trunk_fine --fine-mm 3`). Each is evaluated on
-the 50 MuJoCo and 25 PyBullet seeds a task of §36 and its correction gain recorded. Resumable. Writes
-``figures/07_fit_aux.csv`` (`study_table` per engine), ``figures/07_fit_aux_paired.csv`` (exact McNemar on the
-shared seeds, both engines pooled and apart), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests)
-and ``figures/07_fit_aux_readout.csv`` (`dtlib.eval.correction.fit_readout` of the cells with a fit head: how well
-it reads the fit's lateral offset at the held-out approach steps).
+the 50 MuJoCo and 25 PyBullet seeds a task of §36 (`--mujoco-only`: MuJoCo alone, as the training-seed-1 cells
+were) and its correction gain recorded. Resumable. Writes ``figures/07_fit_aux.csv`` (`study_table` per engine),
+``figures/07_fit_aux_paired.csv`` (exact McNemar on the shared seeds, both engines pooled and apart, and both
+training seeds' MuJoCo pairs as one test), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests) and
+``figures/07_fit_aux_readout.csv`` (`dtlib.eval.correction.fit_readout` of the cells with a fit head: how well it
+reads the fit's lateral offset at the held-out approach steps).
 """
 
 from __future__ import annotations
@@ -85,6 +86,14 @@ def write_tables(keys: list[str]) -> pd.DataFrame:
     paired = [A.paired_from_trials(rows, names[ref], [names[other]]).assign(engines=scope)
               for ref, other in PAIRS if ref in names and other in names
               for scope, rows in (("both", trials), *((e, trials[trials.engine == e]) for e in RESULTS))]
+    seed1 = {CELLS[f"{k}_seed1"][0]: names[k] for k in ("base", "aux") if k in names and f"{k}_seed1" in names}
+    if len(seed1) == 2:  # both training seeds' pairs as one test: a seed-1 trial is its own (engine, task, seed)
+        mine = trials[trials.engine == "mujoco"]
+        again = mine[mine.cell.isin(list(seed1))]
+        pooled = pd.concat([mine[mine.cell.isin(list(seed1.values()))],
+                            again.assign(cell=again.cell.map(seed1), engine="mujoco/train_seed1")])
+        paired.append(A.paired_from_trials(pooled, names["base"], [names["aux"]]).assign(
+            engines="mujoco, training seeds 0 and 1"))
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
     heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]  # and the cells without a head: no readout
