@@ -49,7 +49,7 @@ CELLS = {  # key → (cell name, variant, fit_aux_weight, training seed)
     "act": ("act_elastic_ownwm", "act", 0.0, 0),
 }
 PAIRS = (("base", "aux"), ("base_seed1", "aux_seed1"), ("base", "base_seed1"), ("aux", "aux_seed1"),
-         ("act", "act_aux"), ("base", "act_aux"), ("act", "base"))  # (reference, other)
+         ("act", "act_aux"), ("base", "act_aux"), ("act", "base"), ("act", "aux"))  # (reference, other)
 
 
 def cell(key: str) -> A.Cell:
