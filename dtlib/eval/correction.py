@@ -76,8 +76,17 @@ def _approach_batches(policy: Any, files, preset, low: float, high: float, batch
             yield info.task, str(info.path), data, now, observation_batch(policy, obs)
 
 
-def _rows(stats, preds: dict, labels: dict, episodes: dict, name: str, columns) -> pd.DataFrame:
-    """One row per task (sorted) and ``all`` of `stats` over the concatenated predictions and labels."""
+def _per_task(stats, items: Iterator[tuple[str, str, np.ndarray, np.ndarray]], name: str, columns) -> pd.DataFrame:
+    """One row per task (sorted) and ``all`` of `stats` over the (task, path, prediction, label) `items`, the
+    predictions and labels of each task concatenated."""
+    preds: dict[str, list[np.ndarray]] = {}
+    labels: dict[str, list[np.ndarray]] = {}
+    episodes: dict[str, set[str]] = {}
+    for task, path, pred, label in items:
+        for key in (task, ALL):
+            preds.setdefault(key, []).append(pred)
+            labels.setdefault(key, []).append(label)
+            episodes.setdefault(key, set()).add(path)
     keys = sorted(k for k in preds if k != ALL) + ([ALL] if ALL in preds else [])
     rows = [{"model": name, "task": k, **stats(np.concatenate(preds[k]), np.concatenate(labels[k])),
              "n_episodes": len(episodes[k]), "n_samples": int(sum(len(p) for p in preds[k]))} for k in keys]
@@ -89,18 +98,12 @@ def correction_gain(policy: Any, files: str | os.PathLike | Sequence[str | os.Pa
                     val_fraction: float | None = None) -> pd.DataFrame:
     """Per insertion task (and ``all``), `gain_stats` of `policy`'s first lateral action against the label's at the
     held-out approach steps of `files` (the trainer's split): columns `GAIN_COLUMNS` (module docstring)."""
-    preds: dict[str, list[np.ndarray]] = {}
-    labels: dict[str, list[np.ndarray]] = {}
-    episodes: dict[str, set[str]] = {}
-    for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
-                                                            val_fraction):
-        label = to_action_targets(data["action"][steps], data["obs/ee_pose"][steps], policy.model_cfg.action_targets)
-        chunk = predict_chunks(policy, batch)
-        for key in (task, ALL):
-            preds.setdefault(key, []).append(chunk[:, 0, :2])
-            labels.setdefault(key, []).append(label[:, :2])
-            episodes.setdefault(key, set()).add(path)
-    return _rows(gain_stats, preds, labels, episodes, policy.name, GAIN_COLUMNS)
+    items = ((task, path, predict_chunks(policy, batch)[:, 0, :2],
+              to_action_targets(data["action"][steps], data["obs/ee_pose"][steps],
+                                policy.model_cfg.action_targets)[:, :2])
+             for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
+                                                                     val_fraction))
+    return _per_task(gain_stats, items, policy.name, GAIN_COLUMNS)
 
 
 def offset_from_features(features: np.ndarray) -> np.ndarray:
@@ -141,15 +144,12 @@ def fit_readout(policy: Any, files: str | os.PathLike | Sequence[str | os.PathLi
     if getattr(model, "fit_head", None) is None:
         raise ValueError(f"policy {policy.name!r} has no fit head: train it with ModelConfig.fit_aux_weight > 0")
     model.eval()
-    preds: dict[str, list[np.ndarray]] = {}
-    labels: dict[str, list[np.ndarray]] = {}
-    episodes: dict[str, set[str]] = {}
-    for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
-                                                            val_fraction):
-        features = model.fit_prediction(model.encode(batch, with_actions=False)).float().cpu().numpy()
-        poses = data["privileged/object_pose"][steps]
-        for key in (task, ALL):
-            preds.setdefault(key, []).append(offset_from_features(features)[:, :2])
-            labels.setdefault(key, []).append(poses[:, 1, :2] - poses[:, 0, :2])
-            episodes.setdefault(key, set()).add(path)
-    return _rows(readout_stats, preds, labels, episodes, policy.name, READOUT_COLUMNS)
+
+    def items():
+        for task, path, data, steps, batch in _approach_batches(policy, files, preset, low, high, batch_size,
+                                                                val_fraction):
+            features = model.fit_prediction(model.encode(batch, with_actions=False)).float().cpu().numpy()
+            poses = data["privileged/object_pose"][steps]
+            yield task, path, offset_from_features(features)[:, :2], poses[:, 1, :2] - poses[:, 0, :2]
+
+    return _per_task(readout_stats, items(), policy.name, READOUT_COLUMNS)

@@ -39,19 +39,19 @@ def expert_study(sigmas_mm: Sequence[float], trials: int, search: bool = False, 
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     cfg = get_preset(preset)
+    touch = touch or sweep  # the sweep extends the touch search, which is a contact search
+    search = search or touch
     rows = []
     grid = [(float(s), t) for s in sigmas_mm for t in tasks]
     for sigma, task in tqdm(grid, desc="expert study", disable=not progress):
-        policy = make_policy("expert", preset, fixture_sigma_mm=sigma, search=search or touch or sweep,
-                             touch=touch or sweep, sweep=sweep)
+        policy = make_policy("expert", preset, fixture_sigma_mm=sigma, search=search, touch=touch, sweep=sweep)
         results = [run_trial(policy, task, attempt_seed(0, task, i), cfg, engine=engine, render=False)[0]
                    for i in range(trials)]
         k = sum(r.success for r in results)
         lo, hi = wilson(k, trials)
         causes = Counter(r.failure for r in results if not r.success)
-        rows.append({"engine": engine, "search": search or touch or sweep, "touch": touch or sweep, "sweep": sweep,
-                     "sigma_mm": sigma, "task": task,
-                     "successes": k, "trials": trials, "rate": k / trials, "ci_low": lo, "ci_high": hi,
+        rows.append({"engine": engine, "search": search, "touch": touch, "sweep": sweep, "sigma_mm": sigma,
+                     "task": task, "successes": k, "trials": trials, "rate": k / trials, "ci_low": lo, "ci_high": hi,
                      "failures": "; ".join(f"{c} {n}" for c, n in sorted(causes.items()))})
     return pd.DataFrame(rows)
 

@@ -57,6 +57,9 @@ def check_dream_target(target: object) -> str:
     return str(target)
 
 
+PROPRIO_TOKEN = 1  # the proprio token's place in the encoder's sequence (CVAE latent, proprio, language, RGB, touch)
+
+
 def check_fit_aux(weight: float) -> float:
     """`ModelConfig.fit_aux_weight`, or a ValueError naming it unless it is a finite number ≥ 0."""
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight < 0:
@@ -319,7 +322,7 @@ class ACTPolicy(ObservationInputs):
         from the proprio token's encoder output; ValueError when the model has no head (`fit_aux_weight` 0)."""
         if self.fit_head is None:
             raise ValueError("this model has no fit head: build it with ModelConfig.fit_aux_weight > 0")
-        return self.fit_head(enc.memory[:, 1])
+        return self.fit_head(enc.memory[:, PROPRIO_TOKEN])
 
     @staticmethod
     def _noise(batch: Mapping, mu: torch.Tensor) -> torch.Tensor:

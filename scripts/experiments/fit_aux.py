@@ -96,7 +96,7 @@ def write_tables(keys: list[str]) -> pd.DataFrame:
             engines="mujoco, training seeds 0 and 1"))
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
-    heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]  # and the cells without a head: no readout
+    heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]  # the cells with a fit head
     if heads:
         pd.concat(heads, ignore_index=True).to_csv(out.with_name(out.stem + "_readout.csv"), index=False)
         print(pd.concat(heads, ignore_index=True).to_string(index=False))
