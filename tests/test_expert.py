@@ -249,7 +249,10 @@ def test_the_touch_sweep_stays_within_its_growing_reach(travel):
     k = int(np.searchsorted(legs, travel)) + 1  # the leg `travel` lies on
     pos = sweep_offset(travel)
     assert abs(pos) <= min(k * r, SEARCH_RADIUS) + 1e-12
-    assert abs(sweep_offset(travel + 1e-4) - pos) == pytest.approx(1e-4, abs=1e-9)  # unit speed along the legs
+    h = 1e-4  # unit speed along the legs: a step of h moves h, unless it turns (legs are ≥ 1 mm: not both ways)
+    ahead = abs(sweep_offset(travel + h) - pos)
+    behind = abs(pos - sweep_offset(travel - h)) if travel >= h else ahead
+    assert ahead <= h + 1e-12 and max(ahead, behind) == pytest.approx(h, abs=1e-9)
     with pytest.raises(ValueError, match="travel must be"):
         sweep_offset(-1e-3)
 
