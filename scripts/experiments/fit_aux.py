@@ -40,16 +40,17 @@ DATA, WORLD_MODEL = f"{D}/hybrid.txt", f"{D}/world_model_tactile"
 RECIPE = dict(model={"rgb_weights": f"{D}/rgb_trunk_fine/resnet18.pt"},
               train={"first_action_weight": 20.0, "precision": "bf16"})
 WEIGHT = 1.0  # fit_aux_weight of the auxiliary cells: the read-out's MSE (features of about unit scale) beside ℓ1
-CELLS = {  # key → (cell name, variant, fit_aux_weight, training seed)
-    "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0, 0),
-    "aux": ("act_tactile_elastic_ownwm_fitaux1", "act_tactile", WEIGHT, 0),
-    "base_seed1": ("act_tactile_elastic_ownwm_seed1", "act_tactile", 0.0, 1),
-    "aux_seed1": ("act_tactile_elastic_ownwm_fitaux1_seed1", "act_tactile", WEIGHT, 1),
-    "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT, 0),
-    "act": ("act_elastic_ownwm", "act", 0.0, 0),
+KINDS = {  # kind → (cell name at training seed 0, variant, fit_aux_weight)
+    "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0),
+    "aux": ("act_tactile_elastic_ownwm_fitaux1", "act_tactile", WEIGHT),
+    "act": ("act_elastic_ownwm", "act", 0.0),
+    "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT),
 }
-PAIRS = (("base", "aux"), ("base_seed1", "aux_seed1"), ("base", "base_seed1"), ("aux", "aux_seed1"),
-         ("act", "act_aux"), ("base", "act_aux"), ("act", "base"), ("act", "aux"))  # (reference, other)
+SEEDS = (0, 1, 2)  # training seeds a kind may run at: key ``kind`` (seed 0) or ``kind_seedS``, name ``…_seedS``
+CELLS = {(k if s == 0 else f"{k}_seed{s}"): (n if s == 0 else f"{n}_seed{s}", v, w, s)
+         for s in SEEDS for k, (n, v, w) in KINDS.items()}  # key → (cell name, variant, fit_aux_weight, seed)
+PAIRS = (("base", "aux"), ("act", "act_aux"), ("act", "base"), ("act", "aux"), ("base", "act_aux"))  # (reference,
+# other) kinds: tested at every training seed both ran, and over those seeds pooled
 
 
 def cell(key: str) -> A.Cell:
@@ -73,6 +74,24 @@ def readout(name: str) -> pd.DataFrame:
     return pd.read_csv(path).assign(cell=name)
 
 
+def key(kind: str, seed: int) -> str:
+    """The `CELLS` key of `kind` at training `seed`."""
+    return kind if seed == 0 else f"{kind}_seed{seed}"
+
+
+def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, seeds: list[int]) -> pd.DataFrame:
+    """Exact McNemar of kind `other` against `ref` over the training `seeds` as one test: each seed's pair is
+    relabelled to the seed-0 cell names, its trials counted as their own (engine, task, seed) items."""
+    parts = []
+    for s in seeds:
+        rows = trials[trials.cell.isin([names[key(ref, s)], names[key(other, s)]])]
+        rename = {names[key(ref, s)]: "reference", names[key(other, s)]: "other"}
+        parts.append(rows.assign(cell=rows.cell.map(rename), engine=rows.engine + f"/train_seed{s}"))
+    out = A.paired_from_trials(pd.concat(parts, ignore_index=True), "reference", ["other"])
+    verdict = out.verdict.str.replace("other", KINDS[other][0]).str.replace("reference", KINDS[ref][0])
+    return out.assign(cell=KINDS[other][0], reference=KINDS[ref][0], verdict=verdict)
+
+
 def write_tables(keys: list[str]) -> pd.DataFrame:
     """The committed CSVs over the cells of `keys` that have results; returns the study table."""
     names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
@@ -83,17 +102,24 @@ def write_tables(keys: list[str]) -> pd.DataFrame:
     study.to_csv(out, index=False)
     trials = A.trials_table(EXPERIMENTS, list(names.values()), results=tuple(csv for csv, _ in RESULTS.values()))
     trials.to_csv(out.with_name(out.stem + "_trials.csv"), index=False)
-    paired = [A.paired_from_trials(rows, names[ref], [names[other]]).assign(engines=scope)
-              for ref, other in PAIRS if ref in names and other in names
-              for scope, rows in (("both", trials), *((e, trials[trials.engine == e]) for e in RESULTS))]
-    seed1 = {CELLS[f"{k}_seed1"][0]: names[k] for k in ("base", "aux") if k in names and f"{k}_seed1" in names}
-    if len(seed1) == 2:  # both training seeds' pairs as one test: a seed-1 trial is its own (engine, task, seed)
-        mine = trials[trials.engine == "mujoco"]
-        again = mine[mine.cell.isin(list(seed1))]
-        pooled = pd.concat([mine[mine.cell.isin(list(seed1.values()))],
-                            again.assign(cell=again.cell.map(seed1), engine="mujoco/train_seed1")])
-        paired.append(A.paired_from_trials(pooled, names["base"], [names["aux"]]).assign(
-            engines="mujoco, training seeds 0 and 1"))
+    paired = []
+    for ref, other in PAIRS:
+        seeds = [s for s in SEEDS if key(ref, s) in names and key(other, s) in names]
+        for s in seeds:
+            engines = set(trials[trials.cell == names[key(ref, s)]].engine)
+            engines &= set(trials[trials.cell == names[key(other, s)]].engine)
+            scopes = (("both", trials), *((e, trials[trials.engine == e]) for e in sorted(engines)))
+            for scope, rows in scopes[int(len(engines) < 2):]:  # "both" only where both engines ran
+                paired.append(A.paired_from_trials(rows, names[key(ref, s)], [names[key(other, s)]]).assign(
+                    engines=scope))
+        if len(seeds) > 1:
+            for scope, rows in (("both", trials), ("mujoco", trials[trials.engine == "mujoco"])):
+                paired.append(pooled(rows, names, ref, other, seeds).assign(
+                    engines=f"{scope}, training seeds {', '.join(map(str, seeds))}"))
+    for kind in KINDS:  # one kind at two training seeds: how far seeds alone move a cell
+        for s in [s for s in SEEDS[1:] if kind in names and key(kind, s) in names]:
+            paired.append(A.paired_from_trials(trials[trials.engine == "mujoco"], names[kind],
+                                               [names[key(kind, s)]]).assign(engines="mujoco"))
     paired = pd.concat(paired, ignore_index=True) if paired else pd.DataFrame()
     paired.to_csv(out.with_name(out.stem + "_paired.csv"), index=False)
     heads = [readout(n) for k, n in names.items() if CELLS[k][2] > 0]  # the cells with a fit head
