@@ -286,6 +286,9 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "table_mujoco": ("07_table_mujoco.csv", _success),
     "table_pybullet": ("07_table_pybullet.csv", _success),
     "paired": ("07_paired.csv", _paired),
+    "main_mujoco": ("07_main_mujoco.csv", _success),  # scripts/experiments/main_tables.py: the best recipe's tables
+    "main_pybullet": ("07_main_pybullet.csv", _success),
+    "main_paired": ("07_main_paired.csv", _paired),
     "correction_study": ("07_correction_study.csv", _correction_study),
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),

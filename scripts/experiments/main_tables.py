@@ -15,7 +15,8 @@ with chunk execution on the issue's minimum, 50 MuJoCo and 25 PyBullet seeds a t
 The fit auxiliary (§38) is left out: its gain is not settled. The baselines' action heads ignore the first-step
 weight (they do not regress the chunk with ℓ1). Resumable: a finished training is skipped and a trial already in
 the results CSV is not rerun. Writes ``figures/07_main_mujoco.csv``, ``07_main_pybullet.csv`` (`success_table`),
-``07_main_paired.csv`` (exact McNemar on the paired seeds, the paper's ordering) and ``07_main_summary.csv``.
+``07_main_paired.csv`` (exact McNemar on the paired seeds, the paper's ordering), ``07_main_summary.csv`` and
+``07_main_training.csv`` (each row's stages: steps, wall seconds, last validation losses).
 """
 
 from __future__ import annotations
@@ -44,8 +45,11 @@ TRIALS = {"mujoco": 50, "pybullet": 25}  # per task: the issue's minimum on the 
 REUSED = {"act": CELLS["act"][0], "act_tactile": CELLS["base"][0]}  # rows that are fit_aux.py cells (same recipe)
 ORDER = ["full (chunk)", "dream_only (chunk)", "hsa_only (chunk)", "act_tactile (chunk)", "act (chunk)"]
 PAIRS = ([("expert", "full (chunk)")] + list(zip(ORDER[:-1], ORDER[1:], strict=True))
-         + [("full (chunk)", "act (chunk)"), ("act_tactile (chunk)", "oracle (chunk)"),
-            ("act (chunk)", "diffusion (chunk)"), ("act (chunk)", "flow (chunk)")])  # (A, B), the paper's ordering
+         + [("full (chunk)", "act (chunk)"), ("dream_only (chunk)", "act_tactile (chunk)"),
+            ("full (chunk)", "hsa_only (chunk)"), ("dream_only (chunk)", "act (chunk)"),
+            ("oracle (chunk)", "act (chunk)"), ("act (chunk)", "diffusion (chunk)"),
+            ("act (chunk)", "flow (chunk)")])  # (A, B): the paper's ordering, then each Stage 2 against its own
+# Stage 1, the best row and the oracle against act, the baselines against act
 
 
 def preset():
@@ -86,7 +90,23 @@ def evaluate(variant: str, engine: str) -> None:
                **({} if variant == "expert" else {"inference": "chunk", "envs": 4, "progress": True}))
 
 
+def training_table() -> pd.DataFrame:
+    """Each trained row's stages: steps, logged wall seconds and the last validation losses (``log.csv``)."""
+    out = []
+    for v in TRAINABLE:
+        for log in sorted(run_folder(v).glob("stage*/log.csv")):
+            val = pd.read_csv(log)
+            val = val[val.split == "val"].iloc[-1]
+            start = STAGE2_INIT[v] if log.parent.name == "stage2" and v in STAGE2_INIT else ""  # whose Stage 1
+            out.append({"row": v, "stage": log.parent.name, "from": start, "steps": int(val.step),
+                        "wall_s": round(val.wall_s),
+                        **{f"val_{k}": round(float(val[k]), 4) for k in ("loss", "l1", "kl", "hsa", "world")
+                           if pd.notna(val[k])}})
+    return pd.DataFrame(out)
+
+
 def write_tables() -> None:
+    training_table().to_csv(ROOT / "figures" / "07_main_training.csv", index=False)
     results = pd.DataFrame(E.read_results(RESULTS))
     summary = E.summarise(results)
     fig = ROOT / "figures"
