@@ -14,7 +14,9 @@ with the trunk and the frozen tactile W_φ pretrained on that same data (`data/c
 data/cpu_touch_elastic/world_model_tactile --skip-forecaster` and `pretrain-rgb --data
 data/cpu_touch_elastic/hybrid.txt --out data/cpu_touch_elastic/rgb_trunk_fine --fine-mm 3`). Each is evaluated on
 the 50 MuJoCo and 25 PyBullet seeds a task of §36 (`--mujoco-only`: MuJoCo alone, as the training-seed-1 cells
-were) and its correction gain recorded. Resumable. Writes ``figures/07_fit_aux.csv`` (`study_table` per engine),
+were) and its correction gain recorded. A cell is a kind (`KINDS`: `base`, `aux`, `act`, `act_aux`) at a
+training seed (`SEEDS`; key ``aux_seed2`` etc.); pairs are tested at each seed and pooled over the seeds that ran.
+Resumable. Writes ``figures/07_fit_aux.csv`` (`study_table` per engine),
 ``figures/07_fit_aux_paired.csv`` (exact McNemar on the shared seeds, both engines pooled and apart, and both
 training seeds' MuJoCo pairs as one test), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests) and
 ``figures/07_fit_aux_readout.csv`` (`dtlib.eval.correction.fit_readout` of the cells with a fit head: how well it
