@@ -17,8 +17,8 @@ the 50 MuJoCo and 25 PyBullet seeds a task of §36 (`--mujoco-only`: MuJoCo alon
 were) and its correction gain recorded. A cell is a kind (`KINDS`: `base`, `aux`, `act`, `act_aux`) at a
 training seed (`SEEDS`; key ``aux_seed2`` etc.); pairs are tested at each seed and pooled over the seeds that ran.
 Resumable. Writes ``figures/07_fit_aux.csv`` (`study_table` per engine),
-``figures/07_fit_aux_paired.csv`` (exact McNemar on the shared seeds, both engines pooled and apart, and both
-training seeds' MuJoCo pairs as one test), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests) and
+``figures/07_fit_aux_paired.csv`` (exact McNemar on the shared seeds, both engines pooled and apart, and each pair
+pooled over its training seeds as one test), ``figures/07_fit_aux_trials.csv`` (every trial, to rerun the tests) and
 ``figures/07_fit_aux_readout.csv`` (`dtlib.eval.correction.fit_readout` of the cells with a fit head: how well it
 reads the fit's lateral offset at the held-out approach steps).
 """
@@ -49,8 +49,15 @@ KINDS = {  # kind → (cell name at training seed 0, variant, fit_aux_weight)
     "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT),
 }
 SEEDS = (0, 1, 2)  # training seeds a kind may run at: key ``kind`` (seed 0) or ``kind_seedS``, name ``…_seedS``
-CELLS = {(k if s == 0 else f"{k}_seed{s}"): (n if s == 0 else f"{n}_seed{s}", v, w, s)
-         for s in SEEDS for k, (n, v, w) in KINDS.items()}  # key → (cell name, variant, fit_aux_weight, seed)
+
+
+def key(kind: str, seed: int) -> str:
+    """The `CELLS` key of `kind` at training `seed` (its cell name is the seed-0 name with the same suffix)."""
+    return kind if seed == 0 else f"{kind}_seed{seed}"
+
+
+CELLS = {key(k, s): (key(n, s), v, w, s) for s in SEEDS for k, (n, v, w) in KINDS.items()}  # key → (cell name,
+# variant, fit_aux_weight, seed)
 PAIRS = (("base", "aux"), ("act", "act_aux"), ("act", "base"), ("act", "aux"), ("base", "act_aux"))  # (reference,
 # other) kinds: tested at every training seed both ran, and over those seeds pooled
 
@@ -74,11 +81,6 @@ def readout(name: str) -> pd.DataFrame:
         policy = load_policy(final_checkpoint(EXPERIMENTS / name / "run"), preset="cpu", inference="chunk")
         write_text_atomic(path, fit_readout(policy, DATA, "cpu").to_csv(index=False))
     return pd.read_csv(path).assign(cell=name)
-
-
-def key(kind: str, seed: int) -> str:
-    """The `CELLS` key of `kind` at training `seed`."""
-    return kind if seed == 0 else f"{kind}_seed{seed}"
 
 
 def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, seeds: list[int]) -> pd.DataFrame:

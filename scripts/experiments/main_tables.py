@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -33,6 +32,7 @@ from fit_aux import CELLS, DATA, RECIPE, WORLD_MODEL  # noqa: E402
 
 from dtlib.core.config import get_preset  # noqa: E402
 from dtlib.core.paths import ROOT  # noqa: E402
+from dtlib.eval import ablations as A  # noqa: E402
 from dtlib.eval import evaluate as E  # noqa: E402
 from dtlib.eval import tables  # noqa: E402
 from dtlib.eval.offline import final_checkpoint  # noqa: E402
@@ -53,9 +53,8 @@ PAIRS = ([("expert", "full (chunk)")] + list(zip(ORDER[:-1], ORDER[1:], strict=T
 
 
 def preset():
-    """The cpu preset with the recipe's model and training fields."""
-    base = get_preset("cpu")
-    return replace(base, model=replace(base.model, **RECIPE["model"]), train=replace(base.train, **RECIPE["train"]))
+    """The cpu preset with the recipe's model and training fields (as a `fit_aux.py` cell applies them)."""
+    return A.Cell("main_tables", model=RECIPE["model"], train=RECIPE["train"]).preset(get_preset("cpu"))
 
 
 def run_folder(variant: str):
@@ -112,11 +111,12 @@ def write_tables() -> None:
     fig = ROOT / "figures"
     summary.drop(columns=["checkpoint"]).to_csv(fig / "07_main_summary.csv", index=False)
     main = summary[summary.inference.isin(["chunk", "scripted"])]
+    rows = {}
     for engine in TRIALS:
         table = tables.success_table(main, engine)
         table.to_csv(fig / f"07_main_{engine}.csv")
         print(table.to_string())
-    rows = {e: set(tables.success_table(main, e).index) for e in TRIALS}
+        rows[engine] = set(table.index)
     paired = pd.concat([tables.paired_table(results, e, [p for p in PAIRS if set(p) <= rows[e]]) for e in TRIALS],
                        ignore_index=True)
     paired.to_csv(fig / "07_main_paired.csv", index=False)
