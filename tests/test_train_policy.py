@@ -91,6 +91,8 @@ def test_every_variant_trains_and_its_checkpoint_acts(env, runs, observation, va
     assert policy.dreams == (stage == 2) and policy.touch == (variant != "act")
     assert (folder / WORLD_MODEL).is_file() == (variant != "act")
     assert policy.provenance["data_digest"] == TP.data_digest(list_episodes(env["data"]))
+    host = policy.provenance["host"]  # which machine trained it (training is not bit-identical across CPUs)
+    assert host["torch"] == torch.__version__ and host["cores"] == os.cpu_count() and host["torch_threads"] >= 1
     policy.reset()
     action = policy.select_action(observation)
     assert action.shape == (7,) and action.dtype == np.float32 and np.isfinite(action).all()
@@ -136,6 +138,42 @@ def test_stage2_starts_where_stage1_ended(env, runs, observation):
     assert start.stage == 2 and start.dreams and not start.model.policy.dream_proj.weight.any()
     stage1 = load_policy(runs["hsa_only"]["stage1"]["best"])
     np.testing.assert_allclose(start.predict_chunk(observation), stage1.predict_chunk(observation), atol=1e-6)
+
+
+def test_stage2_budget_control_trains_the_draft_alone(env, runs, observation):
+    """`TrainConfig.stage2_dream=False` (TRAINING §42): Stage 2's schedule on Stage 1's loss. It starts from the
+    Stage-1 twin although that recipe recorded the default, logs no L_W, leaves F_η and the dream's (zeroed)
+    projection weight as they started, trains the decoder, and the checkpoint acts on its draft."""
+    preset = replace(SMOKE, train=replace(SMOKE.train, stage2_dream=False))
+    init = runs["act_tactile"]["stage1"]["best"]
+    result = train_policy("dream_only", preset, env["data"], env["root"] / "dream_only_nodream", init=init,
+                          world_model=env["wm"], cache_root=env["cache"], progress=False, options=OPTIONS, threads=1)
+    rows = read_log(result["policy"].parent / "log.csv")
+    assert [int(r["step"]) for r in rows if r["split"] == "train"] == [1, 2, 3]
+    assert all(r["l1"] and r["kl"] and not r["world"] for r in rows)
+    start, control = TP.stage2_start(init, "dream_only"), load_policy(result["policy"], name="dream_only")
+    assert control.stage == 2 and not control.dreams and not control.train_cfg.stage2_dream
+    before, after = start.model.state_dict(), control.model.state_dict()
+    for k in after:
+        if k.startswith("forecaster.") or k == "policy.dream_proj.weight":  # its bias carries H_null = 0: trains
+            torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)
+    assert any(not torch.equal(after[k], before[k]) for k in after if k.startswith("policy.decoder"))
+    batch = control.observations_batch([observation])
+    np.testing.assert_array_equal(control.chunks_of_batch(batch), control.chunks_of_batch(batch, dream=False))
+
+
+def test_think_only_deploys_a_dreaming_checkpoint_on_its_draft(runs, observation):
+    from dtlib.eval.evaluate import evaluate, inference_label
+
+    folder = runs["dream_only"]["policy"]
+    dreaming, draft = load_policy(folder, inference="chunk"), load_policy(folder, inference="chunk", think_only=True)
+    assert dreaming.dreams and not draft.dreams and inference_label(draft) == "chunk, draft"
+    batch = draft.observations_batch([observation])
+    np.testing.assert_array_equal(draft.predict_chunk(observation), dreaming.chunks_of_batch(batch, dream=False)[0])
+    assert not np.array_equal(draft.predict_chunk(observation), dreaming.predict_chunk(observation))
+    with pytest.raises(ValueError, match="think_only applies to a Stage-2 checkpoint that dreams"):
+        evaluate(runs["act_tactile"]["policy"], "mujoco", "peg_in_hole", trials=1, out=folder.parent / "x.csv",
+                 preset="smoke", think_only=True, progress=False)
 
 
 def test_checkpoint_refuses_another_variant_or_preset(runs):

@@ -142,6 +142,8 @@ class TrainConfig:
     # the privileged poses at training time only, `dtlib.data.phase`; docs/TRAINING.md §28)
     lambda_hsa: float = 1.0  # λ_HSA: 1.0 in the App. B table, 0.1 in the draft text
     lambda_w: float = 1.0  # λ_W
+    stage2_dream: bool = True  # False: Stage 2 without the dream, the budget control of docs/TRAINING.md §42 (the
+    # Stage-1 loss on the draft alone at Stage 2's schedule; no F_η, no L_W; the policy then acts on its draft)
     precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision;
     # the cpu preset's)
     seed: int = 0  # seed of every trainer

@@ -77,7 +77,7 @@ from dtlib.eval.stats import binomial_floor, wilson
 from dtlib.policies.base import Policy
 from dtlib.policies.expert import ExpertPolicy
 from dtlib.policies.registry import available_policies, load_policy, make_policy
-from dtlib.policies.tda import TDAPolicy
+from dtlib.policies.tda import DREAM_VARIANTS, TDAPolicy
 from dtlib.sim.rollout import ENGINES
 from dtlib.sim.tasks import TASKS
 
@@ -145,7 +145,8 @@ def resolve_checkpoint(policy: str | os.PathLike) -> Path:
 
 
 def policy_spec(policy: str | os.PathLike, preset: Preset | str, variant: str | None = None,
-                inference: str | None = None, n_action_steps: int | None = None) -> PolicySpec:
+                inference: str | None = None, n_action_steps: int | None = None,
+                think_only: bool = False) -> PolicySpec:
     """Validate the policy arguments (no loading): `policy` is ``"expert"`` or a checkpoint / run folder."""
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(preset, Preset):
@@ -157,8 +158,10 @@ def policy_spec(policy: str | os.PathLike, preset: Preset | str, variant: str | 
     if n_action_steps is not None and (isinstance(n_action_steps, bool) or not isinstance(n_action_steps, int)
                                        or n_action_steps < 0):
         raise ValueError(f"n_action_steps must be an integer >= 0 (0: the whole chunk), got {n_action_steps!r}")
-    overrides = tuple((k, v) for k, v in (("inference", inference), ("n_action_steps", n_action_steps))
-                      if v is not None)
+    if not isinstance(think_only, bool):
+        raise ValueError(f"think_only must be True or False, got {think_only!r}")
+    overrides = tuple((k, v) for k, v in (("inference", inference), ("n_action_steps", n_action_steps),
+                                          ("think_only", think_only or None)) if v is not None)
     if str(policy) == EXPERT:
         if variant not in (None, EXPERT):
             raise ValueError(f"policy 'expert' is not variant {variant!r}")
@@ -179,13 +182,15 @@ def build_policy(spec: PolicySpec) -> Policy:
 
 def inference_label(policy: Policy) -> str:
     """How `policy` acts: ``scripted`` (not a learned policy), ``ensemble``, ``chunk`` (whole chunks) or
-    ``chunk:K`` (the first K actions of each chunk)."""
+    ``chunk:K`` (the first K actions of each chunk); ``, draft`` follows when a Stage-2 checkpoint that dreams is
+    deployed `think_only` (its THINK pass alone)."""
     if not isinstance(policy, TDAPolicy):
         return "scripted"
+    draft = ", draft" if policy.config.think_only else ""
     if policy.config.inference == "ensemble":
-        return "ensemble"
+        return "ensemble" + draft
     k = policy.n_action_steps
-    return "chunk" if k == policy.model_cfg.chunk else f"chunk:{k}"
+    return ("chunk" if k == policy.model_cfg.chunk else f"chunk:{k}") + draft
 
 
 # ---------------------------------------------------------------------------------------------- results CSV
@@ -343,14 +348,16 @@ def _positive(name: str, value: Any) -> int:
 def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str = "all", trials: int = 100,
              seed: int = 0, out: str | os.PathLike = "results.csv", preset: Preset | str = "cpu", workers: int = 1,
              inference: str | None = None, n_action_steps: int | None = None, variant: str | None = None,
-             threads: int = 1, progress: bool = True, on_trial: OnTrial | None = None, envs: int = 1) -> pd.DataFrame:
+             threads: int = 1, progress: bool = True, on_trial: OnTrial | None = None, envs: int = 1,
+             think_only: bool = False) -> pd.DataFrame:
     """Run the trials of `policy` on `engine` not yet in the results CSV `out` and return this evaluation's rows
     (those run now and those found), typed as `read_results` types them.
 
     `policy`: ``"expert"`` or a checkpoint / run folder (`resolve_checkpoint`); `tasks`: names, a comma-separated
     string or ``"all"``; `trials` seeds per task (`eval_seeds`); `preset`: a name or a `Preset` (its name must be
     the checkpoint's); `variant`: the registry name the checkpoint must hold; `inference` / `n_action_steps`:
-    deployment overrides; `workers` > 1: spawned processes; `threads`: torch threads of each process running
+    deployment overrides; `think_only`: a Stage-2 checkpoint that dreams acts on its draft alone (the THINK pass,
+    docs/TRAINING.md §42); `workers` > 1: spawned processes; `threads`: torch threads of each process running
     trials (this one with one worker); `on_trial(row, n_done)` is called after each row is written; `envs` > 1:
     episodes stepped side by side in each process with the policy's queries batched (`run_trials`).
     """
@@ -362,12 +369,16 @@ def evaluate(policy: str | os.PathLike, engine: str, tasks: Sequence[str] | str 
     _positive("threads", threads)
     _positive("envs", envs)
     eval_seed(seed, task_list[0], 0)  # validates the seed
-    spec = policy_spec(policy, preset, variant, inference, n_action_steps)
+    spec = policy_spec(policy, preset, variant, inference, n_action_steps, think_only)
     out = Path(out)
     if out.exists() and not out.is_file():
         raise ValueError(f"--out {out} exists and is not a file")
     out.parent.mkdir(parents=True, exist_ok=True)
     built = build_policy(spec)
+    if think_only and not (isinstance(built, TDAPolicy) and built.variant in DREAM_VARIANTS and built.stage == 2
+                           and built.train_cfg.stage2_dream):
+        raise ValueError(f"think_only applies to a Stage-2 checkpoint that dreams (dream_only, full); "
+                         f"{spec.checkpoint} does not dream")
     name, label = built.name, inference_label(built)
     base = {"engine": engine, "policy": name, "checkpoint": spec.checkpoint, "inference": label,
             "preset": spec.preset.name, "base_seed": seed}
@@ -485,7 +496,7 @@ def _cmd(args: argparse.Namespace) -> int:
     try:
         rows = evaluate(args.policy, args.engine, args.task, args.trials, args.seed, args.out, preset=args.preset,
                         workers=args.workers, inference=args.inference, n_action_steps=args.n_action_steps,
-                        variant=args.variant, threads=args.threads, envs=args.envs)
+                        variant=args.variant, threads=args.threads, envs=args.envs, think_only=args.think_only)
     except ValueError as err:  # bad arguments, another checkpoint or a bad CSV: say so without a traceback
         print(f"python -m dtlib evaluate: error: {err}", file=sys.stderr)
         return 2
@@ -513,4 +524,6 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inference", default=None, help="chunk or ensemble (default: the checkpoint's)")
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="actions executed per chunk with --inference chunk (0: the whole chunk)")
+    p.add_argument("--think-only", action="store_true",
+                   help="a Stage-2 dream_only / full checkpoint acts on its draft alone (no dream)")
     p.set_defaults(func=_cmd)

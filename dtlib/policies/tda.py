@@ -78,7 +78,8 @@ WEIGHTS = "model.safetensors"
 WORLD_MODEL = "world_model.safetensors"
 TERMS = ("loss", "l1", "kl", "hsa", "world", "fit")  # what compute_loss may return (hsa / world where the stage has
 # them, fit with ModelConfig.fit_aux_weight > 0)
-DEPLOYMENT_FIELDS = ("inference", "n_action_steps", "temporal_k", "ensemble_order")  # `load(..., **overrides)`
+DEPLOYMENT_FIELDS = ("inference", "n_action_steps", "temporal_k", "ensemble_order",
+                     "think_only")  # what `load(..., **overrides)` may change
 
 
 def fit_phase_weights(batch: Mapping[str, Any], train_cfg: TrainConfig) -> torch.Tensor | None:
@@ -127,6 +128,8 @@ class TDAPolicyConfig(PolicyConfig):
     n_action_steps: int = 0  # actions executed per chunk in "chunk" mode (0: the whole chunk); 0 or 1 for "ensemble"
     temporal_k: float | None = None  # ensembling decay λ of w ∝ exp(−λ·age); None: the preset's ModelConfig.temporal_k
     ensemble_order: Literal["age", "act"] = "age"  # weight by age (paper) or by arrival (ACT's code)
+    think_only: bool = False  # act on the THINK pass alone (the draft) even after Stage 2: what the dream adds at
+    # inference (docs/TRAINING.md §42)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -272,8 +275,10 @@ class TDAPolicy(Policy):
 
     @property
     def dreams(self) -> bool:
-        """Think–Dream–Act at every query: the dreaming variants after Stage 2."""
-        return self.variant in DREAM_VARIANTS and self.stage == 2
+        """Think–Dream–Act at every query: the dreaming variants after a Stage 2 that trained the dream
+        (`TrainConfig.stage2_dream`), unless deployed `think_only`."""
+        return (self.variant in DREAM_VARIANTS and self.stage == 2 and self.train_cfg.stage2_dream
+                and not self.config.think_only)
 
     @property
     def n_action_steps(self) -> int:
@@ -289,7 +294,7 @@ class TDAPolicy(Policy):
         self.stage = stage
         if stage == 1 and not hasattr(self.model, "forecaster"):  # a baseline: no F_η, no H_null
             return
-        self.model.forecaster.requires_grad_(stage == 2)
+        self.model.forecaster.requires_grad_(stage == 2 and self.train_cfg.stage2_dream)
         self.model.policy.null_dream.requires_grad_(bool(self.model_cfg.learned_null) and stage == 1)
 
     # ------------------------------------------------------------------ construction and checkpoints
@@ -350,8 +355,9 @@ class TDAPolicy(Policy):
         on another preset than `preset` (when given), naming both.
 
         `overrides`: deployment fields of `TDAPolicyConfig` (`inference`, `n_action_steps`, `temporal_k`,
-        `ensemble_order`) to act differently from how it was saved. `as_variant`: load a Stage-1 checkpoint as
-        its twin (`STAGE1_TWINS`: `hsa_only` as `full`, `act_tactile` as `dream_only`), the start of Stage 2.
+        `ensemble_order`, `think_only`) to act differently from how it was saved. `as_variant`: load a Stage-1
+        checkpoint as its twin (`STAGE1_TWINS`: `hsa_only` as `full`, `act_tactile` as `dream_only`), the start of
+        Stage 2.
         """
         from safetensors.torch import load_file
 
@@ -406,6 +412,8 @@ class TDAPolicy(Policy):
         (``{"l1": n_valid_here · world / n_valid_all, ...}``, `dtlib.train.policy`)."""
         model = self.model if module is None else module
         stage = self.stage
+        if stage == 2 and not self.train_cfg.stage2_dream:  # the budget control: Stage 1's loss, Stage 2's schedule
+            stage = 1
         self.model.policy.check(batch, actions=True, boxes=self.uses_hsa, future=stage == 2)
         out = model(batch, stage)
         enc = out.encoded

@@ -73,7 +73,8 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from dtlib.core.config import Preset, gel_model, get_preset
+from dtlib.core.config import Preset, TrainConfig, gel_model, get_preset
+from dtlib.core.host import host_info
 from dtlib.core.io import atomic_folder, write_text_atomic
 from dtlib.data.dataset import EpisodeDataset
 from dtlib.data.phase import FIT_PHASE_MM
@@ -234,7 +235,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
 # that the earlier runs still resume
 LATER_MODEL_FIELDS = {"oracle_fit": False, "wrist_crop": FULL_FRAME, "dream_target": "tactile", "clock": False,
                       "fit_aux_weight": 0.0}
-LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32", "fit_phase_weight": 1.0}
+LATER_TRAIN_FIELDS = {"first_action_weight": 1.0, "precision": "fp32", "fit_phase_weight": 1.0, "stage2_dream": True}
+STAGE2_ONLY = ("train.stage2_dream",)  # training fields Stage 1 never reads: a Stage-1 init may differ in them
 
 
 def without_defaults(config: dict, later: dict) -> dict:
@@ -449,11 +451,14 @@ def _stage1_policy(variant: str, preset: Preset, world_path: Path | None,
                                         baseline_cfg=preset.baselines, **extra)
 
 
-def stage2_start(init: str | os.PathLike, variant: str) -> TDAPolicy:
+def stage2_start(init: str | os.PathLike, variant: str, train_cfg: TrainConfig | None = None) -> TDAPolicy:
     """Stage 2's starting point: the Stage-1 policy folder `init` as `variant` in Stage 2, with the dream token's
     projection zeroed (Stage 1 fed it only H_null = 0, so its weight was still random: module docstring). Its
-    final action then equals its draft until Stage 2 trains the projection."""
+    final action then equals its draft until Stage 2 trains the projection. `train_cfg`: Stage 2's training
+    config (`check_init` has made sure it differs from the Stage-1 one only in `STAGE2_ONLY` fields)."""
     policy = TDAPolicy.load(init, as_variant=variant)
+    if train_cfg is not None:
+        policy.train_cfg = train_cfg
     policy.set_stage(2)
     with torch.no_grad():
         policy.model.policy.dream_proj.weight.zero_()
@@ -472,7 +477,7 @@ def check_init(variant: str, init: Path, want: dict) -> None:
     have = (data.get("provenance") or {}).get("recipe")
     if have is None:
         raise ValueError(f"init {init} has no training recipe in policy.json: it was not written by train_policy")
-    diff = changed_fields(have, want, ignore=("variant", "policy.variant", "steps"))
+    diff = changed_fields(have, want, ignore=("variant", "policy.variant", "steps", *STAGE2_ONLY))
     if diff:
         raise ValueError(f"init {init} was trained with another Stage-1 recipe than {variant!r} would use ({diff})")
 
@@ -515,7 +520,7 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
     if stage == 1:
         policy = _stage1_policy(variant, preset, world_path, world_rgb_path)
     else:  # the Stage-1 weights, statistics and W_φ, as this variant
-        policy = stage2_start(init, variant)
+        policy = stage2_start(init, variant, preset.train)
 
     # data: train / val episodes, statistics (Stage 2: the Stage-1 ones), frozen tokens
     stats = policy.normalizer.stats if policy.normalizer is not None else None
@@ -552,7 +557,8 @@ def _run_stage(variant: str, preset: Preset, files: list[Path], digest: str, out
         sampler.position, step, best_val = state["position"], state["step"], state["best_val"]
         history = state["history"]
     policy.provenance = {"data_digest": digest, "world_model_digest": world_digest, "recipe": now, "stage": stage,
-                         "gel": gel}  # the episodes' gel model: the closed loop renders touch with it
+                         "gel": gel,  # the episodes' gel model: the closed loop renders touch with it
+                         "host": host_info()}  # not part of the recipe: another machine may resume the run
     model = policy.model
     module = model
     if dist.on:
