@@ -110,3 +110,13 @@ def test_the_design_block_shows_each_cells_tasks_pool_and_paired_test(tmp_path):
     lo, hi = wilson(3, 60)
     assert f"| full (reference) | 2 / 30 | 1 / 30 | 3 / 60 ({100 * lo:.1f}–{100 * hi:.1f} %) |  | 600 |" in table
     assert "| N=1 | 0 / 30 | 3 / 30 | 3 / 60 " in table and "| 2–2, p = 1, no measurable difference | 600 |" in table
+
+
+def test_the_stage2_control_block_shows_each_rows_count_interval_and_tasks(tmp_path):
+    pd.DataFrame({"engine": ["mujoco"], "train_seed": [1], "row": ["dream_only (chunk, draft)"], "successes": [7],
+                  "trials": [200], "wilson_lo": [0.017], "wilson_hi": [0.0706], "peg_in_hole": [1], "usb_insert": [0],
+                  "gear_assembly": [6], "tool_stabilization": [0]}).to_csv(tmp_path / "07_stage2_control.csv",
+                                                                            index=False)
+    text = R.block("stage2_control", tmp_path)
+    assert "| engine | training seed | row | successes [Wilson 95 %] | per task (peg / usb / gear / tool) |" in text
+    assert "| mujoco | 1 | dream_only (chunk, draft) | 7 / 200 [1.7–7.1 %] | 1 / 0 / 6 / 0 |" in text

@@ -72,6 +72,18 @@ def _paired(path: Path) -> str:
     return markdown(out)
 
 
+def _stage2_control(path: Path) -> str:
+    df = pd.read_csv(path)
+    tasks = [c for c in df.columns if c in ("peg_in_hole", "usb_insert", "gear_assembly", "tool_stabilization")]
+    out = pd.DataFrame({"engine": df.engine, "training seed": df.train_seed, "row": df.row,
+                        "successes [Wilson 95 %]": [f"{k} / {n} [{100 * lo:.1f}–{100 * hi:.1f} %]" for k, n, lo, hi
+                                                    in zip(df.successes, df.trials, df.wilson_lo, df.wilson_hi,
+                                                           strict=True)],
+                        "per task (" + " / ".join(t.split("_")[0] for t in tasks) + ")":
+                            [" / ".join(str(int(v)) for v in r) for r in df[tasks].itertuples(index=False)]})
+    return markdown(out)
+
+
 def _touch_probe(path: Path) -> str:
     df = pd.read_csv(path)
     df = df[df.target.isin(["along_mm", "across_mm"])]
@@ -289,6 +301,8 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "main_mujoco": ("07_main_mujoco.csv", _success),  # scripts/experiments/main_tables.py: the best recipe's tables
     "main_pybullet": ("07_main_pybullet.csv", _success),
     "main_paired": ("07_main_paired.csv", _paired),
+    "stage2_control": ("07_stage2_control.csv", _stage2_control),  # scripts/experiments/stage2_control.py
+    "stage2_control_paired": ("07_stage2_control_paired.csv", _paired),
     "correction_study": ("07_correction_study.csv", _correction_study),
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),
