@@ -99,10 +99,15 @@ def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, se
 def write_tables(keys: list[str]) -> pd.DataFrame:
     """The committed CSVs over the cells of `keys` that have results; returns the study table."""
     names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
+    out = ROOT / "figures" / "07_fit_aux.csv"
+    committed = out.with_name(out.stem + "_trials.csv")
+    if lost := sorted(set(pd.read_csv(committed).cell) - set(names.values())) if committed.is_file() else []:
+        print(f"figures/07_fit_aux*.csv not rewritten: the committed cells {lost} have no results in {EXPERIMENTS} "
+              f"(a partial rerun on another machine would drop them)", flush=True)
+        return pd.DataFrame()
     study = pd.concat([A.study_table(EXPERIMENTS, [n for n in names.values() if (EXPERIMENTS / n / csv).is_file()],
                                      "cpu", results=csv).assign(engine=engine)
                        for engine, (csv, _) in RESULTS.items()], ignore_index=True)
-    out = ROOT / "figures" / "07_fit_aux.csv"
     study.to_csv(out, index=False)
     trials = A.trials_table(EXPERIMENTS, list(names.values()), results=tuple(csv for csv, _ in RESULTS.values()))
     trials.to_csv(out.with_name(out.stem + "_trials.csv"), index=False)

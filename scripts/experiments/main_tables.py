@@ -16,7 +16,8 @@ The fit auxiliary (§38) is left out: its gain is not settled. The baselines' ac
 weight (they do not regress the chunk with ℓ1). Resumable: a finished training is skipped and a trial already in
 the results CSV is not rerun. Writes ``figures/07_main_mujoco.csv``, ``07_main_pybullet.csv`` (`success_table`),
 ``07_main_paired.csv`` (exact McNemar on the paired seeds, the paper's ordering), ``07_main_summary.csv`` and
-``07_main_training.csv`` (each row's stages: steps, wall seconds, last validation losses).
+``07_main_training.csv`` (each row's stages: steps, wall seconds, last validation losses) and ``07_main_trials.csv``
+(every trial, so that the paired tests can be rerun without the checkpoints).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from dtlib.train.policy import STAGE2_INIT, train_policy  # noqa: E402
 FOLDER = EXPERIMENTS / "main_tables"
 RESULTS = FOLDER / "results.csv"  # every trial of every row, both engines
 TRIALS = {"mujoco": 50, "pybullet": 25}  # per task: the issue's minimum on the cpu preset
+TRIAL_COLUMNS = ["policy", "inference", "engine", "task", "seed", "success", "failure"]  # of 07_main_trials.csv
 REUSED = {"act": CELLS["act"][0], "act_tactile": CELLS["base"][0]}  # rows that are fit_aux.py cells (same recipe)
 ORDER = ["full (chunk)", "dream_only (chunk)", "hsa_only (chunk)", "act_tactile (chunk)", "act (chunk)"]
 PAIRS = ([("expert", "full (chunk)")] + list(zip(ORDER[:-1], ORDER[1:], strict=True))
@@ -105,10 +107,18 @@ def training_table() -> pd.DataFrame:
 
 
 def write_tables() -> None:
-    training_table().to_csv(ROOT / "figures" / "07_main_training.csv", index=False)
     results = pd.DataFrame(E.read_results(RESULTS))
     summary = E.summarise(results)
     fig = ROOT / "figures"
+    have = set(zip(summary.engine, summary.policy, summary.inference, strict=True))
+    if (committed := fig / "07_main_summary.csv").is_file():
+        old = pd.read_csv(committed)
+        if lost := sorted(set(zip(old.engine, old.policy, old.inference, strict=True)) - have):
+            print(f"figures/07_main_*.csv not rewritten: the committed rows {lost} have no trials in {RESULTS} "
+                  f"(a partial rerun on another machine would drop them)", flush=True)
+            return
+    training_table().to_csv(fig / "07_main_training.csv", index=False)
+    results[TRIAL_COLUMNS].to_csv(fig / "07_main_trials.csv", index=False)  # every trial: the tests can be rerun
     summary.drop(columns=["checkpoint"]).to_csv(fig / "07_main_summary.csv", index=False)
     main = summary[summary.inference.isin(["chunk", "scripted"])]
     rows = {}
