@@ -83,17 +83,25 @@ def readout(name: str) -> pd.DataFrame:
     return pd.read_csv(path).assign(cell=name)
 
 
-def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, seeds: list[int]) -> pd.DataFrame:
-    """Exact McNemar of kind `other` against `ref` over the training `seeds` as one test: each seed's pair is
-    relabelled to the seed-0 cell names, its trials counted as their own (engine, task, seed) items."""
+def pool_seeds(trials: pd.DataFrame, pairs: list[tuple[int, str, str]], ref_label: str,
+               other_label: str) -> pd.DataFrame:
+    """Exact McNemar of each pair's second cell against its first over the training seeds as one test: `pairs` holds
+    (training seed, reference cell, other cell); each seed's pair is relabelled `ref_label` / `other_label`, its trials
+    counted as their own (engine, task, seed) items."""
     parts = []
-    for s in seeds:
-        rows = trials[trials.cell.isin([names[key(ref, s)], names[key(other, s)]])]
-        rename = {names[key(ref, s)]: "reference", names[key(other, s)]: "other"}
-        parts.append(rows.assign(cell=rows.cell.map(rename), engine=rows.engine + f"/train_seed{s}"))
+    for s, ref, other in pairs:
+        rows = trials[trials.cell.isin([ref, other])]
+        parts.append(rows.assign(cell=rows.cell.map({ref: "reference", other: "other"}),
+                                 engine=rows.engine + f"/train_seed{s}"))
     out = A.paired_from_trials(pd.concat(parts, ignore_index=True), "reference", ["other"])
-    verdict = out.verdict.str.replace("other", KINDS[other][0]).str.replace("reference", KINDS[ref][0])
-    return out.assign(cell=KINDS[other][0], reference=KINDS[ref][0], verdict=verdict)
+    verdict = out.verdict.str.replace("other", other_label).str.replace("reference", ref_label)
+    return out.assign(cell=other_label, reference=ref_label, verdict=verdict)
+
+
+def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, seeds: list[int]) -> pd.DataFrame:
+    """`pool_seeds` of kind `other` against `ref` over the training `seeds`, labelled by the seed-0 cell names."""
+    return pool_seeds(trials, [(s, names[key(ref, s)], names[key(other, s)]) for s in seeds], KINDS[ref][0],
+                      KINDS[other][0])
 
 
 def write_tables(keys: list[str]) -> pd.DataFrame:
