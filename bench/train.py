@@ -26,7 +26,7 @@ from dtlib.core.config import get_preset
 from dtlib.core.throughput import Report
 from dtlib.policies import make_policy
 from dtlib.train.policy import make_optimizer
-from dtlib.train.precision import autocast
+from dtlib.train.precision import autocast, native_bf16, resolve_precision
 
 
 def cached_batch(policy, preset, b: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -95,7 +95,8 @@ def main() -> None:
     batch = cached_batch(policy, preset, b)
     trainable = sum(p.numel() for p in policy.model.parameters() if p.requires_grad)
     print(f"cpu preset, {args.threads} threads, batch {b}, best of {args.steps} steps; "
-          f"{trainable / 1e6:.2f} M trainable parameters (Stage 1)")
+          f"{trainable / 1e6:.2f} M trainable parameters (Stage 1); native bfloat16 on this CPU: {native_bf16()}, "
+          f"so the preset's precision {preset.train.precision!r} trains in {resolve_precision(preset.train.precision)}")
     out, mixed = {}, {}
     for stage in (1, 2):
         policy.set_stage(stage)

@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="the hybrid manifest (.txt) or folder of episodes")
     ap.add_argument("--world-model", required=True, help="the tactile world model's run folder (W_φ)")
     ap.add_argument("--out", required=True, help="a folder for the five run folders (emptied first)")
-    ap.add_argument("--precision", default=None, choices=("fp32", "bf16"), help="default: the preset's")
+    ap.add_argument("--precision", default=None, choices=("fp32", "bf16", "auto"), help="default: the preset's")
     ap.add_argument("--rgb-weights", default=None, help="ModelConfig.rgb_weights (default: the preset's)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     args = ap.parse_args()

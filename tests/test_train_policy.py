@@ -542,6 +542,36 @@ def test_a_bf16_run_trains_and_is_another_recipe(env, act_run):
                      env["root"] / "x", **kw)
 
 
+@pytest.mark.parametrize("avx512_bf16, amx", [(False, False), (True, False), (False, True)])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_it_natively(monkeypatch, avx512_bf16, amx):
+    from dtlib.train.precision import native_bf16, resolve_precision
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    assert native_bf16() == (avx512_bf16 or amx)
+    assert resolve_precision("auto") == ("bf16" if avx512_bf16 or amx else "fp32")
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"  # asked for: kept
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("fp16")
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_auto_precision_is_resolved_before_the_recipe_is_recorded(env, act_run, monkeypatch, native):
+    """The cpu preset's "auto": on a CPU without native bfloat16 it is the float32 recipe (act4 resumes as itself);
+    with it, it is the bf16 recipe, refused over act4 with the field named."""
+    from dtlib.train import precision
+
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": native)
+    auto = replace(SMOKE, train=replace(SMOKE.train, precision="auto"))
+    kw = {"world_model": env["wm"], "cache_root": env["cache"], **SHORT}
+    if native:
+        with pytest.raises(ValueError, match=r"train.precision: None → 'bf16'"):
+            train_policy("act", auto, env["data"], env["root"] / "act4", **kw)
+        return
+    result = train_policy("act", auto, env["data"], env["root"] / "act4", **kw)
+    assert result["policy"] == act_run["policy"] and load_policy(result["policy"]).train_cfg.precision == "fp32"
+
+
 def test_a_fit_phase_weight_weighs_those_chunk_entries_and_is_another_recipe(env, act_run):
     from dtlib.data.dataset import FIT_PHASE_KEY
     from dtlib.policies.tda import fit_phase_weights

@@ -144,8 +144,8 @@ class TrainConfig:
     lambda_w: float = 1.0  # λ_W
     stage2_dream: bool = True  # False: Stage 2 without the dream, the budget control of docs/TRAINING.md §42 (the
     # Stage-1 loss on the draft alone at Stage 2's schedule; no F_η, no L_W; the policy then acts on its draft)
-    precision: str = "fp32"  # the training step's forward pass: "fp32", or "bf16" autocast (dtlib.train.precision;
-    # the cpu preset's)
+    precision: str = "fp32"  # the training step's forward pass: "fp32", "bf16" autocast, or "auto" (bf16 where the
+    # device computes it natively, else fp32; the cpu preset's; dtlib.train.precision)
     seed: int = 0  # seed of every trainer
 
 
@@ -270,9 +270,10 @@ def _smoke() -> Preset:
 
 
 def _cpu() -> Preset:
-    # bf16: the five variants train in ~1.2x less time, with no measurable change in closed loop (docs/TRAINING.md
-    # §24, §28); smoke stays fp32 (its tests compare runs to float tolerance), paper too (untested on a GPU here)
-    return Preset(name="cpu", train=TrainConfig(precision="bf16"))
+    # auto: bf16 where the CPU has it natively (the five variants train in ~1.2x less time, with no measurable change
+    # in closed loop: docs/TRAINING.md §24, §28), fp32 on an AVX2-only CPU, where emulated bf16 is ~14x slower (§44);
+    # smoke stays fp32 (its tests compare runs to float tolerance), paper too (untested on a GPU here)
+    return Preset(name="cpu", train=TrainConfig(precision="auto"))
 
 
 def _paper() -> Preset:

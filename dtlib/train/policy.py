@@ -27,6 +27,7 @@
   the same samples), the zeroed one at 10 % cost 0.02 (docs/TRAINING.md).
 * Precision: `TrainConfig.precision` "bf16" runs each step's forward pass under bfloat16 autocast
   (`dtlib.train.precision`: weights, gradients and AdamW state stay float32); validation is float32 either way.
+  "auto" (the cpu preset's) is resolved to "bf16" or "fp32" by the device before the recipe is recorded.
 * Validation: every `val_every` steps (and at the end) the total loss of a fixed, seeded subset of held-out
   episodes' samples in eval mode; the lowest gives `best/`, every validation rewrites `last/`. Both stages score
   the same subset. It used to be drawn per stage, and the Stage-1 weights of `act_tactile` scored 1.30 on Stage
@@ -104,7 +105,7 @@ from dtlib.policies.tda import (
     world_model_vit,
 )
 from dtlib.train.checkpoint import as_stored, changed_fields
-from dtlib.train.precision import autocast, check_precision
+from dtlib.train.precision import autocast, check_precision, resolve_precision
 from dtlib.train.schedules import adamw, warmup_cosine
 
 TRAINER_STATE = "trainer.pt"
@@ -705,6 +706,9 @@ def train_policy(variant: str, preset: Preset | str, data: str | os.PathLike, ou
     digest = data_digest(files)
     out = Path(out)
     dist = _dist(device)
+    # "auto" resolved before the recipe is recorded: the checkpoint names what it trained in (dtlib.train.precision)
+    preset = replace(preset, train=replace(preset.train, precision=resolve_precision(preset.train.precision,
+                                                                                      dist.device)))
     result: dict[str, Any] = {}
     with torch_threads(threads):
         for s in todo:
@@ -873,8 +877,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="what F_η dreams (default: the preset's ModelConfig.dream_target, tactile)")
     p.add_argument("--world-model-rgb", default=None, help="RGB world-model run folder, for --dream-target rgb / both "
                                                            "(default data/<preset>/world_model_rgb)")
-    p.add_argument("--precision", default=None, choices=("fp32", "bf16"),
-                   help="the training step's forward pass (default: the preset's TrainConfig.precision, fp32)")
+    p.add_argument("--precision", default=None, choices=("fp32", "bf16", "auto"),
+                   help="the training step's forward pass (default: the preset's TrainConfig.precision; auto: bf16 "
+                        "where the device has it natively, else fp32)")
     p.add_argument("--cache", default=None, help="token-cache root (default data/cache/tokens)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--val-every", type=int, default=TrainerOptions.val_every,

@@ -32,7 +32,7 @@ EXPERIMENTS = ROOT / "data" / "cpu" / "experiments"
 VARIANTS = ("act_tactile", "full")
 PERCENTS = (20, 40, 60, 80, 100)
 RECIPE = dict(model={"rgb_weights": "data/cpu_dart/rgb_trunk_fine/resnet18.pt"},
-              train={"first_action_weight": 20.0, "precision": "bf16"})
+              train={"first_action_weight": 20.0, "precision": "auto"})
 
 
 def cell(variant: str, percent: int) -> A.Cell:

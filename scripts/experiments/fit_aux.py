@@ -40,7 +40,7 @@ from dtlib.eval import ablations as A  # noqa: E402
 D = "data/cpu_touch_elastic"
 DATA, WORLD_MODEL = f"{D}/hybrid.txt", f"{D}/world_model_tactile"
 RECIPE = dict(model={"rgb_weights": f"{D}/rgb_trunk_fine/resnet18.pt"},
-              train={"first_action_weight": 20.0, "precision": "bf16"})
+              train={"first_action_weight": 20.0, "precision": "auto"})
 WEIGHT = 1.0  # fit_aux_weight of the auxiliary cells: the read-out's MSE (features of about unit scale) beside ℓ1
 KINDS = {  # kind → (cell name at training seed 0, variant, fit_aux_weight)
     "base": ("act_tactile_elastic_ownwm", "act_tactile", 0.0),
@@ -104,6 +104,37 @@ def pooled(trials: pd.DataFrame, names: dict[str, str], ref: str, other: str, se
                       KINDS[other][0])
 
 
+def retrained(keys: list[str]) -> pd.DataFrame:
+    """Each cell of `keys` trained on this machine against the committed trials of the same cell
+    (``figures/07_fit_aux_trials.csv``: the same recipe, data and training seed, trained on the machine that
+    committed them), paired on the MuJoCo seeds both ran, with the CPU and the precision this machine's training
+    recorded (`policy.json`'s provenance; "auto" resolves per CPU: `dtlib.train.precision`). Cells without
+    local results or committed trials are left out (docs/TRAINING.md §42, §44)."""
+    import json
+
+    from dtlib.eval import evaluate as E
+    from dtlib.eval.offline import final_checkpoint
+
+    committed = pd.read_csv(ROOT / "figures" / "07_fit_aux_trials.csv")
+    out = []
+    for k in keys:
+        name, _, _, seed = CELLS[k]
+        here = EXPERIMENTS / name / "results.csv"
+        before = committed[(committed.cell == name) & (committed.engine == "mujoco")]
+        if not here.is_file() or before.empty:
+            continue
+        now = pd.DataFrame(E.read_results(here))
+        now = now[now.engine == "mujoco"][list(before.columns[1:])]
+        both = pd.concat([before.assign(cell="committed"), now.assign(cell="trained here")], ignore_index=True)
+        provenance = json.loads((final_checkpoint(EXPERIMENTS / name / "run") / "policy.json").read_text())
+        provenance = provenance.get("provenance") or {}
+        out.append(A.paired_from_trials(both, "committed", ["trained here"]).assign(
+            train_seed=seed, cell=name, committed_successes=int(before.success.sum()),
+            here_successes=int(now.success.sum()), here_cpu=(provenance.get("host") or {}).get("cpu"),
+            here_precision=provenance.get("recipe", {}).get("train", {}).get("precision")))
+    return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
+
+
 def write_tables(keys: list[str]) -> pd.DataFrame:
     """The committed CSVs over the cells of `keys` that have results; returns the study table."""
     names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
@@ -153,6 +184,8 @@ def main() -> None:
     ap.add_argument("--cells", default="base,aux,act_aux", help=f"cells to run, in order ({', '.join(CELLS)})")
     ap.add_argument("--table-only", action="store_true", help="only rewrite the CSVs")
     ap.add_argument("--mujoco-only", action="store_true", help="leave the PyBullet evaluation out")
+    ap.add_argument("--retrained", action="store_true", help="write figures/07_fit_aux_retrained.csv: the cells "
+                                                             "trained here against their committed trials")
     args = ap.parse_args()
     keys = [k for k in args.cells.split(",") if k]
     unknown = [k for k in keys if k not in CELLS]
@@ -167,6 +200,9 @@ def main() -> None:
             if not args.mujoco_only:
                 evaluate_pybullet(c.name)
     write_tables(list(CELLS))
+    if args.retrained and len(table := retrained(list(CELLS))):
+        table.to_csv(ROOT / "figures" / "07_fit_aux_retrained.csv", index=False)
+        print(table.to_string(index=False))
 
 
 if __name__ == "__main__":
