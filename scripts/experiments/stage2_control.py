@@ -32,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pandas as pd  # noqa: E402
 from data_size import EXPERIMENTS  # noqa: E402
-from fit_aux import CELLS, DATA, RECIPE, WORLD_MODEL, key  # noqa: E402
+from fit_aux import CELLS, DATA, RECIPE, WORLD_MODEL, key, retrained  # noqa: E402
 from main_tables import FOLDER as MAIN  # noqa: E402
 from main_tables import RESULTS as MAIN_RESULTS  # noqa: E402
 from main_tables import TRIAL_COLUMNS, TRIALS  # noqa: E402
@@ -149,22 +149,8 @@ def write_tables(seeds: list[int]) -> None:
 
 def rebuild_table(seeds: list[int]) -> pd.DataFrame:
     """Each Stage 1 trained on this machine against the committed trials of the same ``fit_aux.py`` cell
-    (``figures/07_fit_aux_trials.csv``: the same recipe, data and training seed, trained on the machine that
-    committed them), paired on the MuJoCo seeds both ran (docs/TRAINING.md §42)."""
-    committed = pd.read_csv(ROOT / "figures" / "07_fit_aux_trials.csv")
-    out = []
-    for s in seeds:
-        name, here = CELLS[key("base", s)][0], stage1(s).parent / "results.csv"
-        before = committed[(committed.cell == name) & (committed.engine == "mujoco")]
-        if not here.is_file() or before.empty:
-            continue
-        now = pd.DataFrame(E.read_results(here))
-        now = now[now.engine == "mujoco"][list(before.columns[1:])]
-        both = pd.concat([before.assign(cell="committed"), now.assign(cell="trained here")], ignore_index=True)
-        out.append(A.paired_from_trials(both, "committed", ["trained here"]).assign(
-            train_seed=s, cell=name, committed_successes=int(before.success.sum()),
-            here_successes=int(now.success.sum())))
-    return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
+    (`fit_aux.retrained`: what retraining on another machine moves, docs/TRAINING.md §42)."""
+    return retrained([key("base", s) for s in seeds])
 
 
 def main() -> None:
