@@ -120,3 +120,16 @@ def test_the_stage2_control_block_shows_each_rows_count_interval_and_tasks(tmp_p
     text = R.block("stage2_control", tmp_path)
     assert "| engine | training seed | row | successes [Wilson 95 %] | per task (peg / usb / gear / tool) |" in text
     assert "| mujoco | 1 | dream_only (chunk, draft) | 7 / 200 [1.7–7.1 %] | 1 / 0 / 6 / 0 |" in text
+
+
+def test_the_retrained_block_shows_both_counts_the_discordant_pairs_and_the_machine(tmp_path):
+    row = {"cell": "act_x", "reference": "committed", "paired_seeds": 200, "cell_only": 3, "reference_only": 10,
+           "p": 0.0923, "verdict": "no measurable difference", "train_seed": 0, "committed_successes": 11,
+           "here_successes": 4}
+    pd.DataFrame([{**row, "here_cpu": "AMD EPYC", "here_precision": "fp32"}]).to_csv(
+        tmp_path / "07_fit_aux_retrained.csv", index=False)
+    pd.DataFrame([row]).to_csv(tmp_path / "07_stage2_control_rebuild.csv", index=False)  # no machine columns
+    head = "| cell | training seed | retrained on | committed → retrained | committed only / retrained only |"
+    assert head in R.block("fit_aux_retrained", tmp_path)
+    assert "| act_x | 0 | AMD EPYC / fp32 | 11 → 4 / 200 | 10 / 3 | 0.092 |" in R.block("fit_aux_retrained", tmp_path)
+    assert "| act_x | 0 | — | 11 → 4 / 200 | 10 / 3 | 0.092 |" in R.block("stage2_control_rebuild", tmp_path)

@@ -84,6 +84,22 @@ def _stage2_control(path: Path) -> str:
     return markdown(out)
 
 
+def _retrained(path: Path) -> str:
+    """A cell retrained on another machine against its committed trials (scripts/experiments/fit_aux.py
+    `retrained`; the CPU and precision columns are absent from the older stage2_control rebuild table)."""
+    df = pd.read_csv(path)
+    out = pd.DataFrame({"cell": df.cell, "training seed": df.train_seed,
+                        "retrained on": [" / ".join(str(v) for v in r if isinstance(v, str)) or "—" for r in
+                                         df.reindex(columns=["here_cpu", "here_precision"]).itertuples(index=False)],
+                        "committed → retrained": [f"{a} → {b} / {n}" for a, b, n in
+                                                  zip(df.committed_successes, df.here_successes, df.paired_seeds,
+                                                      strict=True)],
+                        "committed only / retrained only": [f"{a} / {b}" for a, b in
+                                                            zip(df.reference_only, df.cell_only, strict=True)],
+                        "p (exact McNemar)": df.p.map(lambda v: f"{v:.2g}")})
+    return markdown(out)
+
+
 def _touch_probe(path: Path) -> str:
     df = pd.read_csv(path)
     df = df[df.target.isin(["along_mm", "across_mm"])]
@@ -303,6 +319,8 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "main_paired": ("07_main_paired.csv", _paired),
     "stage2_control": ("07_stage2_control.csv", _stage2_control),  # scripts/experiments/stage2_control.py
     "stage2_control_paired": ("07_stage2_control_paired.csv", _paired),
+    "stage2_control_rebuild": ("07_stage2_control_rebuild.csv", _retrained),
+    "fit_aux_retrained": ("07_fit_aux_retrained.csv", _retrained),  # fit_aux.py --retrained
     "correction_study": ("07_correction_study.csv", _correction_study),
     "correction_study_pybullet": ("07_correction_study_pybullet.csv", _correction_study),
     "ablations_design": ("08_design.csv", _ablations),

@@ -48,6 +48,7 @@ KINDS = {  # kind → (cell name at training seed 0, variant, fit_aux_weight)
     "act": ("act_elastic_ownwm", "act", 0.0),
     "act_aux": ("act_elastic_ownwm_fitaux1", "act", WEIGHT),
 }
+STEM = "07_fit_aux"  # the committed tables: figures/07_fit_aux*.csv
 SEEDS = (0, 1, 2)  # training seeds a kind may run at: key ``kind`` (seed 0) or ``kind_seedS``, name ``…_seedS``
 
 
@@ -135,14 +136,17 @@ def retrained(keys: list[str]) -> pd.DataFrame:
     return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
 
 
-def write_tables(keys: list[str]) -> pd.DataFrame:
-    """The committed CSVs over the cells of `keys` that have results; returns the study table."""
+def write_tables(keys: list[str], stem: str = STEM) -> pd.DataFrame:
+    """The CSVs ``figures/<stem>*.csv`` over the cells of `keys` that have results; returns the study table. The
+    committed stem (`STEM`) is not rewritten when a committed cell has no results here; another stem holds this
+    machine's cells alone, beside the committed tables."""
     names = {k: CELLS[k][0] for k in keys if (EXPERIMENTS / CELLS[k][0] / "results.csv").is_file()}
-    out = ROOT / "figures" / "07_fit_aux.csv"
+    out = ROOT / "figures" / f"{stem}.csv"
     committed = out.with_name(out.stem + "_trials.csv")
-    if lost := sorted(set(pd.read_csv(committed).cell) - set(names.values())) if committed.is_file() else []:
-        print(f"figures/07_fit_aux*.csv not rewritten: the committed cells {lost} have no results in {EXPERIMENTS} "
-              f"(a partial rerun on another machine would drop them)", flush=True)
+    lost = sorted(set(pd.read_csv(committed).cell) - set(names.values())) if committed.is_file() else []
+    if stem == STEM and lost:
+        print(f"figures/{stem}*.csv not rewritten: the committed cells {lost} have no results in {EXPERIMENTS} "
+              f"(a partial rerun on another machine would drop them; --stem writes them apart)", flush=True)
         return pd.DataFrame()
     study = pd.concat([A.study_table(EXPERIMENTS, [n for n in names.values() if (EXPERIMENTS / n / csv).is_file()],
                                      "cpu", results=csv).assign(engine=engine)
@@ -184,6 +188,8 @@ def main() -> None:
     ap.add_argument("--cells", default="base,aux,act_aux", help=f"cells to run, in order ({', '.join(CELLS)})")
     ap.add_argument("--table-only", action="store_true", help="only rewrite the CSVs")
     ap.add_argument("--mujoco-only", action="store_true", help="leave the PyBullet evaluation out")
+    ap.add_argument("--stem", default=STEM, help=f"write figures/STEM*.csv (default {STEM}, the committed tables; "
+                                                 "another stem: this machine's cells alone)")
     ap.add_argument("--retrained", action="store_true", help="write figures/07_fit_aux_retrained.csv: the cells "
                                                              "trained here against their committed trials")
     args = ap.parse_args()
@@ -199,7 +205,7 @@ def main() -> None:
             print(f"{c.name}: train {record['train_s']} s, eval {record['eval_s']} s", flush=True)
             if not args.mujoco_only:
                 evaluate_pybullet(c.name)
-    write_tables(list(CELLS))
+    write_tables(list(CELLS), args.stem)
     if args.retrained and len(table := retrained(list(CELLS))):
         table.to_csv(ROOT / "figures" / "07_fit_aux_retrained.csv", index=False)
         print(table.to_string(index=False))
