@@ -23,10 +23,11 @@ import time
 import torch
 
 from dtlib.core.config import get_preset
+from dtlib.core.host import native_bf16
 from dtlib.core.throughput import Report
 from dtlib.policies import make_policy
 from dtlib.train.policy import make_optimizer
-from dtlib.train.precision import autocast, native_bf16, resolve_precision
+from dtlib.train.precision import autocast, resolve_precision
 
 
 def cached_batch(policy, preset, b: int, seed: int = 0) -> dict[str, torch.Tensor]:

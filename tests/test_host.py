@@ -21,3 +21,5 @@ def test_host_info_names_the_versions():
     info = host_info()
     assert info["python"] == platform.python_version() and info["torch"] == torch.__version__
     assert isinstance(info["cpu"], str) and info["cores"] >= 1 and info["torch_threads"] >= 1
+    assert info["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # e.g. "AVX2" or "AVX512"
+    assert info["native_bf16"] is (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())

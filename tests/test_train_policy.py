@@ -544,7 +544,8 @@ def test_a_bf16_run_trains_and_is_another_recipe(env, act_run):
 
 @pytest.mark.parametrize("avx512_bf16, amx", [(False, False), (True, False), (False, True)])
 def test_auto_precision_is_bf16_only_where_the_cpu_has_it_natively(monkeypatch, avx512_bf16, amx):
-    from dtlib.train.precision import native_bf16, resolve_precision
+    from dtlib.core.host import native_bf16
+    from dtlib.train.precision import resolve_precision
 
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)

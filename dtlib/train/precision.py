@@ -21,6 +21,8 @@ import contextlib
 
 import torch
 
+from dtlib.core.host import native_bf16
+
 PRECISIONS = ("fp32", "bf16", "auto")  # "auto": bf16 where the device computes it natively, else fp32
 
 
@@ -29,17 +31,6 @@ def check_precision(precision: object) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     return str(precision)
-
-
-def native_bf16(device: torch.device | str = "cpu") -> bool:
-    """Whether `device` computes bfloat16 matrix products natively: on the CPU, AVX-512 BF16 or AMX tiles (torch's
-    own CPU-capability probes, `torch.cpu._is_avx512_bf16_supported`; private, hence the fallback to False); on
-    CUDA, `torch.cuda.is_bf16_supported`."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
-    return any(bool(probe()) for probe in probes if callable(probe))
 
 
 def resolve_precision(precision: object, device: torch.device | str = "cpu") -> str:
