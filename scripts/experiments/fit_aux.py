@@ -127,12 +127,12 @@ def retrained(keys: list[str]) -> pd.DataFrame:
         now = pd.DataFrame(E.read_results(here))
         now = now[now.engine == "mujoco"][list(before.columns[1:])]
         both = pd.concat([before.assign(cell="committed"), now.assign(cell="trained here")], ignore_index=True)
-        provenance = json.loads((final_checkpoint(EXPERIMENTS / name / "run") / "policy.json").read_text())
-        provenance = provenance.get("provenance") or {}
+        saved = json.loads((final_checkpoint(EXPERIMENTS / name / "run") / "policy.json").read_text())
+        host = (saved.get("provenance") or {}).get("host") or {}
+        cpu = " ".join(str(v) for v in (host.get("cpu"), host.get("cpu_capability")) if v)
         out.append(A.paired_from_trials(both, "committed", ["trained here"]).assign(
             train_seed=seed, cell=name, committed_successes=int(before.success.sum()),
-            here_successes=int(now.success.sum()), here_cpu=(provenance.get("host") or {}).get("cpu"),
-            here_precision=provenance.get("recipe", {}).get("train", {}).get("precision")))
+            here_successes=int(now.success.sum()), here_cpu=cpu, here_precision=saved["train"]["precision"]))
     return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
 
 
